@@ -1,0 +1,66 @@
+"""Speed and memory of `glossscan reconstruct` on a large synthetic session.
+
+Default: an A4 sheet at 600 dpi (4960 × 7016 px) scanned in 4 passes (three point lights and
+the reflector, 16-bit TIFF). The session is simulated once into a cache folder, then
+reconstruct runs in a fresh process whose peak resident memory is read from the kernel.
+Prints a table of seconds and Mpx/s per stage.
+
+    python benchmarks/speed.py [--width 4960 --height 7016] [--cache out/bench-a4]
+"""
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+
+def simulate(folder, width, height, dpi):
+    from glossscan_core.synthetic import synthetic_sheet, write_synthetic_session
+    t = time.perf_counter()
+    sheet = synthetic_sheet("print", (height, width), dpi, seed=0)
+    write_synthetic_session(sheet, folder, "three-light", 16, file_format="tiff", truth=False)
+    return time.perf_counter() - t
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--width", type=int, default=4960)
+    parser.add_argument("--height", type=int, default=7016)
+    parser.add_argument("--dpi", type=float, default=600.0)
+    parser.add_argument("--cache", default=str(ROOT / "out" / "bench-a4"))
+    args = parser.parse_args()
+    session = Path(args.cache) / f"session-{args.width}x{args.height}"
+    if not (session / "session.json").exists():
+        print(f"simulating {args.width}×{args.height} px session into {session} …", flush=True)
+        print(f"  simulated in {simulate(session, args.width, args.height, args.dpi):.1f} s", flush=True)
+    with tempfile.TemporaryDirectory(dir=args.cache) as tmp:
+        out = Path(tmp) / "maps"
+        code = ("import sys; from glossscan_core.pipeline import reconstruct; "
+                f"reconstruct({str(session)!r}, {str(out)!r})")
+        t = time.perf_counter()
+        subprocess.run([sys.executable, "-W", "ignore", "-c", code], check=True, cwd=ROOT,
+                       env={**os.environ, "PYTHONPATH": str(ROOT)})
+        wall = time.perf_counter() - t
+        peak_gb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024**2
+        report = json.loads((out / "report.json").read_text())
+    mpx = args.width * args.height / 1e6
+    print(f"\nreconstruct of {args.width}×{args.height} px ({mpx:.1f} Mpx), "
+          f"{len(report['clipped_pixels'])} passes, on {os.cpu_count()} cores\n")
+    print(f"| stage | seconds | Mpx/s |\n|---|---:|---:|")
+    for stage, seconds in report["timings_s"].items():
+        if stage != "total":
+            print(f"| {stage} | {seconds:.2f} | {mpx / max(seconds, 1e-9):.1f} |")
+    print(f"| **total (in process)** | **{report['timings_s']['total']:.2f}** | {mpx / report['timings_s']['total']:.1f} |")
+    print(f"| wall incl. start-up | {wall:.2f} | |")
+    print(f"\npeak resident memory: {peak_gb:.2f} GB")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,48 @@
+"""Height from a normal map by least-squares integration (a DCT Poisson solver).
+
+The gradient field of the normals, p = ∂z/∂x = −n_x/n_z and q = ∂z/∂y = −n_y/n_z (sheet frame
+of DESIGN.md §3, y up the image), is integrated by solving the Poisson equation ∇²z = ∂p/∂x +
+∂q/∂y with Neumann boundaries by the discrete cosine transform (Simchony, Chellappa & Shao,
+IEEE PAMI 12(5), 1990), which, unlike Frankot–Chellappa's FFT, does not assume the sheet is
+periodic.
+"""
+import numpy as np
+from scipy import fft
+
+from .geometry import gradients_from_normals
+
+
+def integrate_gradients(p, q, pixel_pitch):
+    """Height (same unit as ``pixel_pitch``) from gradients p = ∂z/∂x, q = ∂z/∂y (H, W).
+
+    Rows run down the image, so the row-wise derivative is −q. The result has median 0
+    (the sheet's base plane), float32.
+    """
+    gx = (p * pixel_pitch).astype(np.float32)          # ∂z per column step
+    gy = (-q * pixel_pitch).astype(np.float32)         # ∂z per row step (rows go down, y goes up)
+    h, w = gx.shape
+    # Divergence of the gradient field on the 5-point stencil with Neumann boundaries:
+    # gradients on the cell faces are averages of the two pixel-centre values.
+    fx = np.zeros((h, w + 1), np.float32)
+    fx[:, 1:-1] = 0.5 * (gx[:, 1:] + gx[:, :-1])
+    fy = np.zeros((h + 1, w), np.float32)
+    fy[1:-1, :] = 0.5 * (gy[1:, :] + gy[:-1, :])
+    div = (fx[:, 1:] - fx[:, :-1]) + (fy[1:, :] - fy[:-1, :])
+    del fx, fy
+    d = fft.dctn(div, type=2, norm="ortho", workers=-1)
+    del div
+    ky = 2.0 * np.cos(np.pi * np.arange(h, dtype=np.float32) / h) - 2.0
+    kx = 2.0 * np.cos(np.pi * np.arange(w, dtype=np.float32) / w) - 2.0
+    denom = ky[:, None] + kx[None, :]
+    denom[0, 0] = 1.0
+    d /= denom
+    d[0, 0] = 0.0
+    z = fft.idctn(d, type=2, norm="ortho", workers=-1).astype(np.float32)
+    z -= np.float32(np.median(z[:: max(1, h // 512), :: max(1, w // 512)]))
+    return z
+
+
+def height_from_normals(normal, pixel_pitch_mm, min_nz=0.05):
+    """Height map in millimetres from unit normals (H, W, 3) and the pixel pitch (25.4/dpi mm)."""
+    p, q = gradients_from_normals(normal, min_nz)
+    return integrate_gradients(p, q, pixel_pitch_mm)

@@ -1,0 +1,74 @@
+"""Homogeneous regions of a sheet, found by segmenting the albedo's colour.
+
+The paper (§7) leaves sheets of non-uniform colour and material as future work: σ and k are
+fitted per homogeneous area. Regions here are clusters of the albedo in CIE L*a*b*
+(colour-science), so that one distance means one perceived colour difference (ΔE*ab).
+"""
+import colour
+import numpy as np
+from scipy.cluster.vq import kmeans2
+
+#: Largest mean ΔE*ab from a pixel to its cluster centre that still counts as one colour.
+DEFAULT_TOLERANCE = 4.0
+
+
+def albedo_to_lab(albedo):
+    """Linear Rec.709 (D65) albedo (..., 3) or grey (..., 1) to CIE L*a*b*, float32."""
+    albedo = np.clip(np.asarray(albedo, dtype=np.float32), 0.0, None)
+    if albedo.shape[-1] == 1:
+        albedo = np.repeat(albedo, 3, axis=-1)
+    with colour.utilities.suppress_warnings(colour_usage_warnings=True):
+        xyz = colour.RGB_to_XYZ(albedo, colour.RGB_COLOURSPACES["sRGB"], apply_cctf_decoding=False)
+        lab = colour.XYZ_to_Lab(xyz, colour.RGB_COLOURSPACES["sRGB"].whitepoint)
+    return lab.astype(np.float32)
+
+
+def segment_albedo(albedo, mask=None, max_regions=6, tolerance=DEFAULT_TOLERANCE, min_fraction=0.002,
+                   sample_size=20_000, seed=0):
+    """Label map (H, W) int32 of colour regions, and the region centres in L*a*b* (R, 3).
+
+    k-means in L*a*b* on a deterministic sample of ``sample_size`` pixels, for K = 1, 2, …
+    ``max_regions``; the smallest K whose mean ΔE*ab to the centres is ≤ ``tolerance`` wins.
+    Clusters holding less than ``min_fraction`` of the sample are merged into the nearest
+    other one. Pixels outside ``mask`` get the label of their nearest centre too.
+    """
+    h, w = albedo.shape[:2]
+    rng = np.random.default_rng(seed)
+    flat_idx = np.flatnonzero(mask) if mask is not None else np.arange(h * w)
+    if flat_idx.size == 0:
+        flat_idx = np.arange(h * w)
+    pick = rng.choice(flat_idx, min(sample_size, flat_idx.size), replace=False)
+    sample = albedo_to_lab(albedo.reshape(-1, albedo.shape[-1])[pick])
+    centres = sample.mean(axis=0, keepdims=True)
+    for k in range(1, max_regions + 1):
+        if k > 1:
+            centres, _ = kmeans2(sample.astype(np.float64), k, minit="++", seed=rng.integers(1 << 31))
+        d = np.linalg.norm(sample[:, None, :] - centres[None, :, :], axis=2)
+        if d.min(axis=1).mean() <= tolerance:
+            break
+    centres = _merge_small(sample, np.asarray(centres, np.float32), min_fraction)
+    labels = np.empty(h * w, np.int32)
+    flat = albedo.reshape(-1, albedo.shape[-1])
+    step = 1 << 20
+    for start in range(0, h * w, step):
+        lab = albedo_to_lab(flat[start:start + step])
+        labels[start:start + step] = _nearest(lab, centres)
+    return labels.reshape(h, w), centres
+
+
+def _nearest(lab, centres):
+    d = ((lab[:, None, :] - centres[None, :, :]) ** 2).sum(axis=2)
+    return d.argmin(axis=1).astype(np.int32)
+
+
+def _merge_small(sample, centres, min_fraction):
+    """Drop centres that win less than ``min_fraction`` of the sample (their pixels go to the nearest)."""
+    while len(centres) > 1:
+        share = np.bincount(_nearest(sample, centres), minlength=len(centres)) / len(sample)
+        smallest = int(share.argmin())
+        if share[smallest] >= min_fraction:
+            break
+        centres = np.delete(centres, smallest, axis=0)
+    # order regions by size, largest first, so label 0 is the sheet's main material
+    share = np.bincount(_nearest(sample, centres), minlength=len(centres))
+    return centres[np.argsort(-share, kind="stable")]

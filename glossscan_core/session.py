@@ -1,0 +1,504 @@
+"""Session folders (session.json, format version 1) and calibrated reading of their passes.
+
+A session folder holds ``session.json`` and the image files it names: one file per scanner
+pass, each under one light, optionally with a white reference and a dark frame. The JSON
+schema is ``glossscan_core/schemas/session-v1.schema.json``.
+
+Calibrated values follow DESIGN §3: a Lambertian surface of albedo ρ and normal n under the
+light direction s reads ``ρ·max(0, n·s)``. An integer file's code c becomes ``c / max_code``
+and is decoded by the session's transfer ("linear" or "srgb"); float files are linear. Per
+pass, with a white reference W (reflectance ρ_w) and a dark frame D (default 0)::
+
+    v = (raw − D) / (W − D) · ρ_w · s_z        # a flat white reads ρ_w·s_z
+
+and without a white reference ``v = (raw − D) / intensity`` (the file is already normalised,
+as the simulator writes it). A pixel is *clipped* where any channel of the pass or of its
+white reference reaches the saturation level, or where the white reference is not brighter
+than the dark frame in some channel.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from datetime import datetime
+from functools import lru_cache
+from importlib import resources
+from pathlib import Path, PurePosixPath, PureWindowsPath
+
+import jsonschema
+import numpy as np
+
+from .errors import GlossScanError, ImageError, ImageMismatchError, LightDirectionError, SessionError
+from .imageio import RawImage, _probe, read_image
+
+__all__ = ["Light", "Pass", "Session", "PassReader", "load_session", "open_pass",
+           "check_session", "describe_session", "SESSION_FILE", "FORMAT", "SUPPORTED_VERSIONS"]
+
+SESSION_FILE = "session.json"
+FORMAT = "glossscan-session"
+SUPPORTED_VERSIONS = (1,)
+UNIT_TOLERANCE = 1e-3  # allowed | |s| − 1 | of a light direction
+_BAND_PIXELS = 1 << 17  # pixels per internal band of PassReader.read
+
+
+# --------------------------------------------------------------------------- data model
+@dataclass(frozen=True, eq=False)
+class Light:
+    """A light of one pass.
+
+    direction : (3,) float64 unit vector from the surface toward the light, sheet frame
+        (x right, y up the image, z toward the sensor; z > 0), read-only.
+    intensity : scale of an uncalibrated pass (no white reference), in pixel units.
+    name : free label ("" when the session gives none).
+    """
+
+    direction: np.ndarray
+    intensity: float = 1.0
+    name: str = ""
+
+    def __eq__(self, other):
+        return isinstance(other, Light) and np.array_equal(self.direction, other.direction) \
+            and (self.intensity, self.name) == (other.intensity, other.name)
+
+    def __hash__(self):
+        return hash((tuple(self.direction.tolist()), self.intensity, self.name))
+
+    @property
+    def elevation_deg(self) -> float:
+        """Angle of the light above the sheet plane, degrees (90 = straight above)."""
+        return math.degrees(math.asin(min(1.0, float(self.direction[2]))))
+
+    @property
+    def azimuth_deg(self) -> float:
+        """Angle in the sheet plane from +x toward +y (up the image), degrees in [0, 360)."""
+        return math.degrees(math.atan2(self.direction[1], self.direction[0])) % 360.0
+
+
+@dataclass(frozen=True)
+class Pass:
+    """One scanner pass. Paths are absolute; ``dark`` is the effective dark frame (the pass's
+    own, else the session's). ``saturation`` is as written in session.json (None: default)."""
+
+    index: int
+    file: Path
+    role: str
+    light: Light
+    white: Path | None = None
+    dark: Path | None = None
+    rotation: int = 0
+    saturation: float | None = None
+
+
+@dataclass(frozen=True)
+class Session:
+    """A validated session. ``height``, ``width`` (pixels) and ``channels`` are shared by every
+    image; ``document`` is the parsed session.json."""
+
+    root: Path
+    dpi: float
+    passes: tuple[Pass, ...]
+    white_reflectance: float
+    transfer: str
+    height: int
+    width: int
+    channels: int
+    document: dict = field(hash=False, compare=False, repr=False)
+
+    @property
+    def diffuse_passes(self) -> tuple[Pass, ...]:
+        """Passes lit by a lamp (role "diffuse")."""
+        return tuple(p for p in self.passes if p.role == "diffuse")
+
+    @property
+    def specular_passes(self) -> tuple[Pass, ...]:
+        """Passes lit by the near-coaxial reflector (role "specular")."""
+        return tuple(p for p in self.passes if p.role == "specular")
+
+    @property
+    def pixel_pitch_mm(self) -> float:
+        """Size of one pixel on the sheet, millimetres (25.4 / dpi)."""
+        return 25.4 / self.dpi
+
+
+# --------------------------------------------------------------------------- loading
+class _Problems:
+    """Raise the first problem (load_session) or collect them all (check_session)."""
+
+    def __init__(self, collect: bool):
+        self.collect, self.messages = collect, []
+
+    def add(self, exc: GlossScanError) -> None:
+        if not self.collect:
+            raise exc
+        self.messages.append(str(exc))
+
+
+class _BadNumber(ValueError):
+    pass
+
+
+def _finite_float(text: str) -> float:
+    value = float(text)
+    if not math.isfinite(value):
+        raise _BadNumber(text)
+    return value
+
+
+def _reject_constant(text: str):
+    raise _BadNumber(text)
+
+
+@lru_cache(maxsize=None)
+def _validator() -> jsonschema.protocols.Validator:
+    text = (resources.files("glossscan_core") / "schemas" / "session-v1.schema.json").read_text("utf-8")
+    return jsonschema.Draft202012Validator(json.loads(text))
+
+
+def _json_path(parts) -> str:
+    out = ""
+    for part in parts:
+        out += f"[{part}]" if isinstance(part, int) else (f".{part}" if out else str(part))
+    return out or "(top level)"
+
+
+def _read_document(root: Path, problems: _Problems) -> tuple[Path, dict | None]:
+    """Find and parse session.json; check format and version; validate against the schema."""
+    if root.is_file() and root.name == SESSION_FILE:
+        root = root.parent
+    if not root.is_dir():
+        raise SessionError(f"session folder {root} does not exist (or is not a folder); "
+                           f"give the folder that holds {SESSION_FILE}")
+    path = root / SESSION_FILE
+    if not path.is_file():
+        raise SessionError(f"{root} holds no {SESSION_FILE}: not a GlossScan session folder; "
+                           "record a session first or give the right folder")
+    try:
+        doc = json.loads(path.read_text("utf-8"), parse_float=_finite_float,
+                         parse_constant=_reject_constant)
+    except json.JSONDecodeError as exc:
+        raise SessionError(f"{path} is not valid JSON: {exc.msg} at line {exc.lineno}, "
+                           f"column {exc.colno}; fix the file") from exc
+    except _BadNumber as exc:
+        raise SessionError(f"{path}: the number {exc} is not finite; session.json needs "
+                           "finite numbers") from exc
+    except (OSError, UnicodeDecodeError) as exc:
+        raise SessionError(f"{path} cannot be read ({exc}); it must be a UTF-8 text file") from exc
+    if not isinstance(doc, dict):
+        raise SessionError(f"{path}: the top level must be a JSON object, not {type(doc).__name__}")
+    if doc.get("format") != FORMAT:
+        raise SessionError(f"{path}: \"format\" is {doc.get('format')!r}, expected {FORMAT!r}; "
+                           "this is not a GlossScan session file")
+    version = doc.get("version")
+    if isinstance(version, bool) or version not in SUPPORTED_VERSIONS:
+        raise SessionError(f"{path}: session format version {version!r} is not supported; this "
+                           f"glossscan_core reads version(s) {', '.join(map(str, SUPPORTED_VERSIONS))}"
+                           " (update glossscan_core or re-export the session)")
+    errors = sorted(_validator().iter_errors(doc), key=lambda e: list(map(str, e.absolute_path)))
+    lines = [f"{_json_path(e.absolute_path)}: {e.message}" for e in errors]
+    if lines and problems.collect:
+        problems.messages += [f"{path}: {line}" for line in lines]
+        return root, None
+    if lines:
+        more = f"\n  ... and {len(lines) - 10} more" if len(lines) > 10 else ""
+        raise SessionError(f"{path} does not match the session schema; fix these fields (see "
+                           "glossscan_core/schemas/session-v1.schema.json):\n  "
+                           + "\n  ".join(lines[:10]) + more)
+    return root, doc
+
+
+def _inside(root: Path, rel: str, where: str) -> Path:
+    """Absolute path of ``rel`` inside ``root`` (already resolved), or SessionError."""
+    if PurePosixPath(rel).is_absolute() or PureWindowsPath(rel).anchor:
+        raise SessionError(f"{where}: {rel!r} is an absolute path; give paths relative to the "
+                           f"session folder {root}")
+    full = (root / rel).resolve()
+    if not full.is_relative_to(root):
+        raise SessionError(f"{where}: {rel!r} leads outside the session folder {root} "
+                           f"(to {full}); keep every image inside the session folder")
+    return full
+
+
+def _light(raw: dict, where: str) -> Light:
+    s = np.asarray(raw["direction"], dtype=np.float64)
+    length = float(np.linalg.norm(s))
+    if abs(length - 1.0) > UNIT_TOLERANCE:
+        raise LightDirectionError(f"{where}.direction {s.tolist()} has length {length:.6g}, not 1 "
+                                  f"(tolerance {UNIT_TOLERANCE:g}); give the unit vector toward the "
+                                  "light, e.g. [0, -0.7071, 0.7071] for a lamp at 45°")
+    if s[2] <= 0:
+        raise LightDirectionError(f"{where}.direction {s.tolist()} has z = {s[2]:.4g} <= 0: the "
+                                  "light is at or below the sheet; z points from the sheet to the "
+                                  "sensor and must be positive")
+    s = s / length
+    s.setflags(write=False)
+    return Light(s, float(raw.get("intensity", 1.0)), str(raw.get("name", "")))
+
+
+def _load(root, problems: _Problems) -> Session | None:
+    try:
+        root, doc = _read_document(Path(root).expanduser().resolve(), problems)
+    except SessionError as exc:
+        problems.add(exc)
+        return None
+    if doc is None:
+        return None
+    created = doc.get("created")
+    if created is not None:
+        try:
+            datetime.fromisoformat(created.replace("Z", "+00:00"))
+        except ValueError:
+            problems.add(SessionError(f"{root / SESSION_FILE}: \"created\" {created!r} is not an "
+                                      "ISO 8601 time such as 2026-12-12T12:00:00Z"))
+
+    def locate(rel, where):
+        try:
+            return None if rel is None else _inside(root, rel, where)
+        except SessionError as exc:
+            problems.add(exc)
+            return None
+
+    session_dark = locate(doc.get("dark"), "dark")
+    images = {} if session_dark is None else {"dark": session_dark}  # field -> path
+    passes = []
+    for i, raw in enumerate(doc["passes"]):
+        where = f"passes[{i}]"
+        try:
+            light = _light(raw["light"], f"{where}.light")
+        except LightDirectionError as exc:
+            problems.add(exc)
+            light = None
+        paths = {k: locate(raw.get(k), f"{where}.{k}") for k in ("file", "white", "dark")}
+        images.update({f"{where}.{k}": v for k, v in paths.items() if v is not None})
+        if light is not None and paths["file"] is not None:
+            passes.append(Pass(i, paths["file"], raw["role"], light, paths["white"],
+                               paths["dark"] or session_dark, int(raw.get("rotation", 0)),
+                               raw.get("saturation")))
+
+    probes = {}  # path -> (h, w, c, is_float); probe each file once
+    for where, path in images.items():
+        if path not in probes:
+            try:
+                probes[path] = _probe(path)
+            except ImageError as exc:
+                problems.add(ImageError(f"{where}: {exc}"))
+                probes[path] = None
+    known = [(w, p) for w, p in images.items() if probes[p] is not None]
+    # Reference size: the first pass file if readable, else the first readable image.
+    ref = next(((w, p) for w, p in known if w.endswith(".file")), known[0] if known else None)
+    if ref is not None:
+        rh, rw, rc, _ = probes[ref[1]]
+        for where, path in known:
+            h, w, c, _ = probes[path]
+            if (h, w) != (rh, rw):
+                problems.add(ImageMismatchError(
+                    f"{where} {path.name} is {w} × {h} px (width × height) but {ref[0]} "
+                    f"{ref[1].name} is {rw} × {rh} px; every image of a session must have the "
+                    "same size (crop or rescan)"))
+            elif c != rc:
+                problems.add(ImageMismatchError(
+                    f"{where} {path.name} has {c} channel(s) but {ref[0]} {ref[1].name} has {rc}; "
+                    "every image of a session must have the same channel count"))
+    for p in passes:
+        ints = [f for f in (p.file, p.white) if probes.get(f) is not None and not probes[f][3]]
+        if p.saturation is not None and p.saturation > 1 and ints:
+            problems.add(SessionError(
+                f"passes[{p.index}].saturation {p.saturation:g} is above 1, but {ints[0].name} is "
+                "an integer file, whose saturation is a fraction of full scale (e.g. 0.98)"))
+    if problems.messages or ref is None:
+        return None
+    return Session(root, float(doc["dpi"]), tuple(passes), float(doc.get("white_reflectance", 1.0)),
+                   doc.get("transfer", "linear"), rh, rw, rc, doc)
+
+
+def load_session(root) -> Session:
+    """Load and validate a session folder (or its session.json).
+
+    Checks the schema and the meaning (unit light directions above the sheet, paths inside the
+    folder, readable image headers of equal size and channel count) without decoding pixels.
+
+    Raises
+    ------
+    SessionError, LightDirectionError, ImageMismatchError, ImageError
+        On the first problem found; :func:`check_session` lists them all.
+    """
+    session = _load(root, _Problems(collect=False))
+    assert session is not None
+    return session
+
+
+def check_session(root, decode: bool = True) -> list[str]:
+    """Every problem of a session folder, as messages (empty when it is fine); never raises.
+
+    With ``decode`` (default) every image is also decoded once, which finds corrupt pixel
+    data and non-finite values that the headers cannot show.
+    """
+    problems = _Problems(collect=True)
+    try:
+        session = _load(root, problems)
+        if session is not None and decode:
+            doc = session.document
+            files = {_inside(session.root, doc["dark"], "dark")} if "dark" in doc else set()
+            for p in session.passes:
+                files |= {f for f in (p.file, p.white, p.dark) if f is not None}
+            for f in sorted(files):
+                try:
+                    read_image(f)
+                except GlossScanError as exc:
+                    problems.add(exc)
+    except Exception as exc:  # a bug must not hide the other findings from `glossscan info`
+        problems.messages.append(f"unexpected error while checking {root}: {type(exc).__name__}: {exc}")
+    return problems.messages
+
+
+# --------------------------------------------------------------------------- pixels
+def _srgb_decode(v: np.ndarray) -> np.ndarray:
+    """IEC 61966-2-1 sRGB decoding (electro-optical transfer), values in [0, 1]."""
+    return np.where(v <= 0.04045, v / 12.92, ((v + 0.055) / 1.055) ** 2.4)
+
+
+@lru_cache(maxsize=8)
+def _lut(max_code: int, transfer: str) -> np.ndarray:
+    """Code -> linear value table, float32, read-only."""
+    v = np.arange(max_code + 1, dtype=np.float64) / max_code
+    lut = (_srgb_decode(v) if transfer == "srgb" else v).astype(np.float32)
+    lut.setflags(write=False)
+    return lut
+
+
+class PassReader:
+    """Calibrated values of one pass, read in bands of rows.
+
+    The pass, white and dark files are decoded once at construction and kept in their native
+    dtype (a 16-bit pass costs 2 bytes per sample); :meth:`read` converts only the band asked for.
+    """
+
+    def __init__(self, session: Session, p: Pass):
+        self.session, self.pass_ = session, p
+        images = {}
+        for which in ("file", "white", "dark"):
+            path = getattr(p, which)
+            if path is None:
+                continue
+            try:
+                img = read_image(path)
+            except ImageError as exc:
+                raise ImageError(f"passes[{p.index}].{which}: {exc}") from exc
+            if img.shape != self.shape:
+                raise ImageMismatchError(
+                    f"passes[{p.index}].{which} {path.name} is {img.shape[1]} × {img.shape[0]} px "
+                    f"with {img.shape[2]} channel(s), but the session is {session.width} × "
+                    f"{session.height} px with {session.channels}; the file changed since loading")
+            images[which] = img
+        self._raw, self._white, self._dark = images["file"], images.get("white"), images.get("dark")
+        self._raw_level = self._clip_level(self._raw)
+        self._white_level = None if self._white is None else self._clip_level(self._white)
+        self._scale = np.float32(session.white_reflectance * p.light.direction[2])
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        """(height, width, channels) of the pass, pixels."""
+        return self.session.height, self.session.width, self.session.channels
+
+    def _clip_level(self, img: RawImage):
+        """Saturation level in the file's own units (a code for integer files), or None."""
+        sat = self.pass_.saturation
+        if img.max_code is not None:
+            code = img.max_code if sat is None else math.ceil(min(sat, 1.0) * img.max_code - 1e-6)
+            return img.array.dtype.type(code)
+        return None if sat is None else np.float32(sat)
+
+    def _linear(self, img: RawImage, rows: slice) -> np.ndarray:
+        band = img.array[rows]
+        return band if img.max_code is None else _lut(img.max_code, self.session.transfer)[band]
+
+    @staticmethod
+    def _clipped(img: RawImage, level, rows: slice) -> np.ndarray | None:
+        return None if level is None else (img.array[rows] >= level).any(axis=2)
+
+    def read(self, rows: slice = slice(None)) -> tuple[np.ndarray, np.ndarray]:
+        """Calibrated values and clip flags of the rows ``rows`` (a slice of image rows).
+
+        Returns
+        -------
+        values : (h, W, C) float32, in the pixel units of DESIGN §3 (ρ·n·s). Not clamped:
+            noise can make them slightly negative. At clipped pixels they are finite (0 where the
+            white reference is not above the dark) but meaningless.
+        clipped : (h, W) bool, True where the pixel must not be used.
+        """
+        if not isinstance(rows, slice):
+            raise TypeError(f"rows must be a slice of image rows, not {type(rows).__name__}")
+        start, stop, step = rows.indices(self.session.height)
+        band = max(1, _BAND_PIXELS // self.session.width)
+        if step != 1 or stop - start <= band:
+            return self._read(rows)
+        # Large reads go band by band into the output: temporaries stay in cache (≈3× faster).
+        values = np.empty((stop - start, self.session.width, self.session.channels), np.float32)
+        clipped = np.empty((stop - start, self.session.width), bool)
+        for a in range(start, stop, band):
+            b = min(a + band, stop)
+            values[a - start:b - start], clipped[a - start:b - start] = self._read(slice(a, b))
+        return values, clipped
+
+    def _read(self, rows: slice) -> tuple[np.ndarray, np.ndarray]:
+        raw = self._linear(self._raw, rows)
+        clipped = self._clipped(self._raw, self._raw_level, rows)
+        if clipped is None:
+            clipped = np.zeros(raw.shape[:2], dtype=bool)
+        dark = None if self._dark is None else self._linear(self._dark, rows)
+        signal = raw if dark is None else raw - dark
+        if self._white is None:
+            return (signal / np.float32(self.pass_.light.intensity)).astype(np.float32, copy=False), clipped
+        white = self._linear(self._white, rows)
+        span = white if dark is None else white - dark
+        good = span > 0
+        values = np.divide(signal, span, out=np.zeros(signal.shape, np.float32), where=good)
+        values *= self._scale
+        clipped |= ~good.all(axis=2)
+        white_clipped = self._clipped(self._white, self._white_level, rows)
+        if white_clipped is not None:
+            clipped |= white_clipped
+        return values, clipped
+
+
+def open_pass(session: Session, p: Pass) -> PassReader:
+    """Decode the files of pass ``p`` once and return a reader of calibrated row bands.
+
+    Raises ImageError (unreadable file, non-finite values) or ImageMismatchError (a file no
+    longer matches the session's size).
+    """
+    return PassReader(session, p)
+
+
+# --------------------------------------------------------------------------- summary
+def describe_session(session: Session) -> str:
+    """Human-readable summary: resolution, size in pixels and millimetres, passes and files."""
+    rel = lambda path: path.relative_to(session.root).as_posix() if path else "-"  # noqa: E731
+    pitch = session.pixel_pitch_mm
+    doc = session.document
+    lines = [
+        f"GlossScan session {session.root}",
+        f"  {session.dpi:g} dpi ({pitch:.4f} mm per pixel); {session.width} × {session.height} px "
+        f"= {session.width * pitch:.1f} × {session.height * pitch:.1f} mm (width × height); "
+        f"{session.channels} channel(s)",
+        f"  transfer {session.transfer}; white reflectance {session.white_reflectance:g}"
+        + (f"; session dark {doc['dark']}" if "dark" in doc else ""),
+    ]
+    if "created" in doc:
+        lines.append(f"  created {doc['created']}")
+    if isinstance(doc.get("device"), dict) and doc["device"]:
+        lines.append("  device " + ", ".join(f"{k}={v}" for k, v in doc["device"].items()))
+    lines.append(f"  {len(session.passes)} pass(es): {len(session.diffuse_passes)} diffuse, "
+                 f"{len(session.specular_passes)} specular  (azimuth from +x toward +y, up the image)")
+    for p in session.passes:
+        s = p.light.direction
+        name = f" {p.light.name!r}" if p.light.name else ""
+        lines.append(
+            f"  [{p.index}] {p.role:<8} {rel(p.file)}{name}: s = ({s[0]:+.4f}, {s[1]:+.4f}, {s[2]:+.4f}),"
+            f" elevation {p.light.elevation_deg:.1f}°, azimuth {p.light.azimuth_deg:.1f}°;"
+            f" white {rel(p.white)}, dark {rel(p.dark)}"
+            + (f", intensity {p.light.intensity:g}" if p.light.intensity != 1 else "")
+            + (f", rotation {p.rotation}°" if p.rotation else "")
+            + (f", saturation {p.saturation:g}" if p.saturation is not None else ""))
+    return "\n".join(lines)

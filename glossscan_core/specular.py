@@ -1,0 +1,64 @@
+"""Specular separation by the dichromatic reflection model (paper §3.3).
+
+The reflector pass holds a diffuse and a specular component. With the albedo ρ and the
+normal n already known, the diffuse part is the Lambertian prediction ρ·max(0, n·s), and
+what remains is the specular component. Under white (calibrated) light the specular part
+is the same in every channel, so the channels are averaged.
+"""
+from dataclasses import dataclass
+
+import numpy as np
+
+from .reflectance import lambert
+
+
+@dataclass
+class SpecularComponent:
+    specular: np.ndarray   # (H, W) float32, pixel units, clipped at 0
+    residual: np.ndarray   # (H, W) float32: the signed residual, unbiased for model fits
+    above_floor: np.ndarray  # (H, W) bool: specular > noise floor (usable by the log-linear fit)
+    noise_sigma: float     # estimated noise of the residual, pixel units
+    noise_floor: float     # the threshold used, pixel units
+
+
+def estimate_noise(residual, valid=None):
+    """Noise σ of a residual whose noise-free part is ≥ 0, from its negative values.
+
+    The specular component is non-negative, so negative residuals are noise alone
+    (half-normal) plus, where the normals are off, model error; the median of |r| over
+    r < 0 is 0.6745·σ for half-normal noise and is not pulled up by a few large errors.
+    """
+    r = residual if valid is None else residual[valid]
+    neg = r[r < 0]
+    if neg.size < 16:
+        return 0.0
+    return float(np.median(-neg.astype(np.float64)) / 0.6745)
+
+
+def specular_residual(image, albedo, normal, light):
+    """Signed residual of a pass after the Lambertian prediction, averaged over channels (H, W)."""
+    image = np.asarray(image, dtype=np.float32)
+    return (image - lambert(albedo, normal, light)).mean(axis=-1).astype(np.float32)
+
+
+def specular_from_residual(residual, valid=None, noise_floor=None, floor_sigmas=3.0):
+    """The specular component from a residual map (H, W): see :func:`separate_specular`."""
+    if valid is None:
+        valid = np.ones(residual.shape, bool)
+    sigma = estimate_noise(residual, valid)
+    floor = float(noise_floor) if noise_floor is not None else max(floor_sigmas * sigma, 1e-4)
+    residual = np.where(valid, residual, 0.0).astype(np.float32)
+    specular = np.maximum(residual, 0.0)
+    return SpecularComponent(specular, residual, valid & (specular > floor), sigma, floor)
+
+
+def separate_specular(image, albedo, normal, light, valid=None, noise_floor=None, floor_sigmas=3.0):
+    """Specular component of a pass: image − ρ·max(0, n·s), averaged over channels.
+
+    image, albedo: (H, W, C); normal: (H, W, 3); light: (3,) direction of the reflector.
+    valid: (H, W) bool of usable pixels (not clipped). ``noise_floor`` (pixel units) below
+    which the specular counts as absent; by default ``floor_sigmas`` × the noise estimated
+    from the negative residuals, and at least 1e-4.
+    """
+    return specular_from_residual(specular_residual(image, albedo, normal, light), valid,
+                                  noise_floor, floor_sigmas)
