@@ -20,7 +20,7 @@ from .errors import GlossScanError, OutputExistsError, TooFewPassesError
 from .gloss import fit_region, local_maps
 from .height import height_from_normals
 from .imageio import atomic_write_text, write_exr, write_png16
-from .photometric_stereo import COPLANAR_TOLERANCE, least_squares, light_conditioning
+from .photometric_stereo import COPLANAR_TOLERANCE, least_squares, light_conditioning, robust
 from .reflectance import lobe_angles
 from .regions import segment_albedo
 from .relight import to_display
@@ -72,13 +72,14 @@ def estimate_normals(session, readers, progress=None):
     h, w, c = session.height, session.width, session.channels
     out = {"normal": np.empty((h, w, 3), np.float32), "albedo": np.empty((h, w, c), np.float32),
            "confidence": np.empty((h, w), np.float32), "unsolved": np.empty((h, w), bool)}
+    solve = robust if len(diffuse) >= 4 else least_squares
     for rows in _bands(h):
         images, valid = [], []
         for p in diffuse:
             values, clipped = readers[p.index].read(rows)
             images.append(values)
             valid.append(~clipped)
-        res = least_squares(np.stack(images), lights, np.stack(valid))
+        res = solve(np.stack(images), lights, np.stack(valid))
         out["normal"][rows] = res.normal
         out["albedo"][rows] = res.albedo
         out["confidence"][rows] = res.confidence

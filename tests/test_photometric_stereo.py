@@ -79,3 +79,21 @@ def test_two_lights_are_too_few():
     lights = unit(np.array([[0.5, 0, 1], [0, 0.5, 1.0]]))
     with pytest.raises(TooFewPassesError, match="at least 3"):
         least_squares(np.zeros((2, 2, 2, 3), np.float32), lights)
+
+
+def test_robust_rejects_shadows_and_highlights():
+    """Eight lights, a glossy lobe and attached shadows: least squares is off, robust is not."""
+    from glossscan_core.photometric_stereo import robust
+    rng = np.random.default_rng(5)
+    lights = np.array([direction_from_angles(40, a) for a in np.arange(0, 360, 45)])
+    tilt = np.radians(rng.uniform(0, 45, 400))
+    az = rng.uniform(0, 2 * np.pi, 400)
+    normal = np.stack([np.sin(tilt) * np.cos(az), np.sin(tilt) * np.sin(az), np.cos(tilt)], 1)
+    normal = normal.reshape(20, 20, 3).astype(np.float32)
+    albedo = np.full((20, 20, 3), 0.6, np.float32)
+    images = np.stack([render(albedo, normal, s, 0.08, 0.5) for s in lights])
+    plain = angular_error_deg(least_squares(images, lights).normal, normal).mean()
+    res = robust(images, lights)
+    err = angular_error_deg(res.normal, normal)
+    assert plain > 1.0 and err.mean() < 0.1 * plain
+    assert np.percentile(err, 95) < 0.5

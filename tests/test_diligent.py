@@ -1,0 +1,36 @@
+"""Photometric stereo on real photographs with ground truth: DiLiGenT ball and bear (../shared/data)."""
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+from diligent import DEFAULT_DATA, as_images, load  # noqa: E402
+
+from glossscan_core.geometry import angular_error_deg  # noqa: E402
+from glossscan_core.photometric_stereo import least_squares, robust  # noqa: E402
+
+
+@pytest.fixture(scope="module", params=["ball", "bear"])
+def diligent(request):
+    folder = DEFAULT_DATA / f"{request.param}PNG"
+    if not folder.is_dir():
+        pytest.fail(f"DiLiGenT data missing at {folder}: the tests expect ../shared beside the repository")
+    return request.param, load(folder)
+
+
+def test_least_squares_matches_the_reference_figures(diligent):
+    name, (raw, lights, intensities, truth) = diligent
+    images, _ = as_images(raw, intensities, bits=8)
+    err = angular_error_deg(least_squares(images, lights).normal[:, 0], truth).mean()
+    assert abs(err - {"ball": 4.61, "bear": 9.14}[name]) < 0.2
+
+
+def test_robust_meets_its_targets(diligent):
+    name, (raw, lights, intensities, truth) = diligent
+    images, valid = as_images(raw, intensities, bits=16)
+    result = robust(images, lights, valid)
+    err = angular_error_deg(result.normal[:, 0], truth).mean()
+    assert err <= {"ball": 2.5, "bear": 7.3}[name]          # measured 2.01°, 6.03°
+    assert not result.unsolved.any()
