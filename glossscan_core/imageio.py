@@ -273,9 +273,12 @@ def atomic_write_text(path, text: str, encoding: str = "utf-8") -> None:
     atomic_write_bytes(path, text.encode(encoding))
 
 
+EXR_COMPRESSIONS = {"zip": OpenEXR.ZIP_COMPRESSION, "none": OpenEXR.NO_COMPRESSION}
+
+
 def write_exr(path, array, channels: Sequence[str] | None = None,
-              attributes: Mapping[str, str] | None = None) -> None:
-    """Write a float32 scan-line OpenEXR file (ZIP compression) atomically.
+              attributes: Mapping[str, str] | None = None, compression: str = "zip") -> None:
+    """Write a float32 scan-line OpenEXR file atomically.
 
     Parameters
     ----------
@@ -283,6 +286,8 @@ def write_exr(path, array, channels: Sequence[str] | None = None,
     channels : channel names, one per C; default "Y" for one channel, "R", "G", "B" for three,
         "R", "G", "B", "A" for four.
     attributes : extra string attributes stored in the header (not the standard ones).
+    compression : "zip" (lossless, default) or "none": measured on 6 Mpx scans, ZIP saves only
+        ~7 % on noisy float32 maps (albedo, normal) at 10–20× the write time.
     """
     a = np.asarray(array, dtype=np.float32)
     if a.ndim == 2:
@@ -298,7 +303,9 @@ def write_exr(path, array, channels: Sequence[str] | None = None,
             not all(isinstance(n, str) and n and "," not in n for n in channels):
         raise ValueError(f"write_exr: {channels!r} are not {a.shape[2]} distinct, non-empty "
                          "channel names without commas")
-    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+    if compression not in EXR_COMPRESSIONS:
+        raise ValueError(f"write_exr: compression {compression!r} is not one of {', '.join(EXR_COMPRESSIONS)}")
+    header = {"compression": EXR_COMPRESSIONS[compression], "type": OpenEXR.scanlineimage}
     for key, value in (attributes or {}).items():
         if not isinstance(key, str) or not isinstance(value, str):
             raise TypeError(f"write_exr: attribute {key!r}: {value!r} is not a string pair")

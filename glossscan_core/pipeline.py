@@ -61,11 +61,11 @@ def _bands(height, rows=BAND_ROWS):
         yield slice(start, min(start + rows, height))
 
 
-def estimate_normals(session, readers, progress=None):
+def estimate_normals(session, readers, clipped_counts, progress=None):
     """Photometric stereo over the diffuse passes, band by band; a dict of full-size maps.
 
     The lamp passes are taken as diffuse, as in the paper (§2): highlights in them bias
-    the normals of glossy, steep sheets.
+    the normals of glossy, steep sheets. Clipped pixels are counted into ``clipped_counts``.
     """
     diffuse = session.diffuse_passes
     lights = np.array([p.light.direction for p in diffuse])
@@ -77,6 +77,7 @@ def estimate_normals(session, readers, progress=None):
         images, valid = [], []
         for p in diffuse:
             values, clipped = readers[p.index].read(rows)
+            clipped_counts[p.file.name] += int(clipped.sum())
             images.append(values)
             valid.append(~clipped)
         res = solve(np.stack(images), lights, np.stack(valid))
@@ -89,7 +90,7 @@ def estimate_normals(session, readers, progress=None):
     return out
 
 
-def estimate_gloss(session, readers, normal, albedo, labels, n_regions, usable, window):
+def estimate_gloss(session, readers, normal, albedo, labels, n_regions, usable, window, clipped_counts):
     """Specular separation and the σ, k fit of the reflector pass; None without one.
 
     Returns (fits per region, σ map, k map, confidence map, report dict).
@@ -102,6 +103,7 @@ def estimate_gloss(session, readers, normal, albedo, labels, n_regions, usable, 
     valid = np.empty((h, w), bool)
     for rows in _bands(h):
         values, clipped = readers[p.index].read(rows)
+        clipped_counts[p.file.name] += int(clipped.sum())
         residual[rows] = specular_residual(values, albedo[rows], normal[rows], p.light.direction)
         valid[rows] = ~clipped & usable[rows]
     comp = specular_from_residual(residual, valid)
@@ -138,24 +140,27 @@ def reconstruct(session_dir, out_dir, method="auto", force=False, window=31, max
 
     clock = time.perf_counter()
     readers = {p.index: open_pass(session, p) for p in session.passes}
-    clipped_counts = {p.file.name: sum(int(readers[p.index].read(rows)[1].sum()) for rows in _bands(session.height))
-                      for p in session.passes}
+    clipped_counts = {p.file.name: 0 for p in session.passes}
     timings["read"] = time.perf_counter() - clock
 
     clock = time.perf_counter()
-    maps = estimate_normals(session, readers, progress)
+    maps = estimate_normals(session, readers, clipped_counts, progress)
     timings["normals"] = time.perf_counter() - clock
     clock = time.perf_counter()
     labels, centres = segment_albedo(maps["albedo"], mask=~maps["unsolved"], max_regions=max_regions)
     timings["regions"] = time.perf_counter() - clock
     clock = time.perf_counter()
     gloss = estimate_gloss(session, readers, maps["normal"], maps["albedo"], labels, len(centres),
-                           ~maps["unsolved"], window)
+                           ~maps["unsolved"], window, clipped_counts)
     timings["gloss"] = time.perf_counter() - clock
 
+    # §3.1 albedo of each region from the first lamp pass, on a grid of about 4 Mpx.
     first = session.diffuse_passes[0]
-    values, clipped = readers[first.index].read()
-    peak_albedo = histogram_peak_albedo(values, first.light.direction, ~clipped & ~maps["unsolved"], labels)
+    step = max(1, int(np.ceil(np.sqrt(session.height * session.width / 4e6))))
+    values, clipped = readers[first.index].read(slice(None, None, step))
+    grid = (slice(None, None, step), slice(None, None, step))
+    peak_albedo = histogram_peak_albedo(values[:, ::step], first.light.direction,
+                                        ~clipped[:, ::step] & ~maps["unsolved"][grid], labels[grid])
     del readers, values, clipped
 
     clock = time.perf_counter()
@@ -229,17 +234,18 @@ def _write_outputs(out_dir, session, maps, height, sigma_map, k_map, gloss_conf,
     try:
         clock = time.perf_counter()
         attrs = {"glossscan:dpi": str(session.dpi), "glossscan:session": str(session.root)}
-        exr = {"albedo.exr": (maps["albedo"], "linear diffuse reflectance ρ"),
-               "normal.exr": (maps["normal"], "unit normal xyz in R,G,B, sheet frame = tangent space"),
-               "height.exr": (height, "height above the sheet's base plane, mm"),
-               "normal_confidence.exr": (maps["confidence"], "photometric-stereo confidence in [0, 1]"),
-               "regions.exr": (labels.astype(np.float32), "region label by albedo colour")}
+        # (array, meaning, compression): noisy float maps barely compress, smooth ones do.
+        exr = {"albedo.exr": (maps["albedo"], "linear diffuse reflectance ρ", "none"),
+               "normal.exr": (maps["normal"], "unit normal xyz in R,G,B, sheet frame = tangent space", "none"),
+               "height.exr": (height, "height above the sheet's base plane, mm", "zip"),
+               "normal_confidence.exr": (maps["confidence"], "photometric-stereo confidence in [0, 1]", "zip"),
+               "regions.exr": (labels.astype(np.float32), "region label by albedo colour", "zip")}
         if sigma_map is not None:
-            exr["roughness.exr"] = (sigma_map, "simplified Torrance–Sparrow σ, radians")
-            exr["specular.exr"] = (k_map, "simplified Torrance–Sparrow k, pixel units")
-            exr["gloss_confidence.exr"] = (gloss_conf, "confidence of the per-pixel σ, k in [0, 1]")
-        for name, (array, meaning) in exr.items():
-            write_exr(tmp / name, array, attributes={**attrs, "glossscan:meaning": meaning})
+            exr["roughness.exr"] = (sigma_map, "simplified Torrance–Sparrow σ, radians", "zip")
+            exr["specular.exr"] = (k_map, "simplified Torrance–Sparrow k, pixel units", "zip")
+            exr["gloss_confidence.exr"] = (gloss_conf, "confidence of the per-pixel σ, k in [0, 1]", "zip")
+        for name, (array, meaning, compression) in exr.items():
+            write_exr(tmp / name, array, attributes={**attrs, "glossscan:meaning": meaning}, compression=compression)
         timings["write_exr"] = time.perf_counter() - clock
         clock = time.perf_counter()
         preview = tmp / "preview"
