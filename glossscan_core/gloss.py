@@ -124,55 +124,80 @@ def fit_region(residual, alpha, cos_theta, noise_sigma, noise_floor, max_samples
                     float(rel_sigma), float(rel_k), _confidence(rel_sigma, rel_k), False)
 
 
-def local_maps(specular, usable, alpha, cos_theta, labels, region_fits, noise_sigma, window=31):
+def local_maps(specular, usable, alpha, cos_theta, labels, region_fits, noise_sigma, window=31, block=None,
+               band_rows=1024):
     """Per-pixel σ and k from local windows, each with a confidence (paper §3.3, per pixel).
 
     In a ``window``×``window`` neighbourhood restricted to the pixel's own region, eq. (5) is
     fitted by weighted least squares with weights I_s² (the inverse variance of ln I_s for
-    additive noise), computed for all pixels at once with box filters. The local estimate is
-    blended with the region's fit by its confidence c = 1/(1 + (δσ/σ / 0.1)²), where δσ/σ is
-    the relative standard error of the local σ: σ_px = c·σ_local + (1 − c)·σ_region.
+    additive noise). The sums it needs are gathered on a grid of ``block``×``block`` cells
+    (default window/8, so the window is rounded to whole cells), box-filtered there and
+    interpolated bilinearly back to the pixels, which keeps large scans fast. The local
+    estimate is blended with the region's fit by its confidence c = 1/(1 + (δσ/σ / 0.1)²),
+    δσ/σ the relative standard error of the local σ: σ_px = c·σ_local + (1 − c)·σ_region.
 
     specular (H, W) ≥ 0, usable (H, W) bool (above the noise floor), alpha, cos_theta (H, W),
     labels (H, W) int, region_fits: list of GlossFit by label. Returns (sigma, k, confidence),
     each (H, W) float32.
     """
     h, w = specular.shape
+    f = block or max(1, window // 8)
+    hb, wb = -(-h // f), -(-w // f)
+    n_regions = len(region_fits)
+    sums = np.zeros((6, n_regions * hb * wb))
+    band_rows = max(f, band_rows - band_rows % f)
+    cols = np.arange(w) // f
+    for start in range(0, h, band_rows):
+        rows = slice(start, min(start + band_rows, h))
+        safe = usable[rows] & (specular[rows] > 0) & (cos_theta[rows] > 0.05)
+        r_idx, c_idx = np.nonzero(safe)
+        cell = (labels[rows][safe].astype(np.int64) * hb + (r_idx + start) // f) * wb + cols[c_idx]
+        value = specular[rows][safe].astype(np.float64)
+        X = -0.5 * np.square(alpha[rows][safe], dtype=np.float64)
+        Y = np.log(value) + np.log(cos_theta[rows][safe].astype(np.float64))
+        wgt = value * value
+        for q, weights in enumerate((wgt, wgt * X, wgt * Y, wgt * X * X, wgt * X * Y, None)):
+            sums[q] += np.bincount(cell, weights=weights, minlength=sums.shape[1])
+    sums = sums.reshape(6, n_regions, hb, wb)
+    window_cells = max(1, int(round(window / f))) | 1
     sigma_map = np.empty((h, w), np.float32)
     k_map = np.empty((h, w), np.float32)
     conf_map = np.zeros((h, w), np.float32)
-    safe = usable & (specular > 0) & (cos_theta > 0.05)
-    X = np.where(safe, -0.5 * np.square(alpha, dtype=np.float64), 0.0)
-    Y = np.where(safe, np.log(np.where(safe, specular, 1.0)) + np.log(np.where(safe, cos_theta, 1.0)), 0.0)
-    I2 = np.square(specular, dtype=np.float64)
     for r, fit in enumerate(region_fits):
         in_region = labels == r
         if not in_region.any():
             continue
-        sigma_map[in_region] = fit.sigma
-        k_map[in_region] = fit.k
         if fit.matte:
+            sigma_map[in_region], k_map[in_region] = fit.sigma, fit.k
             continue
-        wgt = np.where(safe & in_region, I2, 0.0)
-        s0 = uniform_filter(wgt, window)
-        sx = uniform_filter(wgt * X, window)
-        sy = uniform_filter(wgt * Y, window)
-        sxx = uniform_filter(wgt * X * X, window)
-        sxy = uniform_filter(wgt * X * Y, window)
-        count = uniform_filter((wgt > 0).astype(np.float64), window) * window * window
+        s0, sx, sy, sxx, sxy, count = (uniform_filter(q[r], window_cells, mode="constant") for q in sums)
         with np.errstate(divide="ignore", invalid="ignore"):
             mx, my = sx / s0, sy / s0
             var_x = sxx / s0 - mx * mx
             slope = (sxy / s0 - mx * my) / var_x
             intercept = my - slope * mx
-            # se(slope)² = noise² / (Σ I_s² · var_X): Σ over the window = mean × window².
-            se = noise_sigma / np.sqrt(s0 * window * window * var_x)
+            # se(slope)² = noise² / (Σ I_s² · var_X); the filtered sums are means over the window.
+            se = noise_sigma / np.sqrt(s0 * window_cells**2 * var_x)
             rel = 0.5 * se / slope
-            ok = in_region & (count >= 8) & (var_x > 1e-10) & (slope > 0) & np.isfinite(rel)
+            ok = (count * window_cells**2 >= 8) & (var_x > 1e-10) & (slope > 0) & np.isfinite(rel)
             c = np.where(ok, 1.0 / (1.0 + (rel / 0.1) ** 2), 0.0)
             s_loc = np.where(ok, 1.0 / np.sqrt(np.where(ok, slope, 1.0)), fit.sigma)
             k_loc = np.where(ok, np.exp(np.where(ok, intercept, 0.0)), fit.k)
-        sigma_map[in_region] = (c * s_loc + (1 - c) * fit.sigma)[in_region]
-        k_map[in_region] = (c * k_loc + (1 - c) * fit.k)[in_region]
-        conf_map[in_region] = c[in_region]
+        for out, cells in ((sigma_map, c * s_loc + (1 - c) * fit.sigma), (k_map, c * k_loc + (1 - c) * fit.k),
+                           (conf_map, c)):
+            out[in_region] = _upsample(cells, h, w, f)[in_region]
     return sigma_map, k_map, conf_map
+
+
+def _upsample(cells, h, w, f):
+    """Bilinear interpolation of a grid of f×f-pixel cells (centres at (i + ½)·f) to (h, w) pixels."""
+    def taps(n, size):
+        pos = (np.arange(n) + 0.5) / f - 0.5
+        i0 = np.clip(np.floor(pos).astype(np.int64), 0, size - 1)
+        i1 = np.minimum(i0 + 1, size - 1)
+        return i0, i1, np.clip(pos - i0, 0.0, 1.0).astype(np.float32)
+    cells = cells.astype(np.float32)
+    i0, i1, t = taps(h, cells.shape[0])
+    rows = cells[i0] * (1 - t)[:, None] + cells[i1] * t[:, None]
+    j0, j1, u = taps(w, cells.shape[1])
+    return rows[:, j0] * (1 - u) + rows[:, j1] * u

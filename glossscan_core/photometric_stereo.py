@@ -54,8 +54,11 @@ def check_lights(lights, tolerance=COPLANAR_TOLERANCE):
 
 
 def grey(images):
-    """Mean over colour channels: (…, C) → (…)."""
-    return images.mean(axis=-1)
+    """Mean over colour channels: (…, C) → (…), float32 (summed channel by channel: faster than mean)."""
+    total = images[..., 0].astype(np.float32)
+    for c in range(1, images.shape[-1]):
+        total = total + images[..., c]
+    return total / np.float32(images.shape[-1]) if images.shape[-1] > 1 else total
 
 
 def _solve_by_pattern(intensity, lights, valid):
@@ -100,11 +103,11 @@ def least_squares(images, lights, valid=None):
     x = grey(images).reshape(n, -1)
     v = valid.reshape(n, -1)
     g, conditioning, ok = _solve_by_pattern(x, lights, v)
-    return _finish(images, lights, v, g, conditioning, ok, (h, w))
+    return _finish(images, x, lights, v, g, conditioning, ok, (h, w))
 
 
-def _finish(images, lights, valid, g, conditioning, ok, shape):
-    """Normals, colour albedo, residual and confidence from g = ρn (flattened pixels)."""
+def _finish(images, x, lights, valid, g, conditioning, ok, shape):
+    """Normals, colour albedo, residual and confidence from g = ρn; x (N, P) is the grey stack."""
     n, h, w, ch = images.shape
     rho = np.linalg.norm(g, axis=1)
     ok = ok & (rho > 1e-8)
@@ -117,7 +120,6 @@ def _finish(images, lights, valid, g, conditioning, ok, shape):
     num = np.einsum("np,npc->pc", shading, flat)
     den = np.einsum("np,np->p", shading, shading)
     albedo = num / np.maximum(den, 1e-12)[:, None]
-    x = grey(flat)
     count = valid.sum(axis=0)
     resid = (x - rho[None, :] * shading) * valid
     rms = np.sqrt((resid**2).sum(axis=0) / np.maximum(count, 1))
@@ -224,7 +226,7 @@ def robust(images, lights, valid=None, dark_fraction=0.2, bright_fraction=0.2, s
                 break
         g_all[cols], cond_all[cols], ok_all[cols] = g, cond, ok
         inlier[:, cols] = (weights > 0) & ok[None, :]
-    return _finish(images, lights, inlier, g_all, cond_all, ok_all, (h, w))
+    return _finish(images, x_all, lights, inlier, g_all, cond_all, ok_all, (h, w))
 
 
 def unit_rows(g):

@@ -114,7 +114,8 @@ def estimate_gloss(session, readers, normal, albedo, labels, n_regions, usable, 
         m = (labels == r) & valid
         noise = estimate_noise(comp.residual[m])
         fits.append(fit_region(comp.residual[m], alpha[m], cos_theta[m], noise, max(3.0 * noise, comp.noise_floor)))
-    sigma_map, k_map, conf = _local_maps_in_bands(comp, alpha, cos_theta, labels, fits, window)
+    sigma_map, k_map, conf = local_maps(comp.specular, comp.above_floor, alpha, cos_theta, labels, fits,
+                                        comp.noise_sigma, window)
     report = {"pass": p.file.name, "noise_sigma": comp.noise_sigma, "noise_floor": comp.noise_floor,
               "window_px": window, "pixels_above_floor": int(comp.above_floor.sum())}
     return fits, sigma_map, k_map, conf, report
@@ -124,10 +125,9 @@ def reconstruct(session_dir, out_dir, method="auto", force=False, window=31, max
                 progress=None):
     """Reconstruct the map set of a session folder into ``out_dir``; returns the report (dict).
 
-    Everything is written into a temporary folder
-    beside ``out_dir`` and moved into place at the end, so a failed run leaves no partial
-    output; an existing non-empty ``out_dir`` is replaced only with ``force``, and never when
-    it holds the session itself.
+    Everything is written into a temporary folder beside ``out_dir`` and moved into place at
+    the end, so a failed run leaves no partial output; an existing non-empty ``out_dir`` is
+    replaced only with ``force``, and never when it holds the session itself.
     """
     progress = progress or (lambda message: None)
     t_start = time.perf_counter()
@@ -172,6 +172,7 @@ def reconstruct(session_dir, out_dir, method="auto", force=False, window=31, max
         "size_px": [session.width, session.height], "dpi": session.dpi,
         "size_mm": [round(session.width * session.pixel_pitch_mm, 3), round(session.height * session.pixel_pitch_mm, 3)],
         "clipped_pixels": clipped_counts,
+        "passes_unused": [p.file.name for p in session.specular_passes[1:]],
         "unsolved_pixels": int(maps["unsolved"].sum()),
         "normal_confidence_mean": float(maps["confidence"].mean()),
         "regions": [], "gloss": gloss[4] if gloss else None,
@@ -188,21 +189,6 @@ def reconstruct(session_dir, out_dir, method="auto", force=False, window=31, max
     files = _write_outputs(out_dir, session, maps, height, *gloss_maps, labels, report, timings, t_start)
     progress(f"wrote {len(files)} files to {out_dir}")
     return report
-
-
-def _local_maps_in_bands(comp, alpha, cos_theta, labels, fits, window, rows=1024):
-    """gloss.local_maps over bands of rows with a halo of window/2, to bound memory."""
-    h, w = labels.shape
-    halo = window // 2 + 1
-    outs = [np.empty((h, w), np.float32) for _ in range(3)]
-    for start in range(0, h, rows):
-        stop = min(start + rows, h)
-        a, b = max(0, start - halo), min(h, stop + halo)
-        band = local_maps(comp.specular[a:b], comp.above_floor[a:b], alpha[a:b], cos_theta[a:b], labels[a:b],
-                          fits, comp.noise_sigma, window)
-        for o, m in zip(outs, band):
-            o[start:stop] = m[start - a:stop - a]
-    return outs
 
 
 def _check_output(session_root, out_dir, force):

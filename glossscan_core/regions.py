@@ -4,8 +4,13 @@ The paper (§7) leaves sheets of non-uniform colour and material as future work:
 fitted per homogeneous area. Regions here are clusters of the albedo in CIE L*a*b*
 (colour-science), so that one distance means one perceived colour difference (ΔE*ab).
 """
-import colour
+import warnings
+
 import numpy as np
+
+with warnings.catch_warnings():   # colour-science warns that matplotlib (plotting only) is absent
+    warnings.simplefilter("ignore")
+    import colour
 from scipy.cluster.vq import kmeans2
 
 #: Largest mean ΔE*ab from a pixel to its cluster centre that still counts as one colour.
