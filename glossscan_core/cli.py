@@ -101,8 +101,9 @@ def cmd_demo(args):
     print(f"  normal error      mean {err.mean():.2f}°  p95 {np.percentile(err, 95):.2f}°  max {err.max():.2f}°")
     print(f"  albedo error      mean {np.abs(albedo - truth.albedo).mean():.4f} (reflectance)")
     if sigma is not None:
-        print(f"  σ (rad)           estimated median {np.median(sigma):.4f}, true {np.median(truth.sigma):.4f}")
-        print(f"  k                 estimated median {np.median(k):.4f}, true {np.median(truth.k):.4f}")
+        for name, est, true in (("σ", sigma, truth.sigma), ("k", k, truth.k)):
+            rel = np.abs(est / true - 1)
+            print(f"  {name} per pixel       median relative error {np.median(rel):.1%}, p95 {np.percentile(rel, 95):.1%}")
     print(f"  relit PSNR        {psnr:.1f} dB against the true sheet under the same light")
     print(f"done in {time.perf_counter() - t0:.1f} s")
     return 0
