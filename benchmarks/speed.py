@@ -53,7 +53,7 @@ def main():
     mpx = args.width * args.height / 1e6
     print(f"\nreconstruct of {args.width}×{args.height} px ({mpx:.1f} Mpx), "
           f"{len(report['clipped_pixels'])} passes, on {os.cpu_count()} cores\n")
-    print(f"| stage | seconds | Mpx/s |\n|---|---:|---:|")
+    print("| stage | seconds | Mpx/s |\n|---|---:|---:|")
     for stage, seconds in report["timings_s"].items():
         if stage != "total":
             print(f"| {stage} | {seconds:.2f} | {mpx / max(seconds, 1e-9):.1f} |")

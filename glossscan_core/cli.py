@@ -1,6 +1,5 @@
 """The ``glossscan`` command line: reconstruct, info, synth, relight and demo."""
 import argparse
-import json
 import shutil
 import sys
 import time
