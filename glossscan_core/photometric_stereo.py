@@ -10,6 +10,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .errors import CoplanarLightsError, TooFewPassesError
+from .geometry import unit
 
 #: Ratio of the smallest to the largest singular value of the light matrix below which the
 #: directions count as coplanar (one normal component cannot be seen).
@@ -218,7 +219,7 @@ def robust(images, lights, valid=None, dark_fraction=0.2, bright_fraction=0.2, s
             new_weights = np.where(lit, np.clip(1.0 - u * u, 0.0, None) ** 2, 0.0)
             g_new, cond_new, ok_new = _weighted_solve(x, lights, new_weights, min_samples)
             update = ok & ok_new
-            moved = np.sum(unit_rows(g) * unit_rows(g_new), axis=1)
+            moved = np.sum(unit(g) * unit(g_new), axis=1)
             g = np.where(update[:, None], g_new, g)
             cond = np.where(update, cond_new, cond)
             weights = np.where(update[None, :], new_weights, weights)
@@ -227,9 +228,3 @@ def robust(images, lights, valid=None, dark_fraction=0.2, bright_fraction=0.2, s
         g_all[cols], cond_all[cols], ok_all[cols] = g, cond, ok
         inlier[:, cols] = (weights > 0) & ok[None, :]
     return _finish(images, x_all, lights, inlier, g_all, cond_all, ok_all, (h, w))
-
-
-def unit_rows(g):
-    """Rows of ``g`` (P, 3) scaled to unit length (zero rows stay zero)."""
-    norm = np.linalg.norm(g, axis=1, keepdims=True)
-    return g / np.maximum(norm, 1e-30)

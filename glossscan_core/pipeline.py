@@ -140,7 +140,8 @@ def reconstruct(session_dir, out_dir, method="auto", force=False, window=31, max
 
     clock = time.perf_counter()
     readers = {p.index: open_pass(session, p) for p in session.passes}
-    clipped_counts = {p.file.name: 0 for p in session.passes}
+    # counted as the passes are read; only the first reflector pass is used
+    clipped_counts = {p.file.name: 0 for p in (*session.diffuse_passes, *session.specular_passes[:1])}
     timings["read"] = time.perf_counter() - clock
 
     clock = time.perf_counter()
