@@ -14,6 +14,7 @@ import numpy as np
 from scipy.ndimage import uniform_filter
 from scipy.optimize import least_squares
 
+from .parallel import map_chunks
 from .reflectance import MIN_COS_THETA
 
 #: σ reported for a region without any measurable specular lobe (matte), radians.
@@ -83,22 +84,21 @@ def fit_region(residual, alpha, cos_theta, noise_sigma, noise_floor, max_samples
     robust (soft-L1) nonlinear least squares of eq. (1) over up to ``max_samples`` pixels
     (drawn with ``seed``), residuals scaled by the noise σ. Returns a :class:`GlossFit`.
     """
-    residual = np.asarray(residual, dtype=np.float64).ravel()
-    alpha = np.asarray(alpha, dtype=np.float64).ravel()
-    cos_theta = np.asarray(cos_theta, dtype=np.float64).ravel()
+    residual, alpha, cos_theta = (np.asarray(v).ravel() for v in (residual, alpha, cos_theta))
     ok = np.isfinite(residual) & np.isfinite(alpha) & (cos_theta > 0.05)
     above = ok & (residual > noise_floor)
     n_above = int(above.sum())
     if n_above < MIN_SAMPLES:
         return GlossFit(MATTE_SIGMA, 0.0, float("nan"), float("nan"), int(ok.sum()), n_above,
                         float("nan"), float("nan"), 0.0, True)
-    X, Y = linearise(residual[above], alpha[above], cos_theta[above])
+    X, Y = linearise(*(v[above].astype(np.float64) for v in (residual, alpha, cos_theta)))
     sigma_lin, k_lin = fit_line(X, Y)
 
     idx = np.flatnonzero(ok)
     if idx.size > max_samples:
-        idx = np.sort(np.random.default_rng(seed).choice(idx, max_samples, replace=False))
-    a, c, r = alpha[idx], cos_theta[idx], residual[idx]
+        # drawn with replacement, then deduplicated: O(max_samples), unlike a permutation of idx
+        idx = idx[np.unique(np.random.default_rng(seed).integers(0, idx.size, max_samples))]
+    a, c, r = (v[idx].astype(np.float64) for v in (alpha, cos_theta, residual))
     if np.isfinite(sigma_lin) and 1e-3 < sigma_lin < 3.0 and k_lin > 0:
         start = np.log([sigma_lin, k_lin])
     else:  # the paper's line failed (noise): start from the spread of the brightest pixels
@@ -125,7 +125,7 @@ def fit_region(residual, alpha, cos_theta, noise_sigma, noise_floor, max_samples
 
 
 def local_maps(specular, usable, alpha, cos_theta, labels, region_fits, noise_sigma, window=31, block=None,
-               band_rows=1024):
+               band_rows=256):
     """Per-pixel σ and k from local windows, each with a confidence (paper §3.3, per pixel).
 
     In a ``window``×``window`` neighbourhood restricted to the pixel's own region, eq. (5) is
@@ -144,31 +144,31 @@ def local_maps(specular, usable, alpha, cos_theta, labels, region_fits, noise_si
     f = block or max(1, window // 8)
     hb, wb = -(-h // f), -(-w // f)
     n_regions = len(region_fits)
-    sums = np.zeros((6, n_regions * hb * wb))
     band_rows = max(f, band_rows - band_rows % f)
+    sums = np.zeros((6, n_regions, hb, wb))
     cols = np.arange(w) // f
-    for start in range(0, h, band_rows):
-        rows = slice(start, min(start + band_rows, h))
+
+    def gather(rows):  # the six sums of the cells of one band of rows (whole cell rows)
+        first = rows.start // f
+        n_cells = -(-(rows.stop - rows.start) // f)
         safe = usable[rows] & (specular[rows] > 0) & (cos_theta[rows] > 0.05)
         r_idx, c_idx = np.nonzero(safe)
-        cell = (labels[rows][safe].astype(np.int64) * hb + (r_idx + start) // f) * wb + cols[c_idx]
+        cell = (labels[rows][safe].astype(np.int64) * n_cells + r_idx // f) * wb + cols[c_idx]
         value = specular[rows][safe].astype(np.float64)
         X = -0.5 * np.square(alpha[rows][safe], dtype=np.float64)
         Y = np.log(value) + np.log(cos_theta[rows][safe].astype(np.float64))
         wgt = value * value
+        size = n_regions * n_cells * wb
         for q, weights in enumerate((wgt, wgt * X, wgt * Y, wgt * X * X, wgt * X * Y, None)):
-            sums[q] += np.bincount(cell, weights=weights, minlength=sums.shape[1])
-    sums = sums.reshape(6, n_regions, hb, wb)
+            sums[q, :, first:first + n_cells] = np.bincount(cell, weights=weights, minlength=size).reshape(
+                n_regions, n_cells, wb)
+
+    map_chunks(gather, h, band_rows)
     window_cells = max(1, int(round(window / f))) | 1
-    sigma_map = np.empty((h, w), np.float32)
-    k_map = np.empty((h, w), np.float32)
-    conf_map = np.zeros((h, w), np.float32)
+    cell_maps = np.zeros((n_regions, hb, wb, 3), np.float32)   # σ, k, confidence per cell
     for r, fit in enumerate(region_fits):
-        in_region = labels == r
-        if not in_region.any():
-            continue
         if fit.matte:
-            sigma_map[in_region], k_map[in_region] = fit.sigma, fit.k
+            cell_maps[r] = (fit.sigma, fit.k, 0.0)
             continue
         s0, sx, sy, sxx, sxy, count = (uniform_filter(q[r], window_cells, mode="constant") for q in sums)
         with np.errstate(divide="ignore", invalid="ignore"):
@@ -183,21 +183,32 @@ def local_maps(specular, usable, alpha, cos_theta, labels, region_fits, noise_si
             c = np.where(ok, 1.0 / (1.0 + (rel / 0.1) ** 2), 0.0)
             s_loc = np.where(ok, 1.0 / np.sqrt(np.where(ok, slope, 1.0)), fit.sigma)
             k_loc = np.where(ok, np.exp(np.where(ok, intercept, 0.0)), fit.k)
-        for out, cells in ((sigma_map, c * s_loc + (1 - c) * fit.sigma), (k_map, c * k_loc + (1 - c) * fit.k),
-                           (conf_map, c)):
-            out[in_region] = _upsample(cells, h, w, f)[in_region]
-    return sigma_map, k_map, conf_map
+        cell_maps[r, ..., 0] = c * s_loc + (1 - c) * fit.sigma
+        cell_maps[r, ..., 1] = c * k_loc + (1 - c) * fit.k
+        cell_maps[r, ..., 2] = c
+    del sums
+    out = np.empty((h, w, 3), np.float32)
+    i0, i1, t = _taps(h, hb, f)
+    j0, j1, u = _taps(w, wb, f)
+    u = u[None, :, None]
+
+    def upsample(rows):  # bilinear in the pixel's own region: rows at cell resolution, then columns
+        tt = t[rows, None, None]
+        along = cell_maps[:, i0[rows]] * (1 - tt) + cell_maps[:, i1[rows]] * tt   # (R, n, wb, 3)
+        n = rows.stop - rows.start
+        base = ((labels[rows].astype(np.int64) * n + np.arange(n)[:, None]) * wb).ravel()
+        flat = along.reshape(-1, 3)
+        left = flat[base + np.tile(j0, n)].reshape(n, w, 3)
+        right = flat[base + np.tile(j1, n)].reshape(n, w, 3)
+        out[rows] = left + (right - left) * u
+
+    map_chunks(upsample, h, band_rows)
+    return out[..., 0], out[..., 1], out[..., 2]
 
 
-def _upsample(cells, h, w, f):
-    """Bilinear interpolation of a grid of f×f-pixel cells (centres at (i + ½)·f) to (h, w) pixels."""
-    def taps(n, size):
-        pos = (np.arange(n) + 0.5) / f - 0.5
-        i0 = np.clip(np.floor(pos).astype(np.int64), 0, size - 1)
-        i1 = np.minimum(i0 + 1, size - 1)
-        return i0, i1, np.clip(pos - i0, 0.0, 1.0).astype(np.float32)
-    cells = cells.astype(np.float32)
-    i0, i1, t = taps(h, cells.shape[0])
-    rows = cells[i0] * (1 - t)[:, None] + cells[i1] * t[:, None]
-    j0, j1, u = taps(w, cells.shape[1])
-    return rows[:, j0] * (1 - u) + rows[:, j1] * u
+def _taps(n, size, f):
+    """Bilinear taps from n pixels to ``size`` cells of f pixels (cell centres at (i + ½)·f)."""
+    pos = (np.arange(n) + 0.5) / f - 0.5
+    i0 = np.clip(np.floor(pos).astype(np.int64), 0, size - 1)
+    i1 = np.minimum(i0 + 1, size - 1)
+    return i0, i1, np.clip(pos - i0, 0.0, 1.0).astype(np.float32)

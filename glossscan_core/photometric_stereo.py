@@ -11,6 +11,10 @@ import numpy as np
 
 from .errors import CoplanarLightsError, TooFewPassesError
 from .geometry import unit
+from .parallel import map_chunks
+
+#: pixels per band that the solvers hand to one thread.
+BAND_PIXELS = 1 << 17
 
 #: Ratio of the smallest to the largest singular value of the light matrix below which the
 #: directions count as coplanar (one normal component cannot be seen).
@@ -66,23 +70,33 @@ def _solve_by_pattern(intensity, lights, valid):
     """Least-squares g = ρn per pixel, grouping pixels that share a validity pattern.
 
     intensity (N, P), lights (N, 3), valid (N, P) → g (P, 3), conditioning (P,), ok (P,).
-    Exact per pixel; cost is one pseudo-inverse per distinct pattern (≤ 2^N, few in practice).
+    Exact per pixel; cost is one pseudo-inverse per distinct pattern. Pixels with every
+    sample valid (nearly all of a scan) take one matrix product; the rest are grouped by
+    their pattern of valid samples.
     """
     n, p = intensity.shape
-    weights = (1 << np.arange(n, dtype=np.int64))
-    code = weights @ valid.astype(np.int64)
     g = np.zeros((p, 3), np.float32)
     conditioning = np.zeros(p, np.float32)
-    for c in np.unique(code):
-        used = (c >> np.arange(n)) & 1 == 1
+    every = valid.all(axis=0)
+    patterns = [(np.ones(n, bool), np.flatnonzero(every) if not every.all() else slice(None))]
+    rest = np.flatnonzero(~every)
+    if rest.size:
+        codes, inverse = np.unique(np.packbits(valid[:, rest], axis=0), axis=1, return_inverse=True)
+        inverse = inverse.ravel()
+        order = np.argsort(inverse, kind="stable")
+        bounds = np.searchsorted(inverse[order], np.arange(codes.shape[1] + 1))
+        for c in range(codes.shape[1]):
+            used = np.unpackbits(codes[:, c], count=n).astype(bool)
+            patterns.append((used, rest[order[bounds[c]:bounds[c + 1]]]))
+    for used, pix in patterns:
         if used.sum() < 3:
             continue
         cond = light_conditioning(lights[used])
         if cond < COPLANAR_TOLERANCE:
             continue
-        pix = code == c
         pinv = np.linalg.pinv(lights[used]).astype(np.float32)   # (3, n_used)
-        g[pix] = (pinv @ intensity[used][:, pix]).T
+        x = intensity if used.all() else intensity[used]
+        g[pix] = (pinv @ x[:, pix]).T
         conditioning[pix] = cond
     return g, conditioning, conditioning > 0
 
@@ -97,41 +111,69 @@ def least_squares(images, lights, valid=None):
     """
     lights = np.asarray(lights, dtype=np.float64)
     check_lights(lights)
-    images = np.asarray(images, dtype=np.float32)
+    return _by_bands(_least_squares, images, lights, valid)
+
+
+def _least_squares(images, lights, valid):
     n, h, w, ch = images.shape
-    if valid is None:
-        valid = np.ones((n, h, w), bool)
     x = grey(images).reshape(n, -1)
     v = valid.reshape(n, -1)
     g, conditioning, ok = _solve_by_pattern(x, lights, v)
     return _finish(images, x, lights, v, g, conditioning, ok, (h, w))
 
 
+def _by_bands(solve, images, lights, valid, **options):
+    """Run ``solve(images, lights, valid, **options)`` on row bands in parallel; one result."""
+    images = np.asarray(images, dtype=np.float32)
+    n, h, w, ch = images.shape
+    if valid is None:
+        valid = np.ones((n, h, w), bool)
+    if h * w <= BAND_PIXELS:
+        return solve(images, lights, valid, **options)
+    out = PhotometricStereoResult(
+        normal=np.empty((h, w, 3), np.float32), albedo=np.empty((h, w, ch), np.float32),
+        residual=np.empty((h, w), np.float32), confidence=np.empty((h, w), np.float32),
+        samples=np.empty((h, w), np.int32), unsolved=np.empty((h, w), bool))
+
+    def band(rows):
+        part = solve(images[:, rows], lights, valid[:, rows], **options)
+        for field in vars(out):
+            getattr(out, field)[rows] = getattr(part, field)
+
+    map_chunks(band, h, max(1, BAND_PIXELS // w))
+    return out
+
+
 def _finish(images, x, lights, valid, g, conditioning, ok, shape):
     """Normals, colour albedo, residual and confidence from g = ρn; x (N, P) is the grey stack."""
     n, h, w, ch = images.shape
-    rho = np.linalg.norm(g, axis=1)
+    g = g.astype(np.float32, copy=False)
+    rho = np.sqrt(np.einsum("pi,pi->p", g, g))
     ok = ok & (rho > 1e-8)
     normal = np.zeros_like(g)
     normal[:, 2] = 1.0
-    normal[ok] = g[ok] / rho[ok, None]
-    shading = (lights.astype(np.float32) @ normal.T) * valid        # (N, P), 0 where unused
-    shading = np.maximum(shading, 0.0)
-    flat = images.reshape(n, -1, ch)
-    num = np.einsum("np,npc->pc", shading, flat)
+    np.divide(g, rho[:, None], out=normal, where=ok[:, None])
+    weight = valid.astype(np.float32)
+    shading = lights.astype(np.float32) @ normal.T                  # (N, P)
+    np.maximum(shading, 0.0, out=shading)
+    shading *= weight                                               # 0 where unused
+    num = np.einsum("np,npc->pc", shading, images.reshape(n, -1, ch))
     den = np.einsum("np,np->p", shading, shading)
-    albedo = num / np.maximum(den, 1e-12)[:, None]
+    albedo = np.divide(num, den[:, None], out=np.zeros_like(num), where=ok[:, None] & (den[:, None] > 1e-12))
     count = valid.sum(axis=0)
-    resid = (x - rho[None, :] * shading) * valid
-    rms = np.sqrt((resid**2).sum(axis=0) / np.maximum(count, 1))
-    signal = (np.abs(x) * valid).sum(axis=0) / np.maximum(count, 1)
+    per_sample = np.maximum(count, 1).astype(np.float32)
+    shading *= -rho                                                 # −ρ n·s, then the residual in place
+    shading += x
+    shading *= weight
+    rms = np.sqrt(np.einsum("np,np->p", shading, shading) / per_sample)
+    signal = np.einsum("np,np->p", np.abs(x), weight) / per_sample
     explained = np.clip(1.0 - rms / np.maximum(signal, 1e-8), 0.0, 1.0)
     confidence = np.where(ok, conditioning * explained, 0.0)
     return PhotometricStereoResult(
-        normal=normal.reshape(h, w, 3).astype(np.float32),
-        albedo=np.where(ok[:, None], albedo, 0.0).reshape(h, w, ch).astype(np.float32),
-        residual=np.where(ok, rms, np.nan).reshape(h, w).astype(np.float32),
-        confidence=confidence.reshape(h, w).astype(np.float32),
+        normal=normal.reshape(h, w, 3),
+        albedo=albedo.reshape(h, w, ch).astype(np.float32, copy=False),
+        residual=np.where(ok, rms, np.nan).reshape(h, w).astype(np.float32, copy=False),
+        confidence=confidence.reshape(h, w).astype(np.float32, copy=False),
         samples=count.reshape(h, w).astype(np.int32),
         unsolved=~ok.reshape(h, w),
     )
@@ -193,7 +235,13 @@ def robust(images, lights, valid=None, dark_fraction=0.2, bright_fraction=0.2, s
     """
     lights = np.asarray(lights, dtype=np.float64)
     check_lights(lights)
-    images = np.asarray(images, dtype=np.float32)
+    return _by_bands(_robust, images, lights, valid, dark_fraction=dark_fraction,
+                     bright_fraction=bright_fraction, shadow_cos=shadow_cos, cutoff=cutoff,
+                     max_iterations=max_iterations, tolerance_deg=tolerance_deg, chunk=chunk)
+
+
+def _robust(images, lights, valid, dark_fraction, bright_fraction, shadow_cos, cutoff, max_iterations,
+            tolerance_deg, chunk):
     n, h, w, ch = images.shape
     min_samples = 3 if n < 7 else 6
     x_all = grey(images).reshape(n, -1)

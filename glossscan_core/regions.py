@@ -13,6 +13,8 @@ with warnings.catch_warnings():   # colour-science warns that matplotlib (plotti
     import colour
 from scipy.cluster.vq import kmeans2
 
+from .parallel import map_chunks
+
 #: Largest mean ΔE*ab from a pixel to its cluster centre that still counts as one colour.
 DEFAULT_TOLERANCE = 4.0
 
@@ -52,13 +54,48 @@ def segment_albedo(albedo, mask=None, max_regions=6, tolerance=DEFAULT_TOLERANCE
         if d.min(axis=1).mean() <= tolerance:
             break
     centres = _merge_small(sample, np.asarray(centres, np.float32), min_fraction)
+    return label_pixels(albedo, centres), centres
+
+
+#: Levels per channel of the labelling table, spaced evenly in ρ^(1/3) over [0, LUT_MAX]
+#: (like L*): one level is about 116·(2^(1/3))/96 ≈ 1.5 ΔE*ab, well inside the tolerance.
+LUT_LEVELS = 96
+LUT_MAX = 2.0
+#: finer linear steps that map a channel value to its level.
+_FINE_STEPS = 8192
+
+
+def label_pixels(albedo, centres, band_pixels=1 << 18):
+    """Label (H, W) int32 of the nearest centre in L*a*b* for every pixel of ``albedo`` (H, W, C).
+
+    Instead of converting every pixel to L*a*b*, the nearest centre is tabulated once on a
+    grid of LUT_LEVELS per channel and each pixel looks its cell up (two table reads).
+    """
+    h, w, ch = albedo.shape
+    grid = LUT_MAX * np.linspace(0.0, 1.0, LUT_LEVELS) ** 3  # the ρ of each level
+    fine = np.cbrt((np.arange(_FINE_STEPS) + 0.5) / _FINE_STEPS)
+    level = np.clip(np.rint(fine * (LUT_LEVELS - 1)), 0, LUT_LEVELS - 1).astype(np.int32)
+    if ch == 1:
+        table = _nearest(albedo_to_lab(grid[:, None]), centres)
+        strides = np.array([1])
+    else:
+        mesh = np.stack(np.meshgrid(grid, grid, grid, indexing="ij"), axis=-1).reshape(-1, 3)
+        table = _nearest(albedo_to_lab(mesh), centres)
+        strides = np.array([LUT_LEVELS * LUT_LEVELS, LUT_LEVELS, 1])
+    level_by_channel = [level * int(st) for st in strides]
+    flat = albedo.reshape(-1, ch)
     labels = np.empty(h * w, np.int32)
-    flat = albedo.reshape(-1, albedo.shape[-1])
-    step = 1 << 20
-    for start in range(0, h * w, step):
-        lab = albedo_to_lab(flat[start:start + step])
-        labels[start:start + step] = _nearest(lab, centres)
-    return labels.reshape(h, w), centres
+    scale = np.float32(_FINE_STEPS / LUT_MAX)
+
+    def band(rows):
+        fine_idx = np.clip(flat[rows] * scale, 0, _FINE_STEPS - 1).astype(np.int32)
+        index = level_by_channel[0][fine_idx[:, 0]]
+        for c in range(1, ch):
+            index += level_by_channel[c][fine_idx[:, c]]
+        labels[rows] = table[index]
+
+    map_chunks(band, h * w, band_pixels)
+    return labels.reshape(h, w)
 
 
 def _nearest(lab, centres):

@@ -1,0 +1,35 @@
+"""Run numpy work on row bands or pixel chunks in a few threads.
+
+numpy releases the GIL inside its large array loops, so splitting an image into bands and
+handing them to a small thread pool uses every core without copying data between processes.
+``GLOSSSCAN_THREADS`` sets the number of threads (default: the cores this process may use).
+"""
+import os
+from concurrent.futures import ThreadPoolExecutor
+
+
+def thread_count():
+    """Threads to use: ``GLOSSSCAN_THREADS`` if set, else the cores available to this process."""
+    env = os.environ.get("GLOSSSCAN_THREADS")
+    if env:
+        try:
+            return max(1, int(env))
+        except ValueError:
+            raise ValueError(f"GLOSSSCAN_THREADS={env!r} is not a whole number of threads") from None
+    return max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1)
+
+
+def chunks(total, size):
+    """Slices that cover range(total) in steps of ``size``."""
+    size = max(1, int(size))
+    return [slice(start, min(start + size, total)) for start in range(0, total, size)]
+
+
+def map_chunks(function, total, size):
+    """[function(s) for s in chunks(total, size)], computed in parallel, in order."""
+    parts = chunks(total, size)
+    workers = min(thread_count(), len(parts))
+    if workers <= 1:
+        return [function(s) for s in parts]
+    with ThreadPoolExecutor(workers) as pool:
+        return list(pool.map(function, parts))
