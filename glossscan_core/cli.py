@@ -21,8 +21,20 @@ def _progress(quiet):
 def cmd_reconstruct(args):
     from .pipeline import reconstruct
     report = reconstruct(args.session, args.out, method=args.method, force=args.force, window=args.window,
-                         max_regions=args.max_regions, progress=_progress(args.quiet))
+                         max_regions=args.max_regions, progress=_progress(args.quiet),
+                         joint_refinement=not args.no_joint_refinement)
     print(summarise_report(report))
+    return 0
+
+
+def cmd_simulate(args):
+    from .simulation import SETUPS, simulate
+    results = simulate(args.out, seed=args.seed, quick=args.quick, force=args.force, progress=_progress(args.quiet))
+    for key, _, _, label, _ in SETUPS:
+        eight = results["summary"][key].get("8bit")
+        print(f"{label}: " + ("not available" if eight is None else
+                               f"mean {eight['mean_deg']:.2f}°, max {eight['max_deg']:.2f}° (8 bit)"))
+    print(f"wrote {Path(args.out) / 'report.md'}")
     return 0
 
 
@@ -59,9 +71,69 @@ def cmd_relight(args):
     out = Path(args.out)
     if out.exists() and not args.force:
         raise OutputExistsError(f"{out} exists; choose another --out or pass --force")
-    image = relight(*load_maps(args.maps), args.elevation, args.azimuth)
+    albedo, normal, sigma, k = load_maps(args.maps)
+    light = None
+    if args.illuminant:  # issue 7: albedo texture and light colour for the chosen illuminant
+        from .spectral import albedo_under_illuminant
+        albedo, light = albedo_under_illuminant(args.maps, args.illuminant, args.adaptation)
+    image = relight(albedo, normal, sigma, k, args.elevation, args.azimuth)
+    if light is not None:
+        image = image * light.astype(np.float32)
     write_png16(out, to_display(image))
-    print(f"wrote {out}")
+    print(f"wrote {out}" + (f" (illuminant {args.illuminant}, light RGB {np.round(light, 4).tolist()})"
+                            if light is not None else ""))
+    return 0
+
+
+# --------------------------------------------------------------------------- colour (issue 7)
+def _corners(text):
+    try:
+        values = [float(v) for v in text.replace(";", ",").split(",")]
+    except ValueError:
+        values = []
+    if len(values) != 8:
+        raise argparse.ArgumentTypeError("give 8 numbers x1,y1,x2,y2,x3,y3,x4,y4: the pixel centres of the "
+                                         "patches top left, top right, bottom right, bottom left")
+    return np.array(values).reshape(4, 2)
+
+
+def cmd_characterise(args):
+    from .colour_calibration import CORRECTION_FILE, characterise, write_correction
+    result = characterise(args.session, corners=args.corners, method=args.method, reference=args.reference,
+                          pass_index=args.pass_index)
+    print(f"chart located from {result.located}; correction {args.method} to CIE XYZ (D65); ΔE2000 per patch:")
+    print(result.table())
+    targets = [Path(args.out) if args.out else Path(args.session) / CORRECTION_FILE]
+    if args.attach:
+        targets.append(Path(args.attach) / CORRECTION_FILE)
+    for target in targets:
+        write_correction(target, result.correction, force=args.force)
+        print(f"wrote {target}")
+    return 0
+
+
+def cmd_spectral(args):
+    from .spectral import spectral_maps
+    report = spectral_maps(args.session, args.out, normal=args.normals, space=args.space, force=args.force)
+    print(f"{len(report['bands'])} bands → spectral reflectance {report['wavelengths_nm'][0]:g}–"
+          f"{report['wavelengths_nm'][-1]:g} nm: {', '.join(report['files'])} in {args.out}")
+    return 0
+
+
+def cmd_synth_chart(args):
+    from .synthetic import CHART_LAMPS, write_chart_session
+    out = Path(args.out)
+    if out.exists() and any(out.iterdir()):
+        raise OutputExistsError(f"{out} exists and is not empty; choose another --out")
+    lamps = CHART_LAMPS if args.multiband else CHART_LAMPS[:1]
+    write_chart_session(out, dpi=args.dpi, lamps=lamps, seed=args.seed, angle_deg=args.angle)
+    print(f"wrote a simulated scan of a ColorChecker ({len(lamps)} lamp pass(es): {', '.join(lamps)}) to {out}")
+    return 0
+
+
+def cmd_illuminants(args):
+    from .spectral import illuminant_names
+    print("\n".join(illuminant_names()))
     return 0
 
 
@@ -139,6 +211,8 @@ def build_parser():
     p.add_argument("--force", action="store_true", help="replace an existing output folder")
     p.add_argument("--window", type=int, default=31, help="window of the per-pixel gloss fit, pixels (odd)")
     p.add_argument("--max-regions", type=int, default=6, help="most colour regions for the per-region gloss fit")
+    p.add_argument("--no-joint-refinement", action="store_true",
+                   help="keep the photometric-stereo normals (skip refitting them with the specular lobe)")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_reconstruct)
 
@@ -163,7 +237,50 @@ def build_parser():
     p.add_argument("--elevation", type=float, default=30.0, help="degrees above the sheet")
     p.add_argument("--azimuth", type=float, default=45.0, help="degrees from +x toward +y (up the image)")
     p.add_argument("--force", action="store_true")
+    p.add_argument("--illuminant", help="light the sheet by this illuminant: A, D50, D65, FL1-FL12, LED-B1-LED-V2, "
+                   "... (`glossscan illuminants`) or an SPD CSV file of wavelength,value lines")
+    p.add_argument("--adaptation", help="chromatic adaptation to D65 (CAT02, Bradford, CAT16, ...); default none")
     p.set_defaults(func=cmd_relight)
+
+    from .colour_calibration import METHODS as COLOUR_METHODS
+    p = sub.add_parser("characterise", help="fit a colour correction from a scan of a ColorChecker")
+    p.add_argument("session", help="session folder holding the chart scan")
+    p.add_argument("--corners", type=_corners, help="x1,y1,...,x4,y4: pixel centres of the corner patches (top left "
+                   "'dark skin', top right, bottom right 'black', bottom left 'white'); default: found automatically")
+    p.add_argument("--method", default="root-polynomial", choices=list(COLOUR_METHODS))
+    p.add_argument("--reference", default="BabelColor Average", help="chart reference data in colour-science")
+    p.add_argument("--pass", dest="pass_index", type=int, help="index of the pass to measure (default: first diffuse)")
+    p.add_argument("--out", help="correction file to write (default SESSION/colour_correction.json)")
+    p.add_argument("--attach", help="also store the correction with this session (its colour_correction.json)")
+    p.add_argument("--force", action="store_true", help="replace existing correction files")
+    p.set_defaults(func=cmd_characterise)
+
+    p = sub.add_parser("spectral", help="per-pixel spectral reflectance from a multi-band session")
+    p.add_argument("session")
+    p.add_argument("--out", required=True, help="folder for spectral.exr and albedo_spectral.exr (may be a map set)")
+    p.add_argument("--normals", help="normal.exr to remove shading (default: the sheet is flat)")
+    p.add_argument("--space", default="rec709", choices=("rec709", "acescg"))
+    p.add_argument("--force", action="store_true")
+    p.set_defaults(func=cmd_spectral)
+
+    p = sub.add_parser("synth-chart", help="write a simulated scan of a ColorChecker")
+    p.add_argument("--out", required=True)
+    p.add_argument("--dpi", type=float, default=30.0)
+    p.add_argument("--angle", type=float, default=2.0, help="degrees the chart is turned on the platen")
+    p.add_argument("--multiband", action="store_true", help="three lamp passes (9 bands) instead of one")
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=cmd_synth_chart)
+
+    p = sub.add_parser("illuminants", help="list the illuminant names --illuminant accepts")
+    p.set_defaults(func=cmd_illuminants)
+
+    p = sub.add_parser("simulate", help="the paper's §5 simulation study: Table 1, Figures 6 and 7, Table 2")
+    p.add_argument("--out", required=True, help="folder for report.md, results.json and the figures")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--quick", action="store_true", help="a small study (32 px, fewer cases), for tests")
+    p.add_argument("--force", action="store_true", help="replace the files of an earlier study in --out")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_simulate)
 
     p = sub.add_parser("demo", help="the main job on the built-in default sheet: simulate, reconstruct, relight")
     p.add_argument("--out", default="out/demo")
@@ -176,6 +293,9 @@ def build_parser():
     p.add_argument("--force", action="store_true", help="replace an earlier demo folder")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_demo)
+
+    from .acquisition.cli_scan import add_scan_parser  # glossscan scan run|resume|status|devices|import
+    add_scan_parser(sub)
     return parser
 
 

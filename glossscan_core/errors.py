@@ -35,3 +35,69 @@ class CoplanarLightsError(GlossScanError):
 
 class OutputExistsError(GlossScanError):
     """The output folder exists and is not empty; pass --force to replace it."""
+
+
+# --- acquisition (glossscan_core.acquisition) ---------------------------------------------
+class AcquisitionError(GlossScanError):
+    """Scanning, lamp switching or importing scans failed; the session stays resumable."""
+
+
+class ScanPlanError(AcquisitionError):
+    """A scan plan is malformed, or does not match the session being resumed."""
+
+
+class ScanCancelledError(AcquisitionError):
+    """The user cancelled a scan; finished passes are kept and the session can be resumed."""
+
+
+class ScannerError(AcquisitionError):
+    """The scanner (SANE backend or scanimage) reported an error or stopped answering."""
+
+
+class JournalError(AcquisitionError):
+    """A session journal is unreadable, or a recorded pass no longer matches its checksum."""
+
+
+class FolderImportError(AcquisitionError):
+    """Scans to import disagree in size, dpi or bit depth, or do not match the description."""
+
+
+class LampControllerError(AcquisitionError):
+    """The USB lamp controller is missing, unplugged, stalled, timed out or answered wrongly."""
+
+
+class RegistrationError(GlossScanError):
+    """Passes of a rotate-and-rescan session cannot be registered to each other."""
+
+
+# --- colour and spectra (glossscan_core.colour_calibration, glossscan_core.spectral) --------
+class ColourError(GlossScanError):
+    """A colour characterisation, spectral estimation or illuminant request cannot be done."""
+
+
+class IlluminantError(ColourError):
+    """An illuminant name is unknown, or an SPD file is missing or malformed."""
+
+
+class SpectralError(ColourError):
+    """Multi-band data or spectral files are missing, inconsistent or malformed."""
+
+
+class ChartError(ColourError):
+    """A colour chart cannot be located or measured in a scan (corners, size, clipping)."""
+
+
+class ColourCorrectionError(ColourError):
+    """A colour-correction file is missing, malformed or of an unknown kind."""
+
+
+class SFSInputError(GlossScanError):
+    """Shape from shading got an unusable image, albedo, light or weights."""
+
+
+class TwoLampError(GlossScanError):
+    """The lamps or inputs cannot be used for two-lamp photometric stereo."""
+
+
+class AlbedoVariesError(GlossScanError):
+    """The albedo varies from pixel to pixel: the two-lamp problem is ill-posed with the albedo given."""

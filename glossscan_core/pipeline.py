@@ -17,17 +17,21 @@ import numpy as np
 from . import __version__
 from .albedo import histogram_peak_albedo
 from .errors import GlossScanError, OutputExistsError, TooFewPassesError
+from .geometry import angular_error_deg
 from .gloss import fit_region, local_maps
 from .height import height_from_normals
 from .imageio import atomic_write_text, write_exr, write_png16
+from .parallel import map_chunks
 from .photometric_stereo import COPLANAR_TOLERANCE, least_squares, light_conditioning, robust
 from .reflectance import lobe_angles
+from .refine import fit_region_model, lobe_visible, refine_pixels, search_gloss
 from .regions import segment_albedo
+from .registration import register_passes, sheet_frame_session
 from .relight import to_display
 from .session import load_session, open_pass
 from .specular import estimate_noise, specular_from_residual, specular_residual
 
-METHODS = ("auto", "psn")
+METHODS = ("auto", "psn", "ps2", "sfs")
 #: rows per band when reading passes; bounds the working memory per stage.
 BAND_ROWS = 512
 #: longest edge of the PNG previews, pixels.
@@ -35,25 +39,50 @@ PREVIEW_EDGE = 1024
 
 
 def choose_method(session, method="auto"):
-    """(method, reason): the normal estimator the session's passes allow.
+    """(method, reason): the normal estimator the session's passes allow, and why.
 
-    ``psn`` needs three or more lamp (diffuse) passes whose lights are not coplanar.
+    ``auto`` picks ``psn`` (photometric stereo, §4.2) with three or more lamp (diffuse) passes
+    whose lights are not coplanar, else ``ps2`` (two-lamp photometric stereo, §4.1) with two or
+    more coplanar lamps, else ``sfs`` (shape from shading, §3.2) with one. An explicit method
+    that the passes cannot support raises TooFewPassesError naming what is missing.
     """
+    if method not in METHODS:
+        raise GlossScanError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
     lights = np.array([p.light.direction for p in session.diffuse_passes]) if session.diffuse_passes else np.zeros((0, 3))
     n = len(lights)
     cond = light_conditioning(lights) if n >= 3 else 0.0
-    if method not in METHODS:
-        raise GlossScanError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
+    spread = float(np.linalg.svd(lights, compute_uv=False)[1] / np.linalg.svd(lights, compute_uv=False)[0]) if n >= 2 else 0.0
+    reflector = " and the reflector pass's specular peak" if session.specular_passes else ""
     if n >= 3 and cond >= COPLANAR_TOLERANCE:
-        kind = "robust" if n >= 4 else "least squares"
-        return "psn", f"{n} diffuse passes with non-coplanar lights (conditioning {cond:.3f}): photometric stereo, {kind}"
-    if n >= 3:
-        why = f"the {n} diffuse lights are coplanar (conditioning {cond:.4f})"
-    else:
-        why = f"the session has {n} diffuse pass{'es' if n != 1 else ''}, photometric stereo needs 3"
-    raise TooFewPassesError(
-        f"{why}; shape from shading and two-lamp photometric stereo are not available yet, so this "
-        "session cannot be reconstructed: add lamp passes from other directions (or the sheet rotated by 90°)")
+        if method in ("auto", "psn"):
+            kind = "robust" if n >= 4 else "least squares"
+            return "psn", f"{n} diffuse passes with non-coplanar lights (conditioning {cond:.3f}): photometric stereo, {kind}"
+    elif method == "psn":
+        why = (f"the {n} diffuse lights are coplanar (conditioning {cond:.4f}), so one normal component is invisible"
+               if n >= 3 else f"the session has {n} diffuse pass{'es' if n != 1 else ''}, photometric stereo needs 3")
+        raise TooFewPassesError(f"method psn: {why}; add a lamp pass off the lamps' plane (a point light, or the "
+                                "sheet rotated by 90°), or use --method ps2 / sfs / auto")
+    if method in ("auto", "ps2") and n >= 2:
+        if spread < 0.1:
+            if method == "ps2":
+                raise TooFewPassesError(f"method ps2: the {n} lamp directions are (nearly) parallel; add a lamp "
+                                        "pass from the other side of the scan axis (e.g. −45°)")
+        elif n >= 3 and cond >= COPLANAR_TOLERANCE:
+            return "ps2", (f"two-lamp photometric stereo requested: the first two of {n} diffuse passes, albedo by "
+                           "histogram peak per region, sign of n_x by integrability")
+        else:
+            return "ps2", (f"{n} diffuse passes with coplanar lights: two-lamp photometric stereo (§4.1) with the "
+                           f"histogram-peak albedo per region; the sign of the normal's out-of-plane component is "
+                           f"resolved by integrability from the multiple-root pixels{reflector}")
+    elif method == "ps2":
+        raise TooFewPassesError(f"method ps2: the session has {n} diffuse pass{'es' if n != 1 else ''}, two-lamp "
+                                "photometric stereo needs 2 (the scanner lamp at 45° and a second at −45°)")
+    if n >= 1:
+        extra = f" ({n - 1} more diffuse passes unused)" if n > 1 else ""
+        return "sfs", (f"shape from shading (Zheng–Chellappa, §3.2) on the first diffuse pass{extra}, histogram-peak "
+                       f"albedo per region{reflector}" + (" pinning the half vector" if reflector else ""))
+    raise TooFewPassesError("the session has no diffuse (lamp) pass: every method needs at least one; add a "
+                            "pass under the scanner lamp")
 
 
 def _bands(height, rows=BAND_ROWS):
@@ -61,12 +90,24 @@ def _bands(height, rows=BAND_ROWS):
         yield slice(start, min(start + rows, height))
 
 
-def estimate_normals(session, readers, clipped_counts, progress=None):
-    """Photometric stereo over the diffuse passes, band by band; a dict of full-size maps.
+def estimate_normals(session, readers, clipped_counts, progress=None, method=None):
+    """Normals and albedo by ``method`` (default: what :func:`choose_method` picks); full-size maps.
 
-    The lamp passes are taken as diffuse, as in the paper (§2): highlights in them bias
-    the normals of glossy, steep sheets. Clipped pixels are counted into ``clipped_counts``.
+    psn is local and runs band by band (BAND_ROWS rows): the lamp passes are taken as diffuse, as
+    in the paper (§2); highlights in them bias the normals of glossy, steep sheets. ps2 and sfs are
+    global (sign resolution, SFS iterations) and read their passes whole. Peak memory measured
+    with tracemalloc (256–384² px): two_lamp 376 bytes per pixel, remove_lamp_lobes 491,
+    shape_from_shading 387, plus the passes read (N·C·4 bytes per pixel for N passes of C
+    channels): ≈ 4.5 GB for an A4 sheet at 300 dpi (8.7 Mpx), ≈ 18 GB at 600 dpi. Time: ps2
+    ≈ 45 µs per pixel (lobe removal; two_lamp itself 1.4), sfs ≈ 0.14 ms per pixel per SFS run
+    and up to five runs with a reflector pass (≈ 1.7 h for 8.7 Mpx): scan at 150–300 dpi or in tiles.
+    Clipped pixels are counted into ``clipped_counts``.
     """
+    method = method if method not in (None, "auto") else choose_method(session)[0]
+    if method == "ps2":
+        return _normals_two_lamp(session, readers, clipped_counts, progress)
+    if method == "sfs":
+        return _normals_sfs(session, readers, clipped_counts, progress)
     diffuse = session.diffuse_passes
     lights = np.array([p.light.direction for p in diffuse])
     h, w, c = session.height, session.width, session.channels
@@ -90,6 +131,180 @@ def estimate_normals(session, readers, clipped_counts, progress=None):
     return out
 
 
+def _read_whole(p, readers, clipped_counts):
+    values, clipped = readers[p.index].read(slice(None))
+    clipped_counts[p.file.name] = clipped_counts.get(p.file.name, 0) + int(clipped.sum())
+    return values, ~clipped
+
+
+def _region_albedo(pseudo_albedo, image, light, mask, max_regions=6):
+    """§3.1 histogram-peak albedo per region, as an (H, W, C) map, and the labels.
+
+    Regions are segmented on ``pseudo_albedo`` (a shading-free stand-in for the albedo colour);
+    each region's albedo is the histogram peak of ``image`` (a lamp pass under ``light``).
+    """
+    labels, _ = segment_albedo(pseudo_albedo, mask=mask, max_regions=max_regions)
+    peak = histogram_peak_albedo(image, light, mask, labels)
+    fallback = histogram_peak_albedo(image, light, mask)
+    peak = np.where(np.isfinite(peak) & (peak > 0), peak, fallback[None, :])
+    return peak[labels].astype(np.float32), labels
+
+
+#: ps2 takes the lamps' lobes off only where, fitted, they lift a flat pixel (n = +z) by at least
+#: this fraction of its diffuse value: a fainter lobe shows only in a few highlight pixels, which
+#: two_lamp() handles, and removing it would add the fit's error to every pixel (measured: the
+#: print sheet, σ 0.1 k 0.2, 2.1° kept against 9.0° removed; the study's σ 0.2 k 0.3, 10 %: removed).
+TWO_LAMP_LOBE_MIN = 0.01
+
+
+def _normals_two_lamp(session, readers, clipped_counts, progress):
+    """ps2: two-lamp photometric stereo (§4.1) over the whole image, albedo per region (§3.1)."""
+    from .two_lamp import TwoLampError, lamp_plane, remove_lamp_lobes, two_lamp
+    diffuse = list(session.diffuse_passes)
+    lights = np.array([p.light.direction for p in diffuse])
+    if len(diffuse) >= 3 and light_conditioning(lights) >= COPLANAR_TOLERANCE:
+        diffuse, lights = diffuse[:2], lights[:2]
+    read = [_read_whole(p, readers, clipped_counts) for p in diffuse]
+    images = np.stack([v for v, _ in read])
+    valid = np.stack([ok for _, ok in read])
+    del read
+    # The in-plane part |g_in| = ρ·√(1 − n_x²) per channel is free of the in-plane shading: the
+    # regions are segmented on it, and §3.1's histogram peak is taken of it (light +z: no cosine
+    # to divide by). Its peak is ρ wherever n_x = 0 — flat parts and a line through every bump —
+    # where a lamp pass peaks at ρ·s_z only where n = +z, which a sheet-wide bump lacks.
+    basis, _ = lamp_plane(lights)
+    pinv = np.linalg.pinv(lights @ basis).astype(np.float32)
+    pseudo = np.linalg.norm(np.einsum("kn,nhwc->hwck", pinv, images), axis=-1)
+    mask = valid.all(axis=0)
+    albedo_map, labels = _region_albedo(pseudo, pseudo, np.array([0.0, 0.0, 1.0]), mask)
+    del pseudo
+    specular = specular_light = None
+    lobes = None
+    if session.specular_passes:
+        sp = session.specular_passes[0]
+        specular, _ = _read_whole(sp, readers, clipped_counts)
+        specular_light = sp.light.direction
+        try:   # the lamps' own highlights, fitted sign-free from the reflector pass, come off first
+            lobes = remove_lamp_lobes(images, lights, specular, specular_light, labels, valid)
+        except TwoLampError:
+            lobes = None                      # reflector off the lamps' plane: passes taken as diffuse
+        if lobes is not None and lobes.report["lobe_at_up"] >= TWO_LAMP_LOBE_MIN:
+            images = lobes.images
+            albedo_map = lobes.albedo[labels].astype(np.float32)
+    res = two_lamp(images, lights, albedo_map, specular, specular_light, valid)
+    if lobes is not None:
+        res.report["lamp_lobes"] = {"sigma": lobes.sigma.round(5).tolist(), "k": lobes.k.round(5).tolist(),
+                                    "lobe_max": round(lobes.report["lobe_max"], 5),
+                                    "lobe_at_up": round(lobes.report["lobe_at_up"], 5),
+                                    "removed": bool(lobes.report["lobe_at_up"] >= TWO_LAMP_LOBE_MIN)}
+    if progress:
+        progress(f"normals by two-lamp photometric stereo ({int(labels.max()) + 1} albedo region(s), "
+                 f"{res.report['components']} sign component(s))")
+    return {"normal": res.normal, "albedo": res.albedo, "confidence": res.confidence, "unsolved": res.unsolved,
+            "sign_confidence": res.sign_confidence, "method_report": res.report}
+
+
+#: rounds of (SFS, σ and k from the reflector, the lamp's lobe off) in the sfs method
+SFS_LOBE_ROUNDS = 3
+
+
+def _normals_sfs(session, readers, clipped_counts, progress):
+    """sfs: Zheng–Chellappa shape from shading (§3.2) on the first lamp pass, albedo per region (§3.1).
+
+    Without a reflector pass: one SFS run with the histogram-peak albedo of each region. With one,
+    SFS_LOBE_ROUNDS rounds: σ, k per region from the reflector pass with the last normals
+    (two_lamp.fit_reflector_lobe; the albedo tied to the lamp pass's histogram peak less its lobe
+    at n = +z; σ, k damped between rounds) → SFS again with the lamp's lobe in R(p, q); then a
+    last run with the paper's specular term: the reflector's specular peak pins n to its half
+    vector (μ4, sfs.specular_peak_weight), kept if it fits both passes better (full model RMS).
+    """
+    from .albedo import histogram_peak
+    from .geometry import half_vector
+    from .photometric_stereo import grey
+    from .reflectance import torrance_sparrow
+    from .sfs import shape_from_shading, specular_peak_weight
+    from .two_lamp import fit_reflector_lobe
+    first = session.diffuse_passes[0]
+    light = first.light.direction
+    image, valid = _read_whole(first, readers, clipped_counts)
+    g = grey(image)
+    # one image cannot tell albedo from shading: regions by chromaticity (shading-invariant)
+    chroma = image * (np.median(g[valid]) / np.maximum(g, 1e-6))[..., None]
+    albedo_map, labels = _region_albedo(chroma, image, light, valid)
+    del chroma
+    res = shape_from_shading(image, light, albedo_map, valid=valid)
+    lamp_image, report = image, {}
+    if session.specular_passes:
+        sp = session.specular_passes[0]
+        reflector, _ = _read_whole(sp, readers, clipped_counts)
+        x_r = grey(reflector)
+        s_r = sp.light.direction
+        regions = int(labels.max()) + 1
+        alpha_z = float(np.arccos(np.clip(half_vector(light)[2], -1.0, 1.0)))
+        peaks = np.array([[histogram_peak(image[..., c][(labels == r) & valid]) for c in range(image.shape[2])]
+                          for r in range(regions)])                       # (R, C), ρ·s_z + lobe at n = +z
+        sigma, k = np.full(regions, 0.2), np.full(regions, 0.05)
+        rng = np.random.default_rng(0)
+        history = []
+        for round_ in range(SFS_LOBE_ROUNDS):
+            normal = res.normal
+            for r in range(regions):
+                idx = np.flatnonzero(((labels == r) & valid).ravel())
+                if idx.size < 20:
+                    continue
+                idx = rng.choice(idx, min(idx.size, 20000), replace=False)
+                nr = normal.reshape(-1, 3)[idx].astype(np.float64)
+                peak_grey = float(peaks[r].mean())
+
+                def rho_of(sg, kk, peak_grey=peak_grey):
+                    return (peak_grey - kk * np.exp(-alpha_z**2 / (2 * sg * sg))) / light[2]
+
+                fs, fk = fit_reflector_lobe(x_r.ravel()[idx], np.maximum(nr @ s_r, 0.0),
+                                            np.arccos(np.clip(nr @ half_vector(s_r), -1.0, 1.0)), nr[:, 2],
+                                            rho_of, (sigma[r], k[r]))
+                sigma[r], k[r] = (np.sqrt(sigma[r] * fs), np.sqrt(k[r] * fk)) if round_ else (fs, fk)
+            lobe_z = (k * np.exp(-alpha_z**2 / (2 * sigma**2)))[:, None]
+            albedo_map = np.maximum((peaks - lobe_z) / light[2], 1e-3)[labels].astype(np.float32)
+            res = shape_from_shading(image, light, albedo_map, valid=valid, gloss=(sigma[labels], k[labels]))
+            lamp_image = np.maximum(image - torrance_sparrow(res.normal, light.astype(np.float32), sigma[labels],
+                                                             k[labels])[..., None], 0.0)
+            history.append({"sigma": sigma.round(5).tolist(), "k": k.round(5).tolist()})
+        rho_grey, sig_map, k_map = grey(albedo_map), sigma[labels], k[labels]
+
+        def misfit(normal):   # RMS of both passes against the full model (Lambert + lobe), pixel units
+            model = [rho_grey * np.maximum(normal @ d.astype(np.float32), 0.0)
+                     + torrance_sparrow(normal, d.astype(np.float32), sig_map, k_map) for d in (light, s_r)]
+            return float(np.sqrt(np.mean(((model[0] - g) ** 2 + (model[1] - x_r) ** 2)[valid]) / 2))
+
+        weight = specular_peak_weight(x_r - rho_grey * np.maximum(res.normal @ s_r.astype(np.float32), 0.0))
+        del reflector
+        used = False
+        if weight.any():
+            # the paper's μ4 term; kept only where it explains the two passes better than without it
+            pinned = shape_from_shading(image, light, albedo_map, specular_mask=weight, specular_light=s_r,
+                                        valid=valid, gloss=(sig_map, k_map))
+            before, after = misfit(res.normal), misfit(pinned.normal)
+            used = after < before
+            if used:
+                res = pinned
+                lamp_image = np.maximum(image - torrance_sparrow(res.normal, light.astype(np.float32), sig_map,
+                                                                 k_map)[..., None], 0.0)
+            report["misfit_without_with_specular_term"] = [round(before, 6), round(after, 6)]
+        report.update({"lamp_lobe_rounds": history, "specular_pixels": int((weight > 0).sum()),
+                       "specular_term_used": used})
+    shading = np.maximum(res.normal @ light.astype(np.float32), 0.0)
+    albedo = np.where(shading[..., None] > 0.1, lamp_image / np.maximum(shading, 1e-6)[..., None], albedo_map)
+    residual = np.abs(grey(albedo_map) * shading - grey(lamp_image)) / np.maximum(grey(albedo_map), 1e-6)
+    confidence = np.where(valid, np.clip(1.0 - residual / 0.1, 0.0, 1.0), 0.0)
+    if progress:
+        progress(f"normals by shape from shading ({int(labels.max()) + 1} albedo region(s), "
+                 f"{report.get('specular_pixels', 0)} specular-peak pixels, sweeps per level {res.iterations})")
+    report.update({"brightness_rms": res.brightness_rms, "excluded_pixels": res.excluded_pixels,
+                   "sweeps_per_level": res.iterations})
+    return {"normal": res.normal, "albedo": albedo.astype(np.float32), "confidence": confidence.astype(np.float32),
+            "unsolved": ~valid, "method_report": report}
+
+
 def estimate_gloss(session, readers, normal, albedo, labels, n_regions, usable, window, clipped_counts):
     """Specular separation and the σ, k fit of the reflector pass; None without one.
 
@@ -99,16 +314,22 @@ def estimate_gloss(session, readers, normal, albedo, labels, n_regions, usable, 
         return None
     p = session.specular_passes[0]
     h, w = labels.shape
+    light = p.light.direction.astype(np.float32)
     residual = np.empty((h, w), np.float32)
     valid = np.empty((h, w), bool)
-    for rows in _bands(h):
+    alpha = np.empty((h, w), np.float32)
+    cos_theta = np.empty((h, w), np.float32)
+
+    def band(rows):
         values, clipped = readers[p.index].read(rows)
-        clipped_counts[p.file.name] += int(clipped.sum())
         residual[rows] = specular_residual(values, albedo[rows], normal[rows], p.light.direction)
         valid[rows] = ~clipped & usable[rows]
+        alpha[rows], cos_theta[rows] = lobe_angles(normal[rows], light)
+        return int(clipped.sum())
+
+    clipped_counts[p.file.name] += sum(map_chunks(band, h, BAND_ROWS // 4))
     comp = specular_from_residual(residual, valid)
     del residual
-    alpha, cos_theta = lobe_angles(normal, p.light.direction.astype(np.float32))
     fits = []
     for r in range(n_regions):
         m = (labels == r) & valid
@@ -122,7 +343,7 @@ def estimate_gloss(session, readers, normal, albedo, labels, n_regions, usable, 
 
 
 def reconstruct(session_dir, out_dir, method="auto", force=False, window=31, max_regions=6,
-                progress=None):
+                progress=None, joint_refinement=True):
     """Reconstruct the map set of a session folder into ``out_dir``; returns the report (dict).
 
     Everything is written into a temporary folder beside ``out_dir`` and moved into place at
@@ -132,20 +353,23 @@ def reconstruct(session_dir, out_dir, method="auto", force=False, window=31, max
     progress = progress or (lambda message: None)
     t_start = time.perf_counter()
     timings = {}
-    session = load_session(session_dir)
+    scan = load_session(session_dir)  # lights in the scanner frame, rotated passes as scanned
+    session = sheet_frame_session(scan)  # what the estimators see: lights in the sheet frame
     out_dir = Path(out_dir).resolve()
     _check_output(session.root, out_dir, force)
     method, reason = choose_method(session, method)
     progress(f"method {method}: {reason}")
 
     clock = time.perf_counter()
-    readers = {p.index: open_pass(session, p) for p in session.passes}
+    readers = {p.index: open_pass(scan, p) for p in scan.passes}
+    # rotate-and-rescan: turned passes are turned back and registered to the first pass
+    readers, registration = register_passes(scan, readers)
     # counted as the passes are read; only the first reflector pass is used
     clipped_counts = {p.file.name: 0 for p in (*session.diffuse_passes, *session.specular_passes[:1])}
     timings["read"] = time.perf_counter() - clock
 
     clock = time.perf_counter()
-    maps = estimate_normals(session, readers, clipped_counts, progress)
+    maps = estimate_normals(session, readers, clipped_counts, progress, method=method)
     timings["normals"] = time.perf_counter() - clock
     clock = time.perf_counter()
     labels, centres = segment_albedo(maps["albedo"], mask=~maps["unsolved"], max_regions=max_regions)
@@ -154,6 +378,10 @@ def reconstruct(session_dir, out_dir, method="auto", force=False, window=31, max
     gloss = estimate_gloss(session, readers, maps["normal"], maps["albedo"], labels, len(centres),
                            ~maps["unsolved"], window, clipped_counts)
     timings["gloss"] = time.perf_counter() - clock
+    clock = time.perf_counter()
+    gloss, refinement = _refine_jointly(session, readers, maps, gloss, labels, len(centres), window,
+                                        joint_refinement, progress)
+    timings["joint_refinement"] = time.perf_counter() - clock
 
     # §3.1 albedo of each region from the first lamp pass, on a grid of about 4 Mpx.
     first = session.diffuse_passes[0]
@@ -177,6 +405,8 @@ def reconstruct(session_dir, out_dir, method="auto", force=False, window=31, max
         "unsolved_pixels": int(maps["unsolved"].sum()),
         "normal_confidence_mean": float(maps["confidence"].mean()),
         "regions": [], "gloss": gloss[4] if gloss else None,
+        "normals": maps.get("method_report"),
+        "registration": registration or None, "joint_refinement": refinement,
     }
     for r, lab in enumerate(centres):
         in_region = labels == r
@@ -190,6 +420,150 @@ def reconstruct(session_dir, out_dir, method="auto", force=False, window=31, max
     files = _write_outputs(out_dir, session, maps, height, *gloss_maps, labels, report, timings, t_start)
     progress(f"wrote {len(files)} files to {out_dir}")
     return report
+
+
+#: joint refinement: at most this many iterations of the joint σ, k, normals fit per region
+REFINE_ITERATIONS = 40
+
+
+def _refine_jointly(session, readers, maps, gloss, labels, n_regions, window, enabled, progress):
+    """Joint refinement (issue 3, method 4; :mod:`glossscan_core.refine`) after the gloss fit.
+
+    Block-coordinate descent of one cost — the full model (Lambert + simplified Torrance–Sparrow
+    lobe, §3.3 eq. 1) over every lamp pass and the reflector pass:
+
+    1. per region, a start for σ and k by a coarse search (:func:`refine.search_gloss`), since the
+       first gloss fit on highlight-biased albedo can come out matte or too broad;
+    2. per region, on a random sample of its pixels, σ, k and the sample's normals (albedo
+       eliminated) by one Levenberg–Marquardt (:func:`refine.fit_region_model`);
+    3. per pixel of the image, normal and albedo by Levenberg–Marquardt with the region's σ, k
+       (:func:`refine.refine_pixels`), for pixels whose predicted lobe is visible in some lamp pass
+       or that lie in attached shadow of a lamp;
+    4. the paper's gloss fit (:func:`estimate_gloss`) once more on the refined normals and albedo,
+       for the σ, k maps and the report.
+
+    An undamped fixed point (subtract the predicted lobe, re-solve) oscillated and a damped one
+    converged slowly (measured last session); solving each pixel under the full model does not.
+    Per-region σ, k are used in the model, not the per-pixel maps: on uniform sheets the windowed
+    maps are noisy and pulled the normals off (measured mean 3.9° against 0.29° with region values).
+    Updates ``maps`` in place; returns (gloss, report dict). Needs a reflector pass and lamp +
+    reflector lights that are not coplanar (photometric stereo from three or more lights).
+    """
+    if not enabled:
+        return gloss, {"applied": False, "reason": "disabled (joint_refinement=False)"}
+    if gloss is None:
+        return gloss, {"applied": False, "reason": "no reflector pass: no σ, k to model the lobe with"}
+    lamps = np.array([p.light.direction for p in session.diffuse_passes])
+    used = (*session.diffuse_passes, session.specular_passes[0])
+    lights = np.array([p.light.direction for p in used])
+    cond = light_conditioning(lights)
+    if cond < COPLANAR_TOLERANCE:
+        return gloss, {"applied": False, "reason": f"the lamp and reflector lights are coplanar (conditioning "
+                                                   f"{cond:.4f}): the full model cannot fix the normal's third component"}
+    chosen, values, valid_s = _gather_region_samples(session, readers, used, maps, labels, n_regions)
+    normal_flat = maps["normal"].reshape(-1, 3)   # a view: follows the refinement
+    region_gloss, search = [], []
+    for r, (fit, at) in enumerate(zip(gloss[0], chosen)):
+        if at is None:
+            region_gloss.append((fit.sigma, 0.0 if fit.matte else fit.k))
+            continue
+        sig, kk, cost = search_gloss(values[r], lights, valid_s[r], normal_flat[at],
+                                     [] if fit.matte else [(fit.sigma, fit.k)])
+        region_gloss.append((sig, kk))
+        search.append({"region": r, "sigma": sig, "k": kk, "cost": cost, "fit_sigma_k": [fit.sigma, fit.k],
+                       "fit_matte": bool(fit.matte)})
+    history = []
+    for r, at in enumerate(chosen):
+        if at is None or region_gloss[r][1] == 0:
+            history.append(None)
+            continue
+        sig, kk, h = fit_region_model(values[r], lights, valid_s[r], normal_flat[at], *region_gloss[r],
+                                      max_iterations=REFINE_ITERATIONS)
+        region_gloss[r] = (sig, kk)
+        history.append(h)
+    sigma_map = np.array([g[0] for g in region_gloss], np.float32)[labels]
+    k_map = np.array([g[1] for g in region_gloss], np.float32)[labels]
+    totals = {"pixels": 0, "lm_iterations": 0, "change_sum": 0.0, "change_max": 0.0, "cost_start": 0.0,
+              "cost_end": 0.0, "samples": 0, "change_per_iteration": []}
+
+    def refine_band(rows):
+        band, clipped = zip(*(readers[p.index].read(rows) for p in used))
+        images, valid = np.stack(band), ~np.stack(clipped)
+        normal = maps["normal"][rows]
+        select = lobe_visible(normal, lamps, sigma_map[rows], k_map[rows])
+        select |= ((normal @ lamps.T.astype(np.float32)) < 0.05).any(axis=-1)
+        select &= ~maps["unsolved"][rows] & (valid.sum(axis=0) >= 3) & (k_map[rows] > 0)
+        if not select.any():
+            return None
+        res = refine_pixels(images[:, select], lights, valid[:, select], normal[select],
+                            sigma_map[rows][select], k_map[rows][select], tolerance_deg=0.01)
+        moved = angular_error_deg(res.normal, normal[select])
+        maps["normal"][rows][select] = res.normal
+        maps["albedo"][rows][select] = res.albedo
+        return res, moved, int(valid[:, select].sum()) * images.shape[-1]
+
+    for part in map_chunks(refine_band, session.height, BAND_ROWS // 4):
+        if part is None:
+            continue
+        res, moved, samples = part
+        n = moved.size
+        totals["pixels"] += n
+        totals["lm_iterations"] = max(totals["lm_iterations"], res.iterations)
+        totals["change_sum"] += float(moved.sum())
+        totals["change_max"] = max(totals["change_max"], float(moved.max()))
+        totals["cost_start"] += res.cost_start * samples
+        totals["cost_end"] += res.cost_end * samples
+        totals["samples"] += samples
+        per = totals["change_per_iteration"]
+        per.extend([0.0] * (len(res.change_deg) - len(per)))
+        for i, c in enumerate(res.change_deg):
+            per[i] += c * n
+    pixels = max(totals["pixels"], 1)
+    scratch = {p.file.name: 0 for p in session.passes}  # clipped pixels are already counted
+    gloss = estimate_gloss(session, readers, maps["normal"], maps["albedo"], labels, n_regions,
+                           ~maps["unsolved"], window, scratch)
+    converged = all(h is None or h[-1]["iterations"] < REFINE_ITERATIONS for h in history)
+    progress(f"joint refinement of {totals['pixels']} pixels, σ/k: "
+             + ", ".join(f"{g[0]:.3f}/{g[1]:.3f}" for g in region_gloss))
+    return gloss, {
+        "applied": True, "converged": converged, "passes": [p.file.name for p in used],
+        "gloss_search": search,
+        "regions": [{"region": r, "sigma": round(g[0], 5), "k": round(g[1], 5), "iterations": 0 if h is None else h[-1]["iterations"],
+                     "per_iteration": h} for r, (g, h) in enumerate(zip(region_gloss, history))],
+        "pixels": {"refined": totals["pixels"], "lm_iterations": totals["lm_iterations"],
+                   "mean_change_deg": round(totals["change_sum"] / pixels, 4),
+                   "max_change_deg": round(totals["change_max"], 3),
+                   "mean_change_per_iteration_deg": [round(c / pixels, 5) for c in totals["change_per_iteration"]],
+                   "rms_residual_before": round(float(np.sqrt(totals["cost_start"] / max(totals["samples"], 1))), 6),
+                   "rms_residual_after": round(float(np.sqrt(totals["cost_end"] / max(totals["samples"], 1))), 6)}}
+
+
+def _gather_region_samples(session, readers, used, maps, labels, n_regions, max_pixels=1500, seed=0):
+    """A random subsample of each region's solved pixels (None below 50 pixels): (flat indices per
+    region, values (N, P_r, C) per region, valid (N, P_r) per region), read band by band."""
+    rng = np.random.default_rng(seed)
+    chosen = []
+    for r in range(n_regions):
+        idx = np.flatnonzero((labels == r).ravel() & ~maps["unsolved"].ravel())
+        chosen.append(np.sort(rng.choice(idx, min(idx.size, max_pixels), replace=False)) if idx.size >= 50 else None)
+    wanted = np.unique(np.concatenate([c for c in chosen if c is not None] or [np.zeros(0, int)]))
+    w = session.width
+    values = np.empty((len(used), wanted.size, session.channels), np.float32)
+    valid = np.empty((len(used), wanted.size), bool)
+    for rows in _bands(session.height):
+        sel = (wanted >= rows.start * w) & (wanted < rows.stop * w)
+        if not sel.any():
+            continue
+        rr, cc = np.divmod(wanted[sel] - rows.start * w, w)
+        for i, p in enumerate(used):
+            v, clipped = readers[p.index].read(rows)
+            values[i, sel], valid[i, sel] = v[rr, cc], ~clipped[rr, cc]
+    out_v, out_ok = [], []
+    for c in chosen:
+        at = None if c is None else np.searchsorted(wanted, c)
+        out_v.append(None if c is None else values[:, at])
+        out_ok.append(None if c is None else valid[:, at])
+    return chosen, out_v, out_ok
 
 
 def _check_output(session_root, out_dir, force):
@@ -221,16 +595,17 @@ def _write_outputs(out_dir, session, maps, height, sigma_map, k_map, gloss_conf,
     try:
         clock = time.perf_counter()
         attrs = {"glossscan:dpi": str(session.dpi), "glossscan:session": str(session.root)}
-        # (array, meaning, compression): noisy float maps barely compress, smooth ones do.
+        # (array, meaning, compression): float32 maps, noisy or smooth, shrink by only 2–7 % with
+        # ZIP at 5–10× the write time (measured on 8.7 Mpx maps), so only the labels are compressed.
         exr = {"albedo.exr": (maps["albedo"], "linear diffuse reflectance ρ", "none"),
                "normal.exr": (maps["normal"], "unit normal xyz in R,G,B, sheet frame = tangent space", "none"),
-               "height.exr": (height, "height above the sheet's base plane, mm", "zip"),
-               "normal_confidence.exr": (maps["confidence"], "photometric-stereo confidence in [0, 1]", "zip"),
+               "height.exr": (height, "height above the sheet's base plane, mm", "none"),
+               "normal_confidence.exr": (maps["confidence"], "photometric-stereo confidence in [0, 1]", "none"),
                "regions.exr": (labels.astype(np.float32), "region label by albedo colour", "zip")}
         if sigma_map is not None:
-            exr["roughness.exr"] = (sigma_map, "simplified Torrance–Sparrow σ, radians", "zip")
-            exr["specular.exr"] = (k_map, "simplified Torrance–Sparrow k, pixel units", "zip")
-            exr["gloss_confidence.exr"] = (gloss_conf, "confidence of the per-pixel σ, k in [0, 1]", "zip")
+            exr["roughness.exr"] = (sigma_map, "simplified Torrance–Sparrow σ, radians", "none")
+            exr["specular.exr"] = (k_map, "simplified Torrance–Sparrow k, pixel units", "none")
+            exr["gloss_confidence.exr"] = (gloss_conf, "confidence of the per-pixel σ, k in [0, 1]", "none")
         for name, (array, meaning, compression) in exr.items():
             write_exr(tmp / name, array, attributes={**attrs, "glossscan:meaning": meaning}, compression=compression)
         timings["write_exr"] = time.perf_counter() - clock

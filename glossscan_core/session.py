@@ -89,6 +89,26 @@ class Pass:
     dark: Path | None = None
     rotation: int = 0
     saturation: float | None = None
+    #: spectral response of the channels (session.json ``band``: sensor/lamp/filter or response), or None
+    band: dict | None = field(default=None, compare=False, hash=False)
+
+    @property
+    def rotation_deg(self) -> int:
+        """Degrees the sheet was turned on the platen for this pass (0/90/180/270, counter-clockwise
+        as seen from the sensor): the file shows the sheet turned by this angle."""
+        return self.rotation
+
+    @property
+    def sheet_direction(self) -> np.ndarray:
+        """Light direction in the sheet frame, (3,) float64: ``light.direction`` (scanner frame, as
+        in session.json) turned back about z by ``rotation``, i.e. R_z(−rotation)·s. Equal to
+        ``light.direction`` for an unrotated pass."""
+        if not self.rotation:
+            return self.light.direction
+        a = math.radians(-self.rotation)
+        c, s = round(math.cos(a)), round(math.sin(a))  # exact for multiples of 90°
+        x, y, z = self.light.direction
+        return np.array([c * x - s * y, s * x + c * y, z])
 
 
 @dataclass(frozen=True)
@@ -105,6 +125,8 @@ class Session:
     width: int
     channels: int
     document: dict = field(hash=False, compare=False, repr=False)
+    #: colour-correction JSON named by session.json (``colour_correction``), absolute, or None
+    colour_correction: Path | None = field(default=None, compare=False)
 
     @property
     def diffuse_passes(self) -> tuple[Pass, ...]:
@@ -262,6 +284,7 @@ def _load(root, problems: _Problems) -> Session | None:
     session_dark = locate(doc.get("dark"), "dark")
     images = {} if session_dark is None else {"dark": session_dark}  # field -> path
     passes = []
+    turned = set()  # image fields of passes turned by 90° or 270° (size may be swapped)
     for i, raw in enumerate(doc["passes"]):
         where = f"passes[{i}]"
         try:
@@ -271,10 +294,16 @@ def _load(root, problems: _Problems) -> Session | None:
             light = None
         paths = {k: locate(raw.get(k), f"{where}.{k}") for k in ("file", "white", "dark")}
         images.update({f"{where}.{k}": v for k, v in paths.items() if v is not None})
+        rotation = raw.get("rotation_deg", raw.get("rotation", 0))
+        if "rotation" in raw and "rotation_deg" in raw and raw["rotation"] != raw["rotation_deg"]:
+            problems.add(SessionError(f"{where}: rotation {raw['rotation']} and rotation_deg "
+                                      f"{raw['rotation_deg']} disagree; give only rotation_deg"))
+        if rotation in (90, 270):  # the files of this pass show the sheet with width and height swapped
+            turned.update(f"{where}.{k}" for k, v in paths.items() if v is not None)
         if light is not None and paths["file"] is not None:
             passes.append(Pass(i, paths["file"], raw["role"], light, paths["white"],
-                               paths["dark"] or session_dark, int(raw.get("rotation", 0)),
-                               raw.get("saturation")))
+                               paths["dark"] or session_dark, int(rotation),
+                               raw.get("saturation"), band=raw.get("band")))
 
     probes = {}  # path -> (h, w, c, is_float); probe each file once
     for where, path in images.items():
@@ -291,6 +320,8 @@ def _load(root, problems: _Problems) -> Session | None:
         rh, rw, rc, _ = probes[ref[1]]
         for where, path in known:
             h, w, c, _ = probes[path]
+            if where in turned and (w, h) == (rh, rw):
+                h, w = w, h
             if (h, w) != (rh, rw):
                 problems.add(ImageMismatchError(
                     f"{where} {path.name} is {w} × {h} px (width × height) but {ref[0]} "
@@ -308,8 +339,14 @@ def _load(root, problems: _Problems) -> Session | None:
                 "an integer file, whose saturation is a fraction of full scale (e.g. 0.98)"))
     if problems.messages or ref is None:
         return None
+    correction = locate(doc.get("colour_correction"), "colour_correction")
+    if correction is not None and not correction.is_file():
+        problems.add(SessionError(f"colour_correction: {doc['colour_correction']!r} not found in {root}; "
+                                  "run `glossscan characterise` or remove the entry"))
+    if problems.messages:
+        return None
     return Session(root, float(doc["dpi"]), tuple(passes), float(doc.get("white_reflectance", 1.0)),
-                   doc.get("transfer", "linear"), rh, rw, rc, doc)
+                   doc.get("transfer", "linear"), rh, rw, rc, doc, colour_correction=correction)
 
 
 def load_session(root) -> Session:
@@ -376,6 +413,9 @@ class PassReader:
 
     def __init__(self, session: Session, p: Pass):
         self.session, self.pass_ = session, p
+        self._turned = False
+        if p.rotation in (90, 270) and session.height != session.width:
+            self._turned = _probe(p.file)[:2] == (session.width, session.height)
         images = {}
         for which in ("file", "white", "dark"):
             path = getattr(p, which)
@@ -398,7 +438,10 @@ class PassReader:
 
     @property
     def shape(self) -> tuple[int, int, int]:
-        """(height, width, channels) of the pass, pixels."""
+        """(height, width, channels) of the pass's files, pixels (height and width swapped for a
+        pass turned by 90° or 270° on a non-square session)."""
+        if self.pass_.rotation in (90, 270) and self._turned:
+            return self.session.width, self.session.height, self.session.channels
         return self.session.height, self.session.width, self.session.channels
 
     def _clip_level(self, img: RawImage):
@@ -429,13 +472,14 @@ class PassReader:
         """
         if not isinstance(rows, slice):
             raise TypeError(f"rows must be a slice of image rows, not {type(rows).__name__}")
-        start, stop, step = rows.indices(self.session.height)
-        band = max(1, _BAND_PIXELS // self.session.width)
+        fh, fw, _ = self.shape
+        start, stop, step = rows.indices(fh)
+        band = max(1, _BAND_PIXELS // fw)
         if step != 1 or stop - start <= band:
             return self._read(rows)
         # Large reads go band by band into the output: temporaries stay in cache (≈3× faster).
-        values = np.empty((stop - start, self.session.width, self.session.channels), np.float32)
-        clipped = np.empty((stop - start, self.session.width), bool)
+        values = np.empty((stop - start, fw, self.session.channels), np.float32)
+        clipped = np.empty((stop - start, fw), bool)
         for a in range(start, stop, band):
             b = min(a + band, stop)
             values[a - start:b - start], clipped[a - start:b - start] = self._read(slice(a, b))

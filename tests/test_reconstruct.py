@@ -67,7 +67,7 @@ def test_output_may_not_hold_the_session(print_session, capsys):
 def test_two_lamps_are_too_few_for_photometric_stereo(tmp_path, capsys):
     sheet = synthetic_sheet("bump", (32, 32), 300)
     session = write_synthetic_session(sheet, tmp_path / "two", "two-lamp", 16)
-    assert main(["reconstruct", str(session), "--out", str(tmp_path / "maps"), "--quiet"]) == 2
+    assert main(["reconstruct", str(session), "--out", str(tmp_path / "maps"), "--method", "psn", "--quiet"]) == 2
     err = capsys.readouterr().err
     assert "2 diffuse passes" in err and "needs 3" in err
     assert not (tmp_path / "maps").exists()
@@ -80,7 +80,7 @@ def test_coplanar_scanner_lamps_are_refused_with_a_reason(tmp_path, capsys):
     doc = json.loads((session / "session.json").read_text())
     doc["passes"][2]["role"] = "diffuse"
     (session / "session.json").write_text(json.dumps(doc))
-    assert main(["reconstruct", str(session), "--out", str(tmp_path / "maps"), "--quiet"]) == 2
+    assert main(["reconstruct", str(session), "--out", str(tmp_path / "maps"), "--method", "psn", "--quiet"]) == 2
     err = capsys.readouterr().err
     assert "coplanar" in err and "rotated" in err
 

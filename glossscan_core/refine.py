@@ -1,0 +1,292 @@
+"""Joint refinement of normals and albedo with the specular lobe in the model (issue 3, method 4).
+
+Photometric stereo (paper §4.2) takes the lamp passes as purely diffuse; on glossy, bumpy sheets
+the 45° lamp passes carry highlights and bias the normals toward the lamps (measured: σ = 0.15
+raised three-light error from 0.02° to 3.55°). Subtracting the predicted lobe and re-solving is a
+fixed point that oscillates undamped and converges slowly damped. Here, instead, every pixel whose
+predicted lobe is visible in some pass is fitted directly to the full model of
+:mod:`glossscan_core.reflectance` (paper §3.3, eq. 1)::
+
+    I_ic = ρ_c·max(0, n·s_i) + k·exp(−α_i²/(2σ²)) / cos θ
+
+over all its passes i and channels c, with σ, k held at the gloss fit's maps. The unknowns are the
+normal (two degrees of freedom: the height gradients p, q with n ∝ (−p, −q, 1)) and the albedo ρ_c,
+which for a given normal is linear and is eliminated in closed form (variable projection). The
+two remaining parameters are found per pixel by Levenberg–Marquardt, vectorised over pixels, with
+forward-difference Jacobians. Samples that are clipped are left out.
+"""
+from dataclasses import dataclass
+
+import numpy as np
+
+from .geometry import angular_error_deg, gradients_from_normals, half_vector, normals_from_gradients, unit
+from .reflectance import torrance_sparrow
+
+#: a pixel is refined where the predicted lobe in some pass exceeds this (pixel units)
+LOBE_THRESHOLD = 2e-3
+
+
+@dataclass
+class Refinement:
+    """Result of :func:`refine_pixels`: per-pixel normal (P, 3), albedo (P, C), and the convergence."""
+
+    normal: np.ndarray
+    albedo: np.ndarray
+    iterations: int
+    change_deg: list          # mean change of the normal per iteration, degrees
+    cost_start: float         # mean squared residual per sample before, pixel units²
+    cost_end: float
+    pixel_cost: np.ndarray    # (P,) sum of squared residuals per pixel at the end
+
+
+def lobe_visible(normal, lights, sigma, k, threshold=LOBE_THRESHOLD):
+    """(…) bool: the predicted lobe k·exp(−α²/2σ²)/cos θ exceeds ``threshold`` in some light of (N, 3)."""
+    visible = np.zeros(normal.shape[:-1], bool)
+    for s in lights:
+        visible |= torrance_sparrow(normal, s, sigma, k) > threshold
+    return visible
+
+
+def _residual(p, q, images, lights, valid, sigma, k):
+    """(residual (P, N·C), albedo (P, C), normal (P, 3)) of the full model at gradients p, q (P,)."""
+    normal = normals_from_gradients(p, q)
+    shading = np.maximum(normal @ lights.T.astype(np.float32), 0.0).T          # (N, P)
+    lobe = np.stack([torrance_sparrow(normal, s, sigma, k) for s in lights])   # (N, P)
+    y = images - lobe[..., None]                                               # (N, P, C)
+    w = valid.astype(np.float32)
+    wd = w * shading
+    albedo = np.einsum("np,npc->pc", wd, y) / np.maximum((wd * shading).sum(axis=0), 1e-8)[:, None]
+    r = w[..., None] * (y - shading[..., None] * albedo[None])
+    return np.transpose(r, (1, 0, 2)).reshape(r.shape[1], -1), albedo, normal
+
+
+def refine_pixels(images, lights, valid, normal, sigma, k, max_iterations=30, tolerance_deg=1e-3, multistart=True):
+    """The normal and albedo of P pixels under the full reflection model.
+
+    images: (N, P, C) float32 samples (pixel units) of P pixels under N lights (N, 3, sheet frame);
+    valid: (N, P) bool; normal: (P, 3) start (photometric stereo); sigma, k: (P,) the gloss.
+
+    The lobe is symmetric about the half vector h of each light, so the cost has a second
+    minimum on the far side of h, where photometric stereo's pull toward the highlight puts
+    the start (measured: 34 of 16 055 pixels of a σ = 0.15 bump sheet stayed 12–18° off). With
+    ``multistart`` the pixels whose cost stays above twice the median are solved again from two
+    more starts — the mirror of the start about h of the light with the largest predicted lobe, and
+    the midpoint of the two — and keep the lowest cost. Returns a :class:`Refinement`
+    (iterations and changes of the first start).
+    """
+    lights = np.asarray(lights, np.float64)
+    images = np.asarray(images, np.float32)
+    sigma = np.asarray(sigma, np.float32)
+    k = np.asarray(k, np.float32)
+    first = _levenberg_marquardt(images, lights, valid, normal, sigma, k, max_iterations, tolerance_deg)
+    normal_out, albedo_out, cost = first.normal, first.albedo, first.pixel_cost
+    samples = np.maximum(valid.sum(axis=0), 1)
+    per_sample = cost / samples
+    redo = np.flatnonzero(per_sample > 2.0 * np.median(per_sample)) if multistart and cost.size else np.zeros(0, int)
+    if redo.size:
+        n0 = normal[redo]
+        lobes = np.stack([torrance_sparrow(n0, s, sigma[redo], k[redo]) for s in lights])
+        h = half_vector(lights)[np.argmax(lobes, axis=0)]
+        mirror = 2 * np.sum(n0 * h, axis=1, keepdims=True) * h - n0
+        mirror[:, 2] = np.maximum(mirror[:, 2], 0.2)
+        mirror = unit(mirror)
+        for start in (mirror, unit(n0 + mirror)):
+            res = _levenberg_marquardt(images[:, redo], lights, valid[:, redo], start, sigma[redo], k[redo],
+                                       max_iterations, tolerance_deg)
+            take = res.pixel_cost < cost[redo]
+            normal_out[redo[take]] = res.normal[take]
+            albedo_out[redo[take]] = res.albedo[take]
+            cost[redo[take]] = res.pixel_cost[take]
+    total = max(int(valid.sum()) * images.shape[2], 1)
+    return Refinement(normal_out, albedo_out, first.iterations, first.change_deg, first.cost_start,
+                      float(cost.sum() / total), cost)
+
+
+def _levenberg_marquardt(images, lights, valid, normal, sigma, k, max_iterations=30, tolerance_deg=1e-3, step=1e-4):
+    """Levenberg–Marquardt per pixel of the gradients (p, q) from the start ``normal``, vectorised.
+
+    Pixels leave the active set once a step moves them less than ``tolerance_deg`` or their
+    damping runs away, so the cost falls with the pixels still moving.
+    """
+    p, q = (g.astype(np.float64) for g in gradients_from_normals(normal, min_nz=0.2))
+    r, albedo, current = _residual(p, q, images, lights, valid, sigma, k)
+    cost = np.einsum("pj,pj->p", r, r)
+    cost_start = float(cost.sum() / max(valid.sum() * images.shape[2], 1))
+    lam = np.full(p.shape, 1e-3)
+    active = np.arange(p.size)
+    changes = []
+    iterations = 0
+    for iterations in range(1, max_iterations + 1):
+        if not active.size:
+            break
+        a = active
+        args = (images[:, a], lights, valid[:, a], sigma[a], k[a])
+        ra = r[a]
+        rp, _, _ = _residual(p[a] + step, q[a], *args)
+        rq, _, _ = _residual(p[a], q[a] + step, *args)
+        jp, jq = (rp - ra) / step, (rq - ra) / step
+        a11, a12, a22 = (jp * jp).sum(1), (jp * jq).sum(1), (jq * jq).sum(1)
+        b1, b2 = (jp * ra).sum(1), (jq * ra).sum(1)
+        d11, d22 = a11 * (1 + lam[a]) + 1e-12, a22 * (1 + lam[a]) + 1e-12
+        det = d11 * d22 - a12 * a12
+        det = np.where(np.abs(det) > 1e-30, det, 1e-30)
+        dp = -(d22 * b1 - a12 * b2) / det
+        dq = -(d11 * b2 - a12 * b1) / det
+        r_new, albedo_new, n_new = _residual(p[a] + dp, q[a] + dq, *args)
+        cost_new = np.einsum("pj,pj->p", r_new, r_new)
+        better = cost_new < cost[a]
+        moved = np.where(better, angular_error_deg(n_new, current[a]), 0.0)
+        changes.append(float(moved.sum() / p.size))
+        ok = a[better]
+        p[ok], q[ok] = p[ok] + dp[better], q[ok] + dq[better]
+        r[ok], albedo[ok], current[ok], cost[ok] = r_new[better], albedo_new[better], n_new[better], cost_new[better]
+        lam[a] = np.where(better, lam[a] * 0.3, lam[a] * 10.0)
+        done = (better & (moved < tolerance_deg)) | (lam[a] > 1e6)
+        active = a[~done]
+    return Refinement(current.astype(np.float32), albedo.astype(np.float32), iterations, changes, cost_start,
+                      float(cost.sum() / max(valid.sum() * images.shape[2], 1)), cost)
+
+
+#: σ (rad) and k (pixel units) tried by :func:`search_gloss`; k = 0 is the matte candidate.
+SEARCH_SIGMA = (0.08, 0.15, 0.3, 0.6)
+SEARCH_K = (0.1, 0.3, 0.8)
+#: a lobe must lower the cost by this fraction against k = 0, or the region counts as matte
+MATTE_GAIN = 0.05
+
+
+def search_gloss(images, lights, valid, normal, candidates=(), max_pixels=600, seed=0):
+    """The region σ, k under which the full model explains the samples best: (σ, k, cost per sample).
+
+    Photometric stereo on glossy sheets overestimates the albedo where the lamp passes carry
+    highlights, so the reflector pass's specular residual — and the paper's σ, k fit built on it —
+    can come out negative or matte (measured: σ 0.2, k 0.3 on overlapping bumps fitted as matte).
+    Here each (σ, k) of SEARCH_SIGMA × SEARCH_K, plus k = 0 and ``candidates``, is scored by the
+    cost left after refining the normals and albedo of a random subsample of ``max_pixels`` pixels
+    (:func:`_levenberg_marquardt`, one start); the best pair starts :func:`fit_region_model`. A
+    region where no lobe lowers the cost by MATTE_GAIN is matte: (0.3, 0.0, cost).
+    images (N, P, C), valid (N, P), normal (P, 3) as in :func:`refine_pixels`.
+    """
+    p = normal.shape[0]
+    pick = np.sort(np.random.default_rng(seed).choice(p, min(p, max_pixels), replace=False))
+    im, va, no = images[:, pick], valid[:, pick], normal[pick]
+    samples = max(int(va.sum()) * images.shape[2], 1)
+    pairs = [(0.3, 0.0)] + [(s, kk) for s in SEARCH_SIGMA for kk in SEARCH_K] + [tuple(c) for c in candidates]
+    best, matte_cost = None, None
+    for s, kk in pairs:
+        sig = np.full(pick.size, s, np.float32)
+        kv = np.full(pick.size, kk, np.float32)
+        res = _levenberg_marquardt(im, lights, va, no, sig, kv, max_iterations=8, tolerance_deg=0.01)
+        cost = float(res.pixel_cost.sum() / samples)
+        matte_cost = cost if kk == 0 else matte_cost
+        if best is None or cost < best[2]:
+            best = (s, kk, cost)
+    if best[2] > (1.0 - MATTE_GAIN) * matte_cost:  # a lobe that barely helps is not there
+        return 0.3, 0.0, matte_cost
+    return best
+
+
+def fit_gloss(images, lights, valid, normal, sigma, k, max_pixels=3000, seed=0):
+    """Region σ, k of the full model with the normals held: (σ, k, cost per sample).
+
+    The albedo of each pixel is eliminated in closed form, as in :func:`refine_pixels`; σ and k are
+    found by least squares (``scipy.optimize.least_squares``, σ in log form) on a random subsample
+    of ``max_pixels``. Every lamp pass and the reflector pass take part, so a broad lobe that the
+    reflector alone cannot tell from the albedo is pinned by how it changes between the lights and
+    by its white colour against a coloured albedo (dichromatic model, §3.3).
+    """
+    from scipy import optimize
+    p = normal.shape[0]
+    pick = np.sort(np.random.default_rng(seed).choice(p, min(p, max_pixels), replace=False))
+    im, va = images[:, pick], valid[:, pick]
+    pp, qq = (g.astype(np.float64) for g in gradients_from_normals(normal[pick], min_nz=0.2))
+    ones = np.ones(pick.size, np.float32)
+    samples = max(int(va.sum()) * images.shape[2], 1)
+
+    def residual(x):
+        r, _, _ = _residual(pp, qq, im, lights, va, np.float32(np.exp(x[0])) * ones, np.float32(x[1]) * ones)
+        return r.ravel().astype(np.float64)
+
+    fit = optimize.least_squares(residual, [np.log(max(sigma, 1e-3)), max(k, 0.0)],
+                                 bounds=([np.log(0.01), 0.0], [np.log(3.0), 10.0]), x_scale=[0.1, 0.05],
+                                 diff_step=1e-3)  # float32 residuals: the default step is below their resolution
+    return float(np.exp(fit.x[0])), float(fit.x[1]), float(2 * fit.cost / samples)
+
+
+def fit_region_model(images, lights, valid, normal, sigma, k, max_iterations=40, tolerance=1e-5):
+    """σ, k of a region and the normals of its sample pixels under the full model, jointly.
+
+    One Levenberg–Marquardt over x = (log σ, k, p_1, q_1, …, p_P, q_P), the albedo of each pixel
+    eliminated in closed form. The normal equations are block-arrow shaped (a 2 × 2 block per pixel,
+    coupled only through σ, k), so each step is solved exactly by the Schur complement on (σ, k).
+    σ, k and the normals are coupled (a lower k with normals tilted toward the highlight explains
+    much the same data): alternating them descends a narrow valley slowly (measured: 35–60 rounds,
+    and from photometric-stereo normals the first σ, k step can fall into the lobe-free k = 0);
+    together they converge in a few iterations. The normals start refined under (σ, k). Stops when
+    the relative cost decrease falls below ``tolerance``.
+    Returns (σ, k, history: [start, result]; the result holds "iterations" and "per_iteration", the
+    σ, k, mean normal change (°) and relative cost decrease of every accepted step).
+    """
+    P = normal.shape[0]
+    ones = np.ones(P, np.float32)
+    start = _levenberg_marquardt(images, lights, valid, normal, sigma * ones, k * ones, 20, 0.005)
+    history = [{"sigma": round(float(sigma), 5), "k": round(float(k), 5),
+                "mean_change_deg": round(float(angular_error_deg(start.normal, normal).mean()), 4)}]
+    p, q = (g.astype(np.float64) for g in gradients_from_normals(start.normal, min_nz=0.2))
+    g = np.array([np.log(max(sigma, 0.011)), max(k, 1e-4)])
+
+    def res(p, q, g):
+        return _residual(p, q, images, lights, valid, np.float32(np.exp(g[0])) * ones, np.float32(g[1]) * ones)[0]
+
+    r = res(p, q, g)
+    cost = float((r * r).sum())
+    lam = 1e-3
+    h = 1e-4
+    iterations = 0
+    trace = []
+    for iterations in range(1, max_iterations + 1):
+        a1 = (res(p + h, q, g) - r) / h                          # (P, m) ∂r/∂p
+        a2 = (res(p, q + h, g) - r) / h
+        b1 = (res(p, q, g + [h, 0]) - r) / h                     # ∂r/∂log σ
+        b2 = (res(p, q, g + [0, h]) - r) / h                     # ∂r/∂k
+        A = np.stack([a1, a2], -1)                               # (P, m, 2)
+        B = np.stack([b1, b2], -1)
+        AtA = np.einsum("pmi,pmj->pij", A, A)
+        AtB = np.einsum("pmi,pmj->pij", A, B)
+        BtB = np.einsum("pmi,pmj->ij", B, B)
+        Atr = np.einsum("pmi,pm->pi", A, r)
+        Btr = np.einsum("pmi,pm->i", B, r)
+        while True:
+            damped = AtA + lam * (np.eye(2) * (np.einsum("pii->pi", AtA)[:, :, None] + 1e-12))
+            det = damped[:, 0, 0] * damped[:, 1, 1] - damped[:, 0, 1] * damped[:, 1, 0]
+            det = np.where(np.abs(det) > 1e-30, det, 1e-30)
+            inv = np.stack([np.stack([damped[:, 1, 1], -damped[:, 0, 1]], -1),
+                            np.stack([-damped[:, 1, 0], damped[:, 0, 0]], -1)], -2) / det[:, None, None]  # (P, 2, 2)
+            BtA_inv = np.einsum("pji,pjk->pik", AtB, inv)        # Bᵀ A (AᵀA+λ)⁻¹, (P, 2, 2)
+            S = BtB + lam * np.diag(np.diag(BtB) + 1e-12) - np.einsum("pik,pkj->ij", BtA_inv, AtB)
+            rhs = Btr - np.einsum("pik,pk->i", BtA_inv, Atr)
+            det_s = S[0, 0] * S[1, 1] - S[0, 1] * S[1, 0]
+            dg = -np.array([S[1, 1] * rhs[0] - S[0, 1] * rhs[1], S[0, 0] * rhs[1] - S[1, 0] * rhs[0]]) / (det_s or 1e-30)
+            du = -np.einsum("pij,pj->pi", inv, Atr + np.einsum("pij,j->pi", AtB, dg))
+            g_new = np.clip(g + dg, [np.log(0.01), 0.0], [np.log(3.0), 10.0])
+            p_new, q_new = p + du[:, 0], q + du[:, 1]
+            r_new = res(p_new, q_new, g_new)
+            cost_new = float((r_new * r_new).sum())
+            if cost_new < cost or lam > 1e8:
+                break
+            lam *= 10.0
+        if cost_new >= cost:
+            break
+        decrease = (cost - cost_new) / max(cost, 1e-30)
+        trace.append({"sigma": round(float(np.exp(g_new[0])), 5), "k": round(float(g_new[1]), 5),
+                      "mean_change_deg": round(float(angular_error_deg(normals_from_gradients(p_new, q_new),
+                                                                       normals_from_gradients(p, q)).mean()), 4),
+                      "cost_decrease": round(decrease, 6)})
+        p, q, g, r, cost = p_new, q_new, g_new, r_new, cost_new
+        lam = max(lam * 0.3, 1e-9)
+        if decrease < tolerance:
+            break
+    sigma, k = float(np.exp(g[0])), float(g[1])
+    moved = angular_error_deg(normals_from_gradients(p, q), start.normal)
+    history.append({"sigma": round(sigma, 5), "k": round(k, 5), "mean_change_deg": round(float(moved.mean()), 4),
+                    "iterations": iterations, "per_iteration": trace})
+    return sigma, k, history

@@ -1,0 +1,304 @@
+"""Rotate-and-rescan: passes scanned with the sheet turned on the platen, turned back and registered.
+
+A pass whose session entry declares ``rotation_deg`` r ∈ {90, 180, 270} shows the sheet turned
+counter-clockwise by r as seen from the sensor. It is turned back exactly (``np.rot90``), then
+registered to the first pass at sub-pixel accuracy with an affine map of five parameters:
+translation (2), a small rotation, and one scale per axis (a scanner carriage can be off by about
+0.5 % along the scan; after the turn-back that is either image axis). Its light direction, given in
+the scanner frame, becomes ``Pass.sheet_direction`` = R_z(−r)·s in the sheet frame, so that a
+one-lamp scanner with the sheet turned four times yields four non-coplanar lights: N-light
+photometric stereo (paper §4.2, generalised).
+
+Different passes are lit from different directions, so their shading differs; registration uses
+features shading does not move: the gradient magnitude of the *logarithm* of the image, in which an
+albedo edge (the sheet's edges on the darker platen lid, printed fiducials, the print itself) is a
+step of the same size under every light, while smooth shading gives small gradients. A phase
+correlation of these feature maps gives the start (translation, whole pixels plus a parabolic
+sub-pixel peak); a robust (soft-L1) Gauss–Newton refinement of the five parameters
+(``scipy.optimize.least_squares``) on the strongest feature pixels finishes it.
+
+Coordinates are array (row, col) pixels. The map from a reference pixel p to the moving image is
+``p' = c + A·(p − c) + t`` with c the image centre and A = R(θ)·diag(s_row, s_col).
+"""
+from dataclasses import dataclass, replace
+
+import numpy as np
+from scipy import ndimage, optimize
+
+from .errors import RegistrationError
+from .photometric_stereo import grey
+from .session import Light
+
+#: Gaussian blur (px) of the log image before its gradient: sets the capture range of the refinement.
+FEATURE_BLUR_PX = 1.0
+#: at most this many feature pixels enter the refinement (the strongest ones).
+MAX_SAMPLES = 200_000
+#: bounds of the refinement: shift from the phase-correlation start (px), angle (°), scale error
+MAX_SHIFT_PX = 4.0
+MAX_ANGLE_DEG = 2.0
+MAX_SCALE_ERROR = 0.03
+#: feature pixels weaker than this fraction of the strongest are left out (shading, not edges).
+EDGE_FRACTION = 0.3
+
+
+@dataclass(frozen=True)
+class Affine:
+    """``p' = c + A·(p − c) + t`` in (row, col) pixels, A = R(θ)·diag(scale_row, scale_col)."""
+
+    shift_row: float = 0.0
+    shift_col: float = 0.0
+    angle_deg: float = 0.0
+    scale_row: float = 1.0
+    scale_col: float = 1.0
+
+    @property
+    def params(self):
+        return np.array([self.shift_row, self.shift_col, self.angle_deg, self.scale_row, self.scale_col])
+
+    def matrix(self):
+        a = np.radians(self.angle_deg)
+        rot = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+        return rot @ np.diag([self.scale_row, self.scale_col])
+
+    def apply(self, points, centre):
+        """Moving-image coordinates (…, 2) of reference pixels ``points`` (…, 2) (row, col)."""
+        c = np.asarray(centre, dtype=np.float64)
+        return c + (np.asarray(points, np.float64) - c) @ self.matrix().T + [self.shift_row, self.shift_col]
+
+    def as_dict(self):
+        return {"shift_row_px": round(self.shift_row, 4), "shift_col_px": round(self.shift_col, 4),
+                "angle_deg": round(self.angle_deg, 5), "scale_row": round(self.scale_row, 6),
+                "scale_col": round(self.scale_col, 6)}
+
+
+def unrotate(image, rotation_deg):
+    """Turn a pass scanned with the sheet rotated by ``rotation_deg`` (counter-clockwise, 0/90/180/270)
+    back into the sheet's orientation: exact ``np.rot90`` on the first two axes."""
+    if rotation_deg % 90:
+        raise RegistrationError(f"rotation {rotation_deg}° is not a multiple of 90°; give 0, 90, 180 or 270")
+    return np.rot90(image, -(rotation_deg // 90) % 4, axes=(0, 1))
+
+
+def rotate_direction(direction, rotation_deg):
+    """R_z(rotation_deg)·s: a sheet-frame vector seen in the frame turned by ``rotation_deg`` (exact for 90° steps)."""
+    a = np.radians(rotation_deg)
+    c, s = np.cos(a), np.sin(a)
+    if rotation_deg % 90 == 0:
+        c, s = round(c), round(s)
+    d = np.asarray(direction, dtype=np.float64)
+    return np.stack([c * d[..., 0] - s * d[..., 1], s * d[..., 0] + c * d[..., 1], d[..., 2]], axis=-1)
+
+
+def features(image, valid=None, blur_px=FEATURE_BLUR_PX):
+    """Shading-invariant feature map (H, W) float32: |∇ G_blur * log(grey)|, 0 at invalid pixels.
+
+    In the log domain an albedo step has the same height under every light, so the sheet's edges,
+    fiducials and print register across lights; smooth shading gives weak gradients.
+    """
+    g = grey(image) if image.ndim == 3 else np.asarray(image, np.float32)
+    positive = g[g > 0]
+    eps = max(float(np.percentile(positive, 1)) * 0.5 if positive.size else 1e-3, 1e-4)
+    log = np.log(np.maximum(g, eps)).astype(np.float32)
+    if valid is not None and not valid.all():
+        log = np.where(valid, log, float(np.median(log[valid])) if valid.any() else 0.0)
+    smooth = ndimage.gaussian_filter(log, blur_px)
+    mag = np.hypot(ndimage.sobel(smooth, 0), ndimage.sobel(smooth, 1)).astype(np.float32) / 8.0
+    if valid is not None and not valid.all():
+        mag[ndimage.binary_dilation(~valid, iterations=int(np.ceil(3 * blur_px)) + 1)] = 0.0
+    return mag
+
+
+def phase_correlation(reference, moving, whitening=0.5):
+    """Shift (row, col) with moving(p + shift) ≈ reference(p), whole pixels plus a parabolic sub-pixel
+    peak, from the cross-power spectrum divided by its modulus to the power ``whitening`` (1: pure
+    phase correlation; 0.5 keeps it robust to the shading features that differ between lights).
+
+    No window: feature maps vanish on the flat platen lid at the border, and a window would weight
+    down the sheet's edges, which are the features that register (measured: a Hann window sent the
+    180° pass of a 152 px session 47 px off; without it every pass starts within 1 px).
+    """
+    h, w = reference.shape
+    fa = np.fft.rfft2(reference - reference.mean())
+    fb = np.fft.rfft2(moving - moving.mean())
+    cross = fb * np.conj(fa)
+    corr = np.fft.irfft2(cross / np.maximum(np.abs(cross), 1e-12) ** whitening, s=(h, w))
+    peak = np.unravel_index(int(np.argmax(corr)), corr.shape)
+    shift = []
+    for axis, size in enumerate((h, w)):
+        i = peak[axis]
+        idx = [peak[0], peak[1]]
+        values = []
+        for d in (-1, 0, 1):
+            idx[axis] = (i + d) % size
+            values.append(corr[tuple(idx)])
+        denom = values[0] - 2 * values[1] + values[2]
+        frac = 0.5 * (values[0] - values[2]) / denom if denom < 0 else 0.0
+        s = i + float(np.clip(frac, -0.5, 0.5))
+        shift.append(s - size if s > size / 2 else s)
+    return np.array(shift)
+
+
+@dataclass
+class Registration:
+    """Result of :func:`register`: the affine map, its residuals and standard errors."""
+
+    affine: Affine
+    rms_residual: float            # RMS of the feature difference after the fit (feature units)
+    rms_residual_start: float      # the same at the phase-correlation start
+    displacement_se_px: float      # standard error of the displacement at the image corners, px
+    residual_shift_px: float       # |shift| left between the warped features and the reference (check by phase correlation), px
+    samples: int
+
+    def as_dict(self):
+        return {**self.affine.as_dict(), "rms_feature_residual": round(self.rms_residual, 6),
+                "rms_feature_residual_start": round(self.rms_residual_start, 6),
+                "displacement_se_px": round(self.displacement_se_px, 4),
+                "residual_shift_px": round(self.residual_shift_px, 4), "samples": self.samples}
+
+
+def register(reference, moving, reference_valid=None, moving_valid=None, max_samples=MAX_SAMPLES):
+    """Affine registration of ``moving`` onto ``reference`` (both already in the sheet's orientation).
+
+    reference, moving: (H, W[, C]) calibrated images (any lights); *_valid: (H, W) bool.
+    Returns a :class:`Registration` whose ``affine`` maps reference pixels into ``moving``.
+    Raises RegistrationError when the images hold no features to register on.
+    """
+    fr = features(reference, reference_valid)
+    fm = features(moving, moving_valid)
+    if fr.shape != fm.shape:  # a turned pass of a non-square sheet: pad/crop to the reference for the start
+        pad = np.zeros_like(fr)
+        hh, ww = min(fr.shape[0], fm.shape[0]), min(fr.shape[1], fm.shape[1])
+        pad[:hh, :ww] = fm[:hh, :ww]
+        fm_start = pad
+    else:
+        fm_start = fm
+    strength = fr.ravel()
+    if not np.isfinite(strength).all() or strength.max() <= 0:
+        raise RegistrationError("the reference pass has no edges or marks to register on (a blank image); "
+                                "scan the sheet with some of the platen lid around it, or add printed fiducials")
+    shift = phase_correlation(fr, fm_start)
+    centre = (np.array(fr.shape) - 1) / 2.0
+    # strongest feature pixels of the reference (and their neighbourhood, for the slopes)
+    count = min(max_samples, fr.size)
+    threshold = np.partition(strength, fr.size - count)[fr.size - count] if count < fr.size else 0.0
+    threshold = max(threshold, EDGE_FRACTION * float(strength.max()))
+    mask = ndimage.binary_dilation(fr >= threshold, iterations=2)
+    rows, cols = np.nonzero(mask)
+    if rows.size > max_samples:
+        pick = np.random.default_rng(0).choice(rows.size, max_samples, replace=False)
+        rows, cols = rows[pick], cols[pick]
+    points = np.stack([rows, cols], axis=1).astype(np.float64)
+    target = fr[rows, cols].astype(np.float64)
+    scale = float(np.sqrt(np.mean(target**2))) or 1.0
+
+    def residual(x):
+        a = Affine(*x)
+        p = a.apply(points, centre)
+        return (ndimage.map_coordinates(fm, p.T, order=1, mode="constant", cval=0.0) - target) / scale
+
+    x0 = np.array([shift[0], shift[1], 0.0, 1.0, 1.0])
+    start = residual(x0)
+    # bounded to what the model is for: placement within a few pixels of the start, a small turn, a
+    # carriage scale error of a few per cent (unbounded, shading features pulled a 24 px sheet to scale 0.32)
+    lower = [x0[0] - MAX_SHIFT_PX, x0[1] - MAX_SHIFT_PX, -MAX_ANGLE_DEG, 1 - MAX_SCALE_ERROR, 1 - MAX_SCALE_ERROR]
+    upper = [x0[0] + MAX_SHIFT_PX, x0[1] + MAX_SHIFT_PX, MAX_ANGLE_DEG, 1 + MAX_SCALE_ERROR, 1 + MAX_SCALE_ERROR]
+    fit = optimize.least_squares(residual, x0, loss="soft_l1", f_scale=0.5, x_scale=[1, 1, 0.1, 1e-3, 1e-3],
+                                 diff_step=[1e-3, 1e-3, 1e-3, 1e-5, 1e-5], max_nfev=200, bounds=(lower, upper))
+    affine = Affine(*fit.x)
+    r = fit.fun
+    dof = max(r.size - 5, 1)
+    try:
+        cov = np.linalg.inv(fit.jac.T @ fit.jac) * float(r @ r) / dof
+    except np.linalg.LinAlgError:
+        cov = np.full((5, 5), np.inf)
+    # displacement standard error at the corners: J_p · cov · J_pᵀ
+    se = 0.0
+    for corner in ([0, 0], [0, fr.shape[1] - 1], [fr.shape[0] - 1, 0], [fr.shape[0] - 1, fr.shape[1] - 1]):
+        jp = np.zeros((2, 5))
+        eps = np.array([1e-3, 1e-3, 1e-3, 1e-6, 1e-6])
+        for i in range(5):
+            d = np.zeros(5)
+            d[i] = eps[i]
+            jp[:, i] = (Affine(*(fit.x + d)).apply(corner, centre) - Affine(*fit.x).apply(corner, centre)) / eps[i]
+        se = max(se, float(np.sqrt(max(np.trace(jp @ cov @ jp.T), 0.0))))
+    warped = warp(fm, affine, fr.shape)
+    left = phase_correlation(fr, warped)
+    return Registration(affine, float(np.sqrt(np.mean(r**2))) * scale, float(np.sqrt(np.mean(start**2))) * scale,
+                        se, float(np.hypot(*left)), int(points.shape[0]))
+
+
+def warp(image, affine, shape, order=1, cval=0.0):
+    """``image`` resampled onto the reference grid of ``shape`` (H, W): out(p) = image(A·p) (bilinear)."""
+    h, w = shape[:2]
+    centre = (np.array([h, w]) - 1) / 2.0
+    rr, cc = np.mgrid[0:h, 0:w].astype(np.float64)
+    p = affine.apply(np.stack([rr, cc], axis=-1), centre)
+    coords = [p[..., 0], p[..., 1]]
+    if image.ndim == 2:
+        return ndimage.map_coordinates(image, coords, order=order, mode="constant", cval=cval).astype(np.float32)
+    return np.stack([ndimage.map_coordinates(image[..., c], coords, order=order, mode="constant", cval=cval)
+                     for c in range(image.shape[2])], axis=-1).astype(np.float32)
+
+
+def warp_valid(valid, affine, shape):
+    """Validity of the warped pixels: every pixel of the bilinear footprint valid and inside the image."""
+    v = warp(valid.astype(np.float32), affine, shape, order=1, cval=0.0)
+    return v > 1 - 1e-4
+
+
+class RegisteredPass:
+    """A pass turned back and warped onto the first pass's grid; ``read(rows)`` like a PassReader."""
+
+    def __init__(self, values, clipped):
+        self._values, self._clipped = values, clipped
+
+    def read(self, rows=slice(None)):
+        return self._values[rows], self._clipped[rows]
+
+
+def sheet_frame_session(session):
+    """The session with every pass's light in the sheet frame (``Pass.sheet_direction``) and
+    rotation 0: what the estimators see once the rotated passes are turned back and registered."""
+    passes = tuple(replace(p, light=Light(_readonly(p.sheet_direction), p.light.intensity, p.light.name),
+                           rotation=0) if p.rotation else p for p in session.passes)
+    return replace(session, passes=passes)
+
+
+def _readonly(a):
+    a = np.array(a, dtype=np.float64)
+    a.setflags(write=False)
+    return a
+
+
+def register_passes(session, readers, reference=None):
+    """Turn back and register every rotated pass of ``session`` onto the reference pass.
+
+    session: as loaded (lights in the scanner frame); readers: {pass index: PassReader}.
+    ``reference``: the pass to register to (default: the first unrotated pass, else the first).
+    Returns (readers with RegisteredPass objects for the rotated passes, report dict per pass file).
+    """
+    rotated = [p for p in session.passes if p.rotation]
+    if not rotated:
+        return readers, {}
+    if reference is None:
+        reference = next((p for p in session.passes if not p.rotation), session.passes[0])
+    ref_values, ref_clipped = readers[reference.index].read(slice(None))
+    ref_values, ref_clipped = unrotate(ref_values, reference.rotation), unrotate(ref_clipped, reference.rotation)
+    shape = ref_values.shape[:2]
+    out = dict(readers)
+    report = {}
+    for p in session.passes:
+        if p.rotation == 0 and p is not reference and reference.rotation == 0:
+            continue
+        if p is reference:
+            if p.rotation:
+                out[p.index] = RegisteredPass(np.ascontiguousarray(ref_values), np.ascontiguousarray(ref_clipped))
+            continue
+        values, clipped = readers[p.index].read(slice(None))
+        values, clipped = unrotate(values, p.rotation), unrotate(clipped, p.rotation)
+        reg = register(ref_values, values, ~ref_clipped, ~clipped)
+        warped = warp(values, reg.affine, shape)
+        valid = warp_valid(~clipped, reg.affine, shape)
+        out[p.index] = RegisteredPass(warped, ~valid)
+        report[p.file.name] = {"rotation_deg": p.rotation, "reference": reference.file.name, **reg.as_dict()}
+    return out, report

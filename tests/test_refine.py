@@ -1,0 +1,68 @@
+"""Joint refinement: normals and albedo refitted with the specular lobe in the model."""
+import numpy as np
+import pytest
+
+from glossscan_core.geometry import angular_error_deg
+from glossscan_core.imageio import read_exr
+from glossscan_core.photometric_stereo import least_squares
+from glossscan_core.pipeline import reconstruct
+from glossscan_core.refine import lobe_visible, refine_pixels
+from glossscan_core.synthetic import geometry_lights, simulate_scan, synthetic_sheet, write_synthetic_session
+
+
+def test_refinement_recovers_normals_from_noise_free_model_data():
+    """Three 45° lamps plus the reflector, σ 0.15: photometric stereo is biased by the highlights."""
+    sheet = synthetic_sheet("bumps", (64, 64), 300, sigma=0.15, k=0.3, seed=5)
+    lights = np.array([d for _, d, _ in geometry_lights("three-light")])
+    images = np.stack([i.astype(np.float32) / 65535 / 0.5
+                       for i in simulate_scan(sheet, lights, 16, read_noise=0.0, shot_noise=0.0)])
+    ps = least_squares(images[:3], lights[:3])
+    before = angular_error_deg(ps.normal, sheet.normal)
+    assert before.mean() > 2.0                      # measured 4.4°: the bias to remove
+    select = lobe_visible(ps.normal, lights[:3], sheet.sigma, sheet.k) | ((ps.normal @ lights[:3].T) < 0.05).any(-1)
+    res = refine_pixels(images[:, select], lights, np.ones((4, int(select.sum())), bool), ps.normal[select],
+                        sheet.sigma[select], sheet.k[select])
+    after = angular_error_deg(res.normal, sheet.normal[select])
+    # measured: mean 0.0005°, max 0.003° (16-bit quantisation only)
+    assert after.mean() < 0.01 and after.max() < 0.05
+    np.testing.assert_allclose(res.albedo, sheet.albedo[select], atol=0.01)
+    assert res.cost_end < res.cost_start and res.change_deg[0] > res.change_deg[-1]
+
+
+@pytest.fixture(scope="module")
+def glossy_session(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("glossy") / "session"
+    sheet = synthetic_sheet("bumps", (96, 96), 300, sigma=0.15, k=0.3, seed=0)
+    write_synthetic_session(sheet, folder, "three-light", 8, seed=0)
+    return folder, sheet
+
+
+def test_joint_refinement_removes_the_highlight_bias(glossy_session, tmp_path):
+    folder, sheet = glossy_session
+    plain = reconstruct(folder, tmp_path / "plain", joint_refinement=False)
+    refined = reconstruct(folder, tmp_path / "refined")
+    err_plain = angular_error_deg(read_exr(tmp_path / "plain" / "normal.exr")[0], sheet.normal)
+    err = angular_error_deg(read_exr(tmp_path / "refined" / "normal.exr")[0], sheet.normal)
+    assert plain["joint_refinement"]["applied"] is False
+    # measured 8 bit with noise: 3.66° mean / 15.5° max before, 0.28° / 1.6° after
+    assert err_plain.mean() > 2.5
+    assert err.mean() < 0.6 and err.max() < 4.0
+    jr = refined["joint_refinement"]
+    assert jr["applied"] and jr["converged"]
+    start, end = jr["regions"][0]["per_iteration"]      # σ, k with the sample's normals: the search's start, the fit
+    assert start["mean_change_deg"] > 1.0 and end["iterations"] < 40
+    per_lm_iteration = jr["pixels"]["mean_change_per_iteration_deg"]  # then every pixel of the image
+    assert per_lm_iteration[0] > 1.0 and per_lm_iteration[-1] < 0.01
+    assert jr["pixels"]["rms_residual_after"] < jr["pixels"]["rms_residual_before"]
+    # σ and k of the refined fit: measured 0.1498, 0.3000 (the plain fit: 0.1704, 0.2865)
+    region = refined["regions"][0]
+    assert abs(region["sigma"] / 0.15 - 1) < 0.05 and abs(region["k"] / 0.3 - 1) < 0.05
+
+
+def test_flat_sheet_stays_flat(tmp_path):
+    sheet = synthetic_sheet("flat", (64, 64), 300, sigma=0.2, k=0.2)
+    folder = write_synthetic_session(sheet, tmp_path / "session", "three-light", 8, seed=1)
+    report = reconstruct(folder, tmp_path / "maps")
+    err = angular_error_deg(read_exr(tmp_path / "maps" / "normal.exr")[0], sheet.normal)
+    assert report["joint_refinement"]["applied"]
+    assert err.mean() < 0.6 and err.max() < 2.5      # measured 0.36° / 1.17° (8-bit noise)

@@ -1,0 +1,174 @@
+"""Two-lamp photometric stereo (paper §4.1) on simulated scanner passes (forward model, 8 bit + noise)."""
+import json
+
+import numpy as np
+import pytest
+from scipy.ndimage import gaussian_filter
+
+from glossscan_core.errors import GlossScanError, TooFewPassesError
+from glossscan_core.geometry import angular_error_deg, direction_from_angles, unit
+from glossscan_core.pipeline import choose_method, reconstruct
+from glossscan_core.session import load_session
+from glossscan_core.synthetic import (gaussian_sheet, geometry_lights, simulate_scan, synthetic_sheet,
+                                      write_synthetic_session)
+from glossscan_core.two_lamp import (AlbedoVariesError, TwoLampError, multiple_root_normal, multiple_root_residual,
+                                     remove_lamp_lobes, two_lamp)
+
+SIZE = (128, 128)
+
+
+def scan(sheet, lights, bits=8, seed=0):
+    top = (1 << bits) - 1
+    return np.stack([im.astype(np.float32) / top / 0.5 for im in simulate_scan(sheet, lights, bits, seed=seed)])
+
+
+def scanner_passes(kind, seed=0):
+    sheet = synthetic_sheet(kind, SIZE, 300, seed=seed)
+    lights = [d for _, d, _ in geometry_lights("two-lamp")]
+    return sheet, scan(sheet, lights, seed=seed), lights
+
+
+def test_equations_1_and_2_of_section_4_1():
+    """Eq. (1) residual is (n·m)², eq. (2) the unit normal of a double root, for any lamp pair in y–z."""
+    rng = np.random.default_rng(0)
+    s1, s2 = direction_from_angles(45, -90), direction_from_angles(30, 90)
+    n = unit(rng.normal(size=(200, 3)) * [0.3, 0.5, 0.2] + [0, 0, 1])
+    rho = 0.6
+    x1, x2 = rho * n @ s1, rho * n @ s2
+    assert np.allclose(multiple_root_residual(x1, x2, s1, s2, rho), n[:, 0] ** 2, atol=1e-12)
+    n[:, 0] = 0.0
+    n = unit(n)
+    assert np.allclose(multiple_root_normal(rho * n @ s1, rho * n @ s2, s1, s2), n, atol=1e-12)
+
+
+@pytest.mark.parametrize("kind, mean_max, max_max", [
+    ("flat", 0.6, 3.0),      # measured 0.35° / 1.35°
+    ("bump", 2.0, 11.0),     # measured 1.51° / 8.56°
+    ("bumps", 2.2, 60.0),    # measured 1.62° / 52.8° (one steep flank in attached shadow of a lamp)
+])
+def test_two_lamp_on_scanner_passes(kind, mean_max, max_max):
+    sheet, x, lights = scanner_passes(kind)
+    res = two_lamp(x[:2], lights[:2], sheet.albedo.mean(axis=(0, 1)), specular=x[2], specular_light=lights[2])
+    err = angular_error_deg(res.normal, sheet.normal)
+    assert err.mean() < mean_max and err.max() < max_max
+    assert res.report["refined"] and res.report["inconsistent_fraction"] < 0.01
+    assert np.abs(res.albedo - sheet.albedo).mean() < 0.03
+    if kind != "flat":
+        # the sign of n_x: wrong on a whole component would give errors of twice the slope
+        steep = np.abs(sheet.normal[..., 0]) > 0.2
+        # measured 1.000 (bump), 0.988 (bumps)
+        assert np.mean(np.sign(res.normal[..., 0][steep]) == np.sign(sheet.normal[..., 0][steep])) > 0.97
+
+
+def test_refinement_and_sign_resolution_beat_the_closed_form():
+    sheet, x, lights = scanner_passes("bump")
+    albedo = sheet.albedo.mean(axis=(0, 1))
+    raw = angular_error_deg(two_lamp(x[:2], lights[:2], albedo, refine=False).normal, sheet.normal)
+    refined = angular_error_deg(two_lamp(x[:2], lights[:2], albedo).normal, sheet.normal)
+    assert refined.mean() < 0.85 * raw.mean()     # measured 2.01° → 1.51°
+
+
+def test_non_symmetric_lamp_pair():
+    sheet = synthetic_sheet("bump", SIZE, 300)
+    lights = [direction_from_angles(45, -90), direction_from_angles(60, 90)]
+    x = scan(sheet, lights, bits=16)
+    res = two_lamp(x, lights, sheet.albedo.mean(axis=(0, 1)))
+    err = angular_error_deg(res.normal, sheet.normal)
+    assert err.mean() < 2.7                       # measured 2.13°
+
+
+def test_varying_albedo_is_detected():
+    """Albedo varying from pixel to pixel (±25 %) with one albedo given: ill-posed, said so."""
+    sheet = synthetic_sheet("bump", SIZE, 300, seed=2)
+    tex = gaussian_filter(np.random.default_rng(3).standard_normal(SIZE), 3)
+    sheet.albedo = (sheet.albedo * np.clip(1 + 0.25 * tex / tex.std(), 0.4, 1.6)[..., None]).astype(np.float32)
+    lights = [d for _, d, _ in geometry_lights("two-lamp")]
+    x = scan(sheet, lights)
+    with pytest.raises(AlbedoVariesError, match="varies from pixel to pixel"):   # measured 36.6 % inconsistent
+        two_lamp(x[:2], lights[:2], np.median(sheet.albedo.reshape(-1, 3), axis=0))
+    # with the true per-pixel albedo the same passes are well posed
+    res = two_lamp(x[:2], lights[:2], sheet.albedo)
+    assert angular_error_deg(res.normal, sheet.normal).mean() < 2.3      # measured 1.72°
+
+
+def test_pipeline_refuses_varying_albedo(tmp_path):
+    sheet = synthetic_sheet("bump", SIZE, 300, seed=2)
+    tex = gaussian_filter(np.random.default_rng(3).standard_normal(SIZE), 3)
+    sheet.albedo = (sheet.albedo * np.clip(1 + 0.25 * tex / tex.std(), 0.4, 1.6)[..., None]).astype(np.float32)
+    write_synthetic_session(sheet, tmp_path / "s", "two-lamp", 8)
+    with pytest.raises(AlbedoVariesError, match="rotate-and-rescan"):   # per-region albedo: measured 27 %
+        reconstruct(tmp_path / "s", tmp_path / "out")
+    assert not (tmp_path / "out").exists()
+
+
+def test_lamp_lobes_come_off_before_the_solve():
+    """The study's glossy sheet (σ 0.2, k 0.3): the 45° passes carry ≈ 10 % lobe even where flat."""
+    sheet = gaussian_sheet((96, 96), 300, 2.0, 0.5, sigma=0.2, k=0.3)
+    lights = [d for _, d, _ in geometry_lights("two-lamp")]
+    x = scan(sheet, lights)
+    lobes = remove_lamp_lobes(x[:2], lights[:2], x[2], lights[2])
+    assert abs(lobes.sigma[0] / 0.2 - 1) < 0.05 and abs(lobes.k[0] / 0.3 - 1) < 0.05   # measured 0.2009, 0.3050
+    assert lobes.report["lobe_at_up"] > 0.05                                          # measured 0.108
+    assert np.abs(lobes.albedo[0] - sheet.albedo[0, 0]).max() < 0.02
+    res = two_lamp(lobes.images, lights[:2], lobes.albedo[0])
+    err = angular_error_deg(res.normal, sheet.normal)
+    assert err.mean() < 0.9 and err.max() < 4.0                                       # measured 0.55° / 2.12°
+    with pytest.raises(TwoLampError, match="lamps' plane"):
+        remove_lamp_lobes(x[:2], lights[:2], x[2], direction_from_angles(85, 0))
+
+
+def test_albedo_scaled_by_integrability_on_a_sheet_wide_bump():
+    """No flat part (a 2 mm bump on a 5.4 mm sheet): the histogram peak misses ρ, the curl finds it."""
+    sheet = gaussian_sheet((64, 64), 300, 4.0, 0.4, sigma=0.2, k=0.3)
+    lights = [d for _, d, _ in geometry_lights("two-lamp")]
+    x = scan(sheet, lights, seed=5)
+    lobes = remove_lamp_lobes(x[:2], lights[:2], x[2], lights[2])
+    fixed = two_lamp(lobes.images, lights[:2], lobes.albedo[0], specular=x[2], specular_light=lights[2],
+                     albedo_factors=())
+    scanned = two_lamp(lobes.images, lights[:2], lobes.albedo[0], specular=x[2], specular_light=lights[2])
+    assert scanned.report["albedo_factor"] != 1.0                                      # measured 0.98
+    err_fixed = angular_error_deg(fixed.normal, sheet.normal)
+    err = angular_error_deg(scanned.normal, sheet.normal)
+    assert err.mean() < 3.0 and err.max() < 7.0 and err.mean() < 0.5 * err_fixed.mean()  # measured 2.22°/4.54° vs 8.5°
+
+
+def test_bad_lamps_are_refused():
+    s = direction_from_angles(45, -90)
+    with pytest.raises(TwoLampError, match="parallel"):
+        two_lamp(np.ones((2, 8, 8, 1), np.float32), [s, s], 0.5)
+    with pytest.raises(TwoLampError, match="not coplanar"):
+        three = [direction_from_angles(45, a) for a in (-90, 30, 150)]
+        two_lamp(np.ones((3, 8, 8, 1), np.float32), three, 0.5)
+
+
+def test_reconstruct_two_lamp_print(tmp_path):
+    """Two materials: per-region histogram-peak albedo (§3.1) makes the two-lamp problem well posed."""
+    sheet = synthetic_sheet("print", SIZE, 300, seed=1)
+    write_synthetic_session(sheet, tmp_path / "s", "two-lamp", 8, seed=1)
+    report = reconstruct(tmp_path / "s", tmp_path / "out")
+    assert report["method"] == "ps2" and "two-lamp" in report["method_reason"]
+    saved = json.loads((tmp_path / "out" / "report.json").read_text())
+    assert saved["method_reason"] == report["method_reason"]
+    from glossscan_core.imageio import read_exr
+    err = angular_error_deg(read_exr(tmp_path / "out" / "normal.exr")[0], sheet.normal)
+    assert err.mean() < 1.6                        # measured 1.15°
+    assert len(report["regions"]) == 2
+
+
+def test_choose_method(tmp_path):
+    sheet = synthetic_sheet("flat", (16, 16), 300)
+    sessions = {g: load_session(write_synthetic_session(sheet, tmp_path / g, g, 8)) for g in
+                ("one-lamp", "two-lamp", "three-light")}
+    assert choose_method(sessions["three-light"])[0] == "psn"
+    method, reason = choose_method(sessions["two-lamp"])
+    assert method == "ps2" and "coplanar" in reason
+    method, reason = choose_method(sessions["one-lamp"])
+    assert method == "sfs" and "shape from shading" in reason
+    assert choose_method(sessions["three-light"], "ps2")[0] == "ps2"
+    assert choose_method(sessions["two-lamp"], "sfs")[0] == "sfs"
+    with pytest.raises(TooFewPassesError, match="coplanar|needs 3"):
+        choose_method(sessions["two-lamp"], "psn")
+    with pytest.raises(TooFewPassesError, match="ps2: the session has 1 diffuse pass, two-lamp"):
+        choose_method(sessions["one-lamp"], "ps2")
+    with pytest.raises(GlossScanError, match="unknown method"):
+        choose_method(sessions["one-lamp"], "magic")
