@@ -4,11 +4,20 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: setup run test bench-diligent bench-speed clean
+.PHONY: setup system-deps run test bench-diligent bench-speed simulate validate extension fit-principled clean
 
-setup: $(STAMP)
+setup: system-deps $(STAMP)
 
-$(STAMP): requirements.txt pyproject.toml
+# Debian packages (issue 6): SANE's scanimage/libsane (+ headers for python-sane), libusb for
+# pyusb, QEMU, a static busybox and udev for the lamp controller's VM test (tests/qemu/). Idempotent
+# and quiet: apt runs only when one is missing.
+SYSTEM_PKGS := sane-utils libsane1 libsane-dev libusb-1.0-0 python3-dev gcc qemu-system-x86 busybox-static udev
+system-deps:
+	@dpkg -s $(SYSTEM_PKGS) >/dev/null 2>&1 || \
+	  { apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends \
+	    $(SYSTEM_PKGS) >/dev/null; }
+
+$(STAMP): requirements.txt pyproject.toml | system-deps
 	@$(PYTHON) -c 'import ensurepip, venv' 2>/dev/null || \
 	  (apt-get update -qq && apt-get install -y -qq python3-venv)
 	$(PYTHON) -m venv $(VENV)
@@ -28,6 +37,22 @@ bench-diligent: setup
 
 bench-speed: setup
 	$(BIN)/python benchmarks/speed.py
+
+# The paper's §5 simulation study (issue 3): out/simulation/report.md and its figures.
+simulate: setup
+	$(BIN)/glossscan simulate --out out/simulation --seed 0 --force
+
+# Cycles validation suite (issue 5): six sheets × four scanner geometries, report in out/validate/
+validate: setup
+	$(BIN)/python render_scripts/validate.py --out out/validate
+
+# Blender extension (issue 4): per-platform zips with bundled wheels in dist/, validated
+extension: setup
+	$(BIN)/python tools/build_extension.py --out dist
+
+# re-fit the σ, k → Principled BSDF constants of glossscan_core/microfacet.py in Cycles
+fit-principled: setup
+	$(BIN)/python render_scripts/fit_principled_mapping.py
 
 clean:
 	rm -rf $(VENV) out

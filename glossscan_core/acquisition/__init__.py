@@ -1,0 +1,36 @@
+"""Acquisition: every source of scans behind one interface, and sessions that never lose a pass.
+
+Backends (:class:`Backend`: devices, capabilities, scan → 16-bit image + dpi + metadata):
+
+- ``simulated`` (default): the core forward renderer, or the add-on's Cycles simulator;
+- ``sane``: any SANE scanner, through python-sane's ``arr_scan()`` or the ``scanimage`` program;
+- ``folder``: scans made with any software, imported one file per pass (:mod:`.folder`).
+
+Lights: the scanner's own lamp, a USB lamp controller (:mod:`.lamps`) or manual lamps and
+sheet turns (:mod:`.manual`). The session runner (:mod:`.runner`) carries out a
+:class:`ScanPlan` (:mod:`.plan`) with an append-only journal and resumes after any crash.
+"""
+
+from ..errors import ScanPlanError
+from .base import Backend, Capabilities, DeviceInfo, Light, ScanResult, ScanSettings
+from .plan import ScanPlan, Step, load_plan, plan_from_geometry
+from .runner import Lights, SessionProgress, resume_session, run_session, session_state
+
+__all__ = ["Backend", "Capabilities", "DeviceInfo", "Light", "ScanResult", "ScanSettings", "ScanPlan", "Step",
+           "load_plan", "plan_from_geometry", "Lights", "SessionProgress", "run_session", "resume_session",
+           "session_state", "make_backend", "BACKENDS"]
+
+BACKENDS = ("simulated", "sane")
+
+
+def make_backend(config: dict) -> Backend:
+    """A backend from its :meth:`Backend.config` dict ({"backend": name, ...options})."""
+    options = {k: v for k, v in config.items() if k != "backend"}
+    name = config.get("backend", "simulated")
+    if name == "simulated":
+        from .simulated import SimulatedBackend
+        return SimulatedBackend(**options)
+    if name == "sane":
+        from .sane import SaneBackend
+        return SaneBackend(**options)
+    raise ScanPlanError(f"unknown acquisition backend {name!r}; choose one of {', '.join(BACKENDS)}")

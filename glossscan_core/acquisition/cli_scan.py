@@ -1,0 +1,225 @@
+"""``glossscan scan ...``: run, resume, inspect and import acquisition sessions from the terminal."""
+
+from __future__ import annotations
+
+import json
+import signal
+import sys
+import threading
+from pathlib import Path
+
+from ..errors import ScanPlanError
+
+__all__ = ["add_scan_parser"]
+
+
+def _area(text: str):
+    try:
+        parts = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        parts = ()
+    if len(parts) != 4:
+        raise ScanPlanError(f"--area {text!r} must be LEFT,TOP,WIDTH,HEIGHT in millimetres, e.g. 0,0,100,80")
+    return parts
+
+
+def _backend(args):
+    from . import make_backend
+    if args.backend == "simulated":
+        return make_backend({"backend": "simulated", "kind": args.kind, "size_px": [args.size, args.size],
+                             "seed": args.seed, "seconds_per_pass": args.seconds_per_pass})
+    config = {"backend": args.backend, "engine": args.engine}
+    if args.device:
+        config["device"] = args.device
+    if args.sane_config:
+        config["config_dir"] = str(Path(args.sane_config).resolve())
+    return make_backend(config)
+
+
+def _lights(args, backend):
+    from .manual import ManualLights, cli_prompt
+    from .runner import Lights
+    if args.lamps == "manual":
+        return ManualLights(cli_prompt)
+    if args.lamps == "usb":
+        from .lamps import LampController, ControllerLights
+        return ControllerLights(LampController.open(vid=args.lamp_vid, pid=args.lamp_pid))
+    return Lights()
+
+
+def _printer(quiet):
+    if quiet:
+        return None
+    last = [None]
+
+    def show(p):
+        key = (p.step, p.kind)
+        end = "\n" if key != last[0] and last[0] is not None else ""
+        last[0] = key
+        sys.stderr.write(f"{end}\r  {p}    ")
+        sys.stderr.flush()
+    return show
+
+
+def _with_cancel(fn):
+    """Run fn(cancel) with Ctrl-C setting the cancel event (the session stays resumable)."""
+    cancel = threading.Event()
+    previous = signal.getsignal(signal.SIGINT)
+
+    def on_sigint(signum, frame):
+        cancel.set()
+    try:
+        signal.signal(signal.SIGINT, on_sigint)
+    except ValueError:  # not the main thread
+        pass
+    try:
+        return fn(cancel)
+    finally:
+        try:
+            signal.signal(signal.SIGINT, previous)
+        except ValueError:
+            pass
+        sys.stderr.write("\n")
+
+
+def cmd_scan_run(args):
+    from .manual import cli_prompt
+    from .plan import load_plan, plan_from_geometry
+    from .runner import run_session
+    backend = _backend(args)
+    if args.plan:
+        plan = load_plan(args.plan)
+    else:
+        plan = plan_from_geometry(args.geometry, args.dpi, args.bit_depth, device=args.device or "",
+                                  area_mm=_area(args.area) if args.area else None, rotations=args.rotations,
+                                  dark=not args.no_dark, white=not args.no_white, drift=not args.no_drift,
+                                  white_reflectance=args.white_reflectance)
+    if args.print_plan:
+        print(json.dumps(plan.to_json(), indent=2))
+        return 0
+    prompt = None if args.yes else cli_prompt
+    lights = _lights(args, backend)
+    out = _with_cancel(lambda cancel: run_session(args.out, plan, backend, lights, prompt,
+                                                  _printer(args.quiet), cancel))
+    print(f"session written: {out} ({len(plan.steps())} scans); reconstruct it with "
+          f"`glossscan reconstruct {out} --out MAPS`")
+    return 0
+
+
+def cmd_scan_resume(args):
+    from .manual import cli_prompt
+    from .runner import resume_session, session_state
+    state = session_state(args.session)
+    if state["complete"]:
+        print(f"{args.session} is complete: nothing to resume")
+        return 0
+    print(f"resuming {args.session}: {len(state['done'])} scan(s) done, {len(state['pending'])} to go",
+          file=sys.stderr)
+    prompt = None if args.yes else cli_prompt
+    lights = _lights(args, None)
+    out = _with_cancel(lambda cancel: resume_session(args.session, None, lights, prompt, _printer(args.quiet), cancel))
+    print(f"session written: {out}")
+    return 0
+
+
+def cmd_scan_status(args):
+    from .runner import session_state
+    state = session_state(args.session)
+    steps = {s.index: s for s in state["plan"].steps()}
+    print(f"{args.session}: backend {state['backend'].get('backend')}, {len(steps)} scans, "
+          f"{len(state['done'])} done, {len(state['pending'])} pending, "
+          f"{'complete' if state['complete'] else 'not complete (glossscan scan resume)'}")
+    for i in state["pending"]:
+        s = steps[i]
+        print(f"  pending: step {i + 1} {s.kind} {s.file} ({state['plan'].lights[s.light].name})")
+    return 0
+
+
+def cmd_scan_devices(args):
+    backend = _backend(args)
+    for d in backend.devices():
+        print(f"{d.name}\t{d.vendor} {d.model} ({d.kind})")
+        if args.capabilities:
+            c = backend.capabilities(d.name)
+            print(f"  dpi {c.describe_dpi()}; bit depths {', '.join(map(str, c.bit_depths))}; modes "
+                  f"{', '.join(c.modes)}; area {c.area_mm[0]:g} × {c.area_mm[1]:g} mm; "
+                  f"lamp-off-scan {'yes' if c.lamp_off_scan else 'no'}")
+    return 0
+
+
+def cmd_scan_import(args):
+    from .folder import import_folder
+    out = import_folder(args.source, args.out, sidecar=args.sidecar, pattern=args.pattern, dpi=args.dpi,
+                        elevation=args.elevation, azimuth=args.azimuth, white_reflectance=args.white_reflectance)
+    print(f"imported into {out}")
+    return 0
+
+
+def add_scan_parser(sub) -> None:
+    """Add ``scan`` (with run, resume, status, devices, import) to the glossscan subparsers."""
+    from ..synthetic import GEOMETRIES, SHEET_KINDS
+    from . import BACKENDS
+    scan = sub.add_parser("scan", help="acquire a session: scanner, lamp controller, folder import, simulator")
+    ssub = scan.add_subparsers(dest="scan_command", required=True)
+
+    def backend_options(p):
+        p.add_argument("--backend", default="simulated", choices=BACKENDS)
+        p.add_argument("--device", default="", help="device name (e.g. a SANE name from `glossscan scan devices`)")
+        p.add_argument("--kind", default="print", choices=SHEET_KINDS, help="simulated sheet")
+        p.add_argument("--size", type=int, default=128, help="simulated sheet size, pixels")
+        p.add_argument("--seed", type=int, default=0, help="simulated sheet and noise seed")
+        p.add_argument("--seconds-per-pass", type=float, default=0.0, help="simulated scan duration, seconds")
+        p.add_argument("--engine", default="auto", choices=("auto", "scanimage", "python-sane"),
+                       help="SANE: python-sane's arr_scan() or the scanimage program (auto: python-sane if installed)")
+        p.add_argument("--sane-config", help="SANE: config folder (SANE_CONFIG_DIR), e.g. "
+                       "glossscan_core/acquisition/sane-config for SANE's test device")
+
+    def lamp_options(p):
+        p.add_argument("--lamps", default="none", choices=("none", "usb", "manual"),
+                       help="how external lamps are switched: not at all, the USB lamp controller, or by hand")
+        p.add_argument("--lamp-vid", type=lambda v: int(v, 0), default=0x1209, help="lamp controller USB vendor id")
+        p.add_argument("--lamp-pid", type=lambda v: int(v, 0), default=0x6C67, help="lamp controller USB product id")
+        p.add_argument("--yes", action="store_true", help="do not ask to place the sheet/white reference")
+        p.add_argument("--quiet", action="store_true")
+
+    p = ssub.add_parser("run", help="start a session and scan its plan")
+    p.add_argument("--out", required=True, help="new session folder")
+    backend_options(p)
+    lamp_options(p)
+    p.add_argument("--plan", help="scan plan JSON (else --geometry and the options below)")
+    p.add_argument("--geometry", default="three-light", choices=list(GEOMETRIES))
+    p.add_argument("--rotations", action="store_true", help="rotate-and-rescan under the scanner lamp (0/90/180/270°)")
+    p.add_argument("--dpi", type=float, default=300.0)
+    p.add_argument("--bit-depth", type=int, default=16, choices=(8, 16))
+    p.add_argument("--area", help="LEFT,TOP,WIDTH,HEIGHT on the platen, millimetres")
+    p.add_argument("--white-reflectance", type=float, default=1.0)
+    p.add_argument("--no-dark", action="store_true")
+    p.add_argument("--no-white", action="store_true")
+    p.add_argument("--no-drift", action="store_true")
+    p.add_argument("--print-plan", action="store_true", help="print the plan as JSON and stop")
+    p.set_defaults(func=cmd_scan_run)
+
+    p = ssub.add_parser("resume", help="go on with an interrupted session")
+    p.add_argument("session")
+    lamp_options(p)
+    p.set_defaults(func=cmd_scan_resume)
+
+    p = ssub.add_parser("status", help="which scans of a session are done and which are pending")
+    p.add_argument("session")
+    p.set_defaults(func=cmd_scan_status)
+
+    p = ssub.add_parser("devices", help="list the devices of a backend")
+    backend_options(p)
+    p.add_argument("--capabilities", action="store_true", help="also print what each device can do")
+    p.set_defaults(func=cmd_scan_devices)
+
+    p = ssub.add_parser("import", help="import scans made with other software (one file per pass)")
+    p.add_argument("source", help="folder of scans")
+    p.add_argument("--out", required=True, help="new session folder")
+    p.add_argument("--sidecar", help="JSON describing the passes (session.json format, paths relative to it)")
+    p.add_argument("--pattern", help="file name pattern, e.g. 'scan_e{elevation}_a{azimuth}_{kind}.tif'")
+    p.add_argument("--dpi", type=float)
+    p.add_argument("--elevation", type=float, help="light elevation for every file, degrees")
+    p.add_argument("--azimuth", type=float, help="light azimuth for every file, degrees")
+    p.add_argument("--white-reflectance", type=float)
+    p.set_defaults(func=cmd_scan_import)

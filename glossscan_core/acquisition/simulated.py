@@ -1,0 +1,132 @@
+"""The simulated scanner, the default backend: a synthetic sheet rendered under each plan light.
+
+Outside Blender the renderer is the core's forward model (:func:`glossscan_core.synthetic.simulate_scan`:
+Lambert + the simplified Torrance–Sparrow lobe of paper §3.3, read and shot noise, 8/16-bit
+quantisation). Inside Blender the add-on passes its Cycles simulator
+(``blender_addon.simulator.render_session``) as ``renderer``: any callable
+
+    renderer(target, light, size_px, dpi) -> (H, W, 3) float32
+
+returning linear values in DESIGN §3 units (a Lambertian of albedo ρ reads ρ·max(0, n·s)) for
+``target`` "sheet", "white" (a Lambertian white of reflectance 1) or "dark" (every lamp off).
+The backend then exposes, adds noise and quantises (``synthetic.quantise``, the noise of
+``simulate_scan``'s defaults) as the forward model does, so both
+renderers give sessions of the same kind.
+
+A sheet turned by ``light.rotation`` degrees (counter-clockwise as seen from the sensor) on the
+platen is rendered under the light as its own frame sees it, R_z(−rotation)·s, then turned in
+the image with ``np.rot90`` (as ``synthetic.simulate_rotated_pass`` does): the file shows the
+sheet turned, ``light.direction`` stays in the scanner frame (session.json ``rotation_deg``).
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+import zlib
+from typing import Callable
+
+import numpy as np
+
+from ..registration import rotate_direction
+from ..synthetic import SHEET_KINDS, SheetMaps, quantise, simulate_scan, synthetic_sheet
+from .base import Backend, Capabilities, DeviceInfo, Light, ScanProgress, ScanResult, ScanSettings, check_cancel
+
+__all__ = ["SimulatedBackend", "Renderer"]
+
+Renderer = Callable[[str, Light, tuple, float], np.ndarray]
+_BAND_ROWS = 32  # rows rendered between progress reports and cancel checks
+
+
+class SimulatedBackend(Backend):
+    """A virtual flat-bed scanner that renders a synthetic sheet.
+
+    kind, size_px, seed, sigma, k : the synthetic sheet (:func:`synthetic_sheet`); size_px is
+        (height, width) in pixels when the scan settings give no area.
+    exposure : scale of a pass (its light intensity in the session), < 1 leaves highlight headroom.
+    seconds_per_pass : wall time a pass takes, spread over its bands (a real scan takes time;
+        the kill -9 test relies on it).
+    renderer : see the module docstring; None uses the core forward model.
+    """
+
+    name = "simulated"
+
+    def __init__(self, kind: str = "print", size_px=(128, 128), seed: int = 0, sigma: float = 0.1,
+                 k: float = 0.2, exposure: float = 0.5, seconds_per_pass: float = 0.0,
+                 renderer: Renderer | None = None):
+        if kind not in SHEET_KINDS:
+            raise ValueError(f"unknown sheet kind {kind!r}; choose one of {', '.join(SHEET_KINDS)}")
+        self.kind, self.size_px, self.seed = kind, (int(size_px[0]), int(size_px[1])), int(seed)
+        self.sigma, self.k, self.exposure = float(sigma), float(k), float(exposure)
+        self.seconds_per_pass, self.renderer = float(seconds_per_pass), renderer
+        self._maps: dict = {}
+
+    def config(self) -> dict:
+        return {"backend": self.name, "kind": self.kind, "size_px": list(self.size_px), "seed": self.seed,
+                "sigma": self.sigma, "k": self.k, "exposure": self.exposure,
+                "seconds_per_pass": self.seconds_per_pass}
+
+    def devices(self) -> list[DeviceInfo]:
+        return [DeviceInfo("simulated:0", "GlossScan", "forward-model flat-bed", "virtual")]
+
+    def capabilities(self, device: str = "") -> Capabilities:
+        return Capabilities(None, (1.0, 4800.0, 0.0), (8, 16), ("Color", "Gray"), (216.0, 297.0), lamp_off_scan=True)
+
+    def _size(self, settings: ScanSettings) -> tuple[int, int]:
+        if settings.area_mm is None:
+            return self.size_px
+        _, _, w_mm, h_mm = settings.area_mm
+        return max(1, round(h_mm / 25.4 * settings.dpi)), max(1, round(w_mm / 25.4 * settings.dpi))
+
+    def _sheet(self, size, dpi, target) -> SheetMaps:
+        key = (size, float(dpi), target)
+        if key not in self._maps:
+            maps = synthetic_sheet(self.kind, size, dpi, self.sigma, self.k, self.seed)
+            if target != "sheet":  # a matte white reference, or nothing at all for a dark frame
+                h, w = size
+                normal = np.zeros((h, w, 3), np.float32)
+                normal[..., 2] = 1.0
+                zero = np.zeros((h, w), np.float32)
+                albedo = np.full((h, w, 3), 1.0 if target == "white" else 0.0, np.float32)
+                maps = SheetMaps(albedo, normal, zero, zero + self.sigma, zero, float(dpi))
+            self._maps[key] = maps
+        return self._maps[key]
+
+    def scan(self, settings: ScanSettings, light: Light, target: str = "sheet",
+             progress: ScanProgress | None = None, cancel: threading.Event | None = None,
+             label: str = "") -> ScanResult:
+        h, w = self._size(settings)
+        # Noise is a pure function of the plan step (label, light, target): a resumed session equals an
+        # uninterrupted one, byte for byte.
+        seed = zlib.crc32(repr((self.seed, label, light.name, light.direction, light.rotation, target,
+                                settings.dpi, settings.bit_depth)).encode())
+        # light.direction is in the scanner frame; the turned sheet sees it as R_z(−rotation)·s.
+        direction = rotate_direction(np.asarray(light.direction, np.float64), -light.rotation)
+        bands = range(0, h, _BAND_ROWS)
+        pause = self.seconds_per_pass / max(1, len(bands))
+        out = np.empty((h, w, 3), np.uint16 if settings.bit_depth == 16 else np.uint8)
+        if self.renderer is not None:
+            check_cancel(cancel)
+            values = np.asarray(self.renderer(target, light, (h, w), settings.dpi), np.float32)
+        for i, a in enumerate(bands):
+            check_cancel(cancel)
+            b = min(a + _BAND_ROWS, h)
+            if self.renderer is None:
+                m = self._sheet((h, w), settings.dpi, target)
+                band = SheetMaps(m.albedo[a:b], m.normal[a:b], m.height[a:b], m.sigma[a:b], m.k[a:b], m.dpi)
+                out[a:b] = simulate_scan(band, [direction], settings.bit_depth, self.exposure, seed=seed + i)[0]
+            else:
+                out[a:b] = quantise(self.exposure * values[a:b], settings.bit_depth, 3e-4, 2e-5, np.random.default_rng(seed + i))
+            if pause:
+                time.sleep(pause)
+            if progress is not None:
+                progress(b, h)
+        if light.rotation % 360:
+            out = np.ascontiguousarray(np.rot90(out, (light.rotation // 90) % 4, axes=(0, 1)))
+        if not settings.colour:
+            out = np.round(out.astype(np.float32) @ np.array([0.2126, 0.7152, 0.0722], np.float32)
+                           ).astype(out.dtype)[..., None]
+        meta = {"backend": self.name, "sheet": self.kind, "seed": self.seed, "exposure": self.exposure,
+                "renderer": "forward model" if self.renderer is None else getattr(self.renderer, "__name__", "custom")}
+        return ScanResult(out, float(settings.dpi), meta)
+
