@@ -1,0 +1,18 @@
+"""GlossScan for Blender: scan a flat sheet, reconstruct its maps, build a relightable material.
+
+This module only registers; preferences, scene properties, operators and the interface live
+in their own modules (DESIGN.md §6).
+"""
+from . import operators, preferences, properties, ui
+
+_MODULES = (preferences, properties, operators, ui)
+
+
+def register():
+    for module in _MODULES:
+        module.register()
+
+
+def unregister():
+    for module in reversed(_MODULES):
+        module.unregister()

@@ -1,0 +1,98 @@
+"""Acquisition backends behind the Scan operator: one function, :func:`scan`, dispatches.
+
+SIMULATED (default): the Cycles simulated scanner (``blender_addon.simulator.render_session``)
+when that module is present, otherwise the core's forward model
+(:func:`glossscan_core.synthetic.write_synthetic_session`). FORWARD_MODEL: always the latter.
+SANE: a real scanner through ``glossscan_core.acquisition`` (SANE backend, scan plan of the
+chosen geometry, the journaled session runner); external lamps through the USB lamp controller
+when the preferences name one, else switched by hand when the interface can ask.
+"""
+import importlib.util
+from pathlib import Path
+
+BACKEND_ITEMS = [
+    ("SIMULATED", "Simulated Scanner", "Render a synthetic sheet (Cycles when available, else the forward model)"),
+    ("FORWARD_MODEL", "Forward Model", "The core's Lambert + Torrance–Sparrow simulator (fast, no Cycles)"),
+    ("SANE", "SANE Scanner", "A real flat-bed scanner through SANE (and the lamp controller, if any)"),
+]
+#: backends whose work holds no bpy data and may run in a worker thread.
+THREAD_SAFE = ("FORWARD_MODEL", "SANE")
+
+
+class BackendError(Exception):
+    """The chosen backend cannot scan (the message says what to do)."""
+
+
+def cycles_simulator():
+    """The Cycles simulator module, or None when it is not part of this build."""
+    if importlib.util.find_spec(f"{__package__}.simulator") is None:
+        return None
+    return importlib.import_module(f"{__package__}.simulator")
+
+
+def resolve(backend):
+    """The backend that actually runs: SIMULATED without the Cycles simulator is FORWARD_MODEL."""
+    if backend == "SIMULATED" and cycles_simulator() is None:
+        return "FORWARD_MODEL"
+    return backend
+
+
+def _lamps(lamp_controller, prompt):
+    from glossscan_core.acquisition.runner import Lights
+    if lamp_controller:
+        if importlib.util.find_spec("glossscan_core.acquisition.lamps") is None:
+            raise BackendError("the USB lamp controller support is not in this build of glossscan_core; "
+                               "clear 'Lamp Controller' in the preferences to switch the lamps by hand")
+        from glossscan_core.acquisition.lamps import ControllerLights, LampController
+        try:
+            vid, pid = (int(v, 16) for v in lamp_controller.split(":"))
+        except ValueError as exc:
+            raise BackendError(f"lamp controller {lamp_controller!r} must be VID:PID in hex, e.g. 1209:6c67") from exc
+        return ControllerLights(LampController.open(vid=vid, pid=pid))
+    if prompt is not None:
+        from glossscan_core.acquisition.manual import ManualLights
+        return ManualLights(prompt)
+    return Lights()
+
+
+def scan(backend, out_dir, *, sheet="print", geometry="three-light", size=128, dpi=150.0, samples=16,
+         bit_depth=16, seed=0, device="", sane_config_dir="", lamp_controller="", rotations=False,
+         dark_frames=True, prompt=None,
+         progress=None, cancel=None):
+    """Scan into the new session folder ``out_dir``; returns (folder, what scanned it).
+
+    ``prompt(message)`` asks the user to place the sheet or switch a lamp (real scanners only;
+    None: nobody to ask, go on); ``progress(text)``; ``cancel``: a threading.Event. SANE only:
+    ``rotations`` plans rotate-and-rescan under the scanner's lamp, ``dark_frames`` asks for
+    lamp-off dark frames (needs a scanner with a lamp-off option).
+    """
+    out_dir = Path(out_dir)
+    if out_dir.exists() and any(out_dir.iterdir()):
+        raise BackendError(f"{out_dir} exists and is not empty: choose a new session folder")
+    backend = resolve(backend)
+    if backend == "SIMULATED":
+        cycles_simulator().render_session(out_dir, sheet=sheet, geometry=geometry, size=size, dpi=dpi,
+                                          samples=samples, bit_depth=bit_depth, seed=seed)
+        return out_dir, "Cycles simulated scanner"
+    if backend == "FORWARD_MODEL":
+        from glossscan_core.synthetic import synthetic_sheet, write_synthetic_session
+        maps = synthetic_sheet(sheet, (size, size), dpi, seed=seed)
+        write_synthetic_session(maps, out_dir, geometry, bit_depth, seed=seed)
+        return out_dir, "forward-model simulator"
+    if backend == "SANE":
+        if importlib.util.find_spec("glossscan_core.acquisition.sane") is None:
+            raise BackendError("the SANE backend is not in this build of glossscan_core: scan with other "
+                               "software and use Import Session, or choose the simulated scanner")
+        from glossscan_core.acquisition import make_backend, plan_from_geometry, run_session
+        config = {"backend": "sane", "device": device}
+        if sane_config_dir:
+            config["config_dir"] = sane_config_dir
+        scanner = make_backend(config)
+        plan = plan_from_geometry(geometry, dpi, bit_depth, device=device, rotations=rotations, dark=dark_frames)
+        def report(p):
+            lines = f", {p.lines}/{p.lines_total} lines" if p.lines_total else ""
+            progress(f"scan {p.step}/{p.steps}: {p.kind}, {p.light}{lines}", (p.step - 1) / max(p.steps, 1))
+        run_session(out_dir, plan, scanner, _lamps(lamp_controller, prompt), prompt,
+                    report if progress is not None else None, cancel)
+        return out_dir, f"SANE scanner {device or '(default device)'}"
+    raise BackendError(f"unknown scanner backend {backend!r}")

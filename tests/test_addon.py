@@ -1,0 +1,427 @@
+"""The Blender extension, installed from its built zip into a temporary BLENDER_USER_RESOURCES.
+
+One Blender process per module (this file run as a script, ``python -S``, with only what
+Blender itself ships on sys.path — bpy, numpy, requests, zstandard — so that scipy, OpenEXR,
+colour, glossscan_core… can only come from the extension's bundled wheels). It installs the
+linux-x64 zip with ``bpy.ops.extensions.package_install_files``, runs scan → reconstruct →
+build material → relight → glTF export → disable/enable through the installed add-on, and
+writes what it measured to JSON; the tests below assert on that.
+"""
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+SITE = Path(sys.prefix) / "lib" / f"python{sys.version_info.major}.{sys.version_info.minor}" / "site-packages"
+#: what Blender's own Python ships besides the standard library (and bpy itself).
+BLENDER_SHIPS = ("bpy", "numpy", "numpy.libs", "requests", "urllib3", "idna", "certifi",
+                 "charset_normalizer", "zstandard")
+MODULE = "bl_ext.user_default.glossscan"
+SIZE, DPI = 96, 150.0
+
+# ---------------------------------------------------------------------------------------------
+# Blender side (run as a script)
+
+def _graph(material):
+    nodes = material.node_tree.nodes
+    bsdf = next(n for n in nodes if n.type == "BSDF_PRINCIPLED")
+    return {"links": [(link.from_node.name, link.from_socket.name, link.to_node.name, link.to_socket.name)
+                      for link in material.node_tree.links],
+            "colorspaces": {n.name: n.image.colorspace_settings.name for n in nodes if n.type == "TEX_IMAGE"},
+            "image_files": {n.name: Path(n.image.filepath).name for n in nodes if n.type == "TEX_IMAGE"},
+            "normal_map_space": next(n.space for n in nodes if n.type == "NORMAL_MAP"),
+            "distribution": bsdf.distribution}
+
+
+def _counts(bpy):
+    return {kind: len(getattr(bpy.data, kind)) for kind in ("objects", "meshes", "materials", "images")}
+
+
+def _cycles_vs_core(bpy, scene, obj, maps_dir, work, closest):
+    """Cycles renders of ``obj`` (the only sheet rendered) against glossscan_core.reflectance.render."""
+    import numpy as np
+    from glossscan_core.geometry import direction_from_angles
+    from glossscan_core.imageio import read_exr
+    from glossscan_core.reflectance import render, torrance_sparrow
+    from glossscan_core.relight import load_maps
+    albedo, normal, sigma, k = load_maps(maps_dir)
+    for other in scene.objects:
+        if "glossscan_maps" in other:
+            other.hide_render = other != obj
+    bpy.context.view_layer.objects.active = obj
+    if closest:       # one texel per pixel: no texture filtering across region edges
+        for node in obj.active_material.node_tree.nodes:
+            if node.type == "TEX_IMAGE":
+                node.interpolation = "Closest"
+    props = scene.glossscan
+    out = {}
+    for elevation, azimuth in ((45.0, -90.0), (85.0, -90.0), (60.0, 30.0)):
+        props.environment_strength = 0.0
+        props.sun_strength = np.pi
+        props.light_elevation, props.light_azimuth = elevation, azimuth
+        props.preview_path = str(work / f"relit_{obj.name}_{elevation:g}_{azimuth:g}.exr")
+        r = bpy.ops.glossscan.relight_preview(render=False, resolution=SIZE, samples=32)
+        assert r == {"FINISHED"}, r
+        scene.cycles.pixel_filter_type = "BOX"
+        scene.cycles.filter_width = 1.0
+        scene.render.image_settings.file_format = "OPEN_EXR"
+        scene.render.image_settings.color_depth = "32"
+        scene.render.filepath = props.preview_path
+        bpy.ops.render.render(write_still=True)
+        cycles = read_exr(props.preview_path)[0][..., :3]
+        core = render(albedo, normal, direction_from_angles(elevation, azimuth), sigma, k)
+        diff = cycles - core
+        highlight = torrance_sparrow(normal, direction_from_angles(elevation, azimuth), sigma, k) > 0.05
+        out[f"{elevation:g},{azimuth:g}"] = {"rel_mae": float(np.abs(diff).mean() / core.mean()),
+                                            "highlight_px": int(highlight.sum()),
+                                            "highlight_rel_mae": float(np.abs(diff[highlight]).mean()
+                                                                       / core[highlight].mean())
+                                            if highlight.any() else 0.0,
+                                            "rel_mean_diff": float(diff.mean() / core.mean()),
+                                            "p95_abs": float(np.percentile(np.abs(diff), 95))}
+    for other in scene.objects:
+        other.hide_render = False
+    return out
+
+
+def _failing(op, **kw):
+    """An operator expected to fail: Blender raises its self.report ERROR as a RuntimeError."""
+    try:
+        return {"result": sorted(op(**kw)), "error": ""}
+    except RuntimeError as exc:
+        return {"result": ["CANCELLED"], "error": str(exc)}
+
+
+def _classes(bpy):
+    return sorted(name for name in dir(bpy.types) if name.startswith("GLOSSSCAN_"))
+
+
+def blender_side(ships, zip_path, work, result_path):
+    sys.path.insert(0, ships)
+    import bpy
+    import addon_utils
+
+    work = Path(work)
+    work.mkdir(parents=True)
+    res = {}
+    res["install"] = sorted(bpy.ops.extensions.package_install_files(
+        filepath=zip_path, repo="user_default", enable_on_install=True))
+    res["enabled"] = MODULE in bpy.context.preferences.addons
+    import colour  # noqa: F401
+    import glossscan_core
+    import imagecodecs
+    import jsonschema
+    import libusb_package
+    import numpy
+    import OpenEXR
+    import scipy
+    import tifffile
+    import usb
+    res["modules"] = {m.__name__: m.__file__ for m in (glossscan_core, scipy, OpenEXR, colour, usb, libusb_package,
+                                                       imagecodecs, tifffile, jsonschema, numpy)}
+
+    bpy.ops.wm.read_homefile(use_empty=True)
+    scene = bpy.context.scene
+    props = scene.glossscan
+    props.size_px, props.dpi, props.samples, props.seed = SIZE, DPI, 8, 1
+    e2e = res["e2e"] = {}
+    e2e["scan"] = sorted(bpy.ops.glossscan.scan(directory=str(work / "session")))
+    e2e["scanned_by"] = props.status
+    props.session_dir = ""
+    e2e["import"] = sorted(bpy.ops.glossscan.import_session(directory=str(work / "session")))
+    e2e["import_summary"] = props.session_summary
+    e2e["import_wrong"] = _failing(bpy.ops.glossscan.import_session, directory=str(work))
+    e2e["reconstruct"] = sorted(bpy.ops.glossscan.reconstruct(directory=str(work / "maps")))
+    e2e["report_method"] = json.loads(props.last_report)["method"]
+
+    e2e["build"] = sorted(bpy.ops.glossscan.build_material())
+    obj = next(o for o in bpy.data.objects if "glossscan_maps" in o)
+    e2e["dimensions_mm"] = [obj.dimensions.x * 1000.0, obj.dimensions.y * 1000.0]
+    material = obj.active_material
+    e2e["graph"] = _graph(material)
+    e2e["counts_after_build"] = _counts(bpy)
+    e2e["nodes_after_build"] = len(material.node_tree.nodes)
+    bpy.ops.glossscan.build_material()
+    e2e["counts_after_rebuild"] = _counts(bpy)
+    e2e["nodes_after_rebuild"] = len(bpy.data.materials[material.name].node_tree.nodes)
+    # the undo stack needs a window: in the bpy module ed.undo's poll fails, so record the
+    # operators' undo flags and whether undo could run here at all
+    e2e["undo"] = {"flags": {op: sorted(getattr(bpy.types, f"GLOSSSCAN_OT_{op}").bl_options)
+                             for op in ("build_material", "relight_preview", "scan", "reconstruct")},
+                   "undo_poll_headless": bpy.ops.ed.undo.poll()}
+    # the real-scanner seam: SANE's own test device through the installed add-on. It has no
+    # lamp-off option, so the session runner refuses the plan before scanning: the add-on must
+    # report that to the user (the message comes from the device's real capabilities).
+    prefs = bpy.context.preferences.addons[MODULE].preferences
+    prefs.sane_device, prefs.sane_config_dir = "test:0", os.environ.get("GLOSSSCAN_SANE_CONFIG", "")
+    props.backend, props.rotations, props.dark_frames, props.dpi = "SANE", True, False, 25.0
+    e2e["sane"] = _failing(bpy.ops.glossscan.scan, directory=str(work / "sane_session"))
+    props.backend, props.dpi = "DEFAULT", DPI
+
+    # the worker behind the modal operator (the modal loop itself needs a window)
+    import importlib
+    jobs = importlib.import_module(f"{MODULE}.jobs")
+    job = jobs.ReconstructJob(work / "session", work / "maps_cancelled")
+    job.cancel()
+    job.start()
+    job.done.wait(60)
+    threaded = jobs.ReconstructJob(work / "session", work / "maps_thread").start()
+    while not threaded.done.wait(0.01):
+        pass
+    e2e["jobs"] = {"cancelled": job.cancelled, "cancelled_output_exists": (work / "maps_cancelled").exists(),
+                   "thread_fraction": threaded.fraction, "thread_error": repr(threaded.error),
+                   "thread_method": (threaded.report or {}).get("method"),
+                   "bad_session": repr(jobs.ReconstructJob(work / "nowhere", work / "maps_bad").run().error)}
+    scene.glossscan.session_dir = str(work / "nowhere")
+    e2e["reconstruct_without_session"] = _failing(bpy.ops.glossscan.reconstruct)
+    scene.glossscan.maps_dir = str(work / "session")          # a session folder is not a map set
+    e2e["build_from_wrong_folder"] = _failing(bpy.ops.glossscan.build_material)
+    scene.glossscan.maps_dir = str(work / "maps")
+
+    bpy.ops.glossscan.build_material()
+    obj = next(o for o in bpy.data.objects if "glossscan_maps" in o)
+    e2e["cycles_vs_core_reconstructed"] = _cycles_vs_core(bpy, bpy.context.scene, obj, work / "maps", work, False)
+    # the mapping itself, on known maps inside the fitted σ range: the true maps of a
+    # forward-model sheet, with the report.json (size_px, dpi) a map set carries
+    from glossscan_core.synthetic import synthetic_sheet, write_truth
+    truth = work / "truth_maps"
+    write_truth(synthetic_sheet("print", (SIZE, SIZE), DPI, sigma=0.1, k=0.2, seed=2), truth)
+    (truth / "report.json").write_text(json.dumps({"size_px": [SIZE, SIZE], "dpi": DPI}))
+    bpy.ops.glossscan.build_material(directory=str(truth), name="truth")
+    e2e["cycles_vs_core"] = _cycles_vs_core(bpy, bpy.context.scene, bpy.data.objects["truth"], truth, work, True)
+    bpy.data.objects.remove(bpy.data.objects["truth"])
+    bpy.context.scene.glossscan.maps_dir = str(work / "maps")
+
+    # the operator's own still: a PNG where the Relight panel says
+    props = bpy.context.scene.glossscan
+    props.environment_strength, props.preview_path = 0.2, str(work / "relit.png")
+    e2e["relight_render"] = sorted(bpy.ops.glossscan.relight_preview(render=True, resolution=32, samples=2))
+    e2e["relight_png"] = (work / "relit.png").is_file() and (work / "relit.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+    # moving the light (a property update) turns the sun without re-running the operator
+    props.light_elevation, props.light_azimuth = 30.0, 0.0
+    bpy.context.view_layer.update()
+    sun_z = bpy.data.objects["GlossScan Sun"].matrix_world.to_3x3().col[2]
+    e2e["sun_after_move"] = list(sun_z)
+
+    for o in bpy.data.objects:
+        o.select_set(o == obj)
+    gltf = work / "sheet.gltf"
+    bpy.ops.export_scene.gltf(filepath=str(gltf), export_format="GLTF_SEPARATE", use_selection=True)
+    doc = json.loads(gltf.read_text())
+    mat = doc["materials"][0]
+    pbr = mat.get("pbrMetallicRoughness", {})
+    res["gltf"] = {"baseColorTexture": "baseColorTexture" in pbr,
+                   "metallicRoughnessTexture": "metallicRoughnessTexture" in pbr,
+                   "normalTexture": "normalTexture" in mat, "images": len(doc.get("images", [])),
+                   "image_uris": [im.get("uri") for im in doc.get("images", [])]}
+
+    # packed images and displacement (another object, so the glTF above is unaffected)
+    props.pack_images, props.displacement = True, True
+    bpy.ops.glossscan.build_material(name="packed")
+    packed = bpy.data.objects["packed"]
+    pm = packed.active_material
+    res["packed"] = {"packed": sorted(n.name for n in pm.node_tree.nodes
+                                      if n.type == "TEX_IMAGE" and n.image.packed_file is not None),
+                     "displacement_method": pm.displacement_method,
+                     "links": _graph(pm)["links"], "modifiers": [m.type for m in packed.modifiers]}
+    props.pack_images, props.displacement = False, False
+
+    rr = res["reregister"] = {}
+    rr["before"] = {"classes": _classes(bpy), "scene_property": hasattr(bpy.types.Scene, "glossscan"),
+                    "enabled": MODULE in bpy.context.preferences.addons}
+    addon_utils.disable(MODULE, default_set=True, handle_error=None)
+    rr["after_disable"] = {"classes": _classes(bpy), "scene_property": hasattr(bpy.types.Scene, "glossscan"),
+                           "enabled": MODULE in bpy.context.preferences.addons}
+    addon_utils.enable(MODULE, default_set=True, handle_error=None)
+    rr["after_enable"] = {"classes": _classes(bpy), "scene_property": hasattr(bpy.types.Scene, "glossscan"),
+                          "enabled": MODULE in bpy.context.preferences.addons}
+    bpy.context.scene.glossscan.maps_dir = str(work / "maps")
+    rr["rebuilt_after_enable"] = sorted(bpy.ops.glossscan.build_material())
+    Path(result_path).write_text(json.dumps(res, indent=2))
+
+
+if __name__ == "__main__":
+    blender_side(*sys.argv[1:5])
+    raise SystemExit(0)
+
+# ---------------------------------------------------------------------------------------------
+# Tests (pytest side)
+
+import pytest  # noqa: E402
+
+pytestmark = pytest.mark.skipif(sys.platform != "linux" or not (SITE / "bpy").is_dir(),
+                                reason="needs the bpy module on linux-x64")
+
+
+@pytest.fixture(scope="module")
+def extension_zip():
+    """Build (wheels cached under build/wheels, git-ignored) and validate the linux-x64 zip."""
+    out = ROOT / "build" / "test-dist"
+    subprocess.run([sys.executable, ROOT / "tools" / "build_extension.py", "--platform", "linux-x64",
+                    "--out", out], check=True, cwd=ROOT)
+    zips = sorted(out.glob("glossscan-*-linux_x64.zip"))
+    assert len(zips) == 1
+    return zips[0]
+
+
+@pytest.fixture(scope="module")
+def blender(extension_zip, tmp_path_factory):
+    """Run the Blender side once; returns what it measured."""
+    tmp = tmp_path_factory.mktemp("addon")
+    ships = tmp / "blender_python"
+    ships.mkdir()
+    for name in BLENDER_SHIPS:
+        if (SITE / name).exists():
+            (ships / name).symlink_to(SITE / name)
+    env = {k: v for k, v in os.environ.items() if not k.startswith("PYTHON")}
+    env["BLENDER_USER_RESOURCES"] = str(tmp / "user_resources")        # before bpy is imported
+    env["GLOSSSCAN_SANE_CONFIG"] = str(ROOT / "glossscan_core" / "acquisition" / "sane-config")
+    result = tmp / "result.json"
+    proc = subprocess.run([sys.executable, "-S", __file__, str(ships), str(extension_zip), str(tmp / "work"),
+                           str(result)], env=env, capture_output=True, text=True, timeout=900)
+    if proc.returncode != 0 or not result.exists():
+        pytest.fail(f"Blender side failed ({proc.returncode}):\n{proc.stdout[-3000:]}\n{proc.stderr[-6000:]}")
+    data = json.loads(result.read_text())
+    data["user_resources"] = env["BLENDER_USER_RESOURCES"]
+    data["stderr"], data["stdout"] = proc.stderr, proc.stdout
+    return data
+
+
+def test_zip_validates_installs_enables_and_imports_bundled_wheels(blender):
+    assert blender["install"] == ["FINISHED"]
+    assert blender["enabled"]
+    site = Path(blender["user_resources"]) / "extensions" / ".local" / "lib"
+    for module in ("glossscan_core", "scipy", "OpenEXR", "colour", "usb", "libusb_package", "imagecodecs",
+                   "tifffile", "jsonschema"):
+        assert Path(blender["modules"][module]).is_relative_to(site), (module, blender["modules"][module])
+    assert not Path(blender["modules"]["numpy"]).is_relative_to(site)       # Blender's own numpy
+
+
+def test_scan_reconstruct_build_plane_of_true_size(blender):
+    e2e = blender["e2e"]
+    assert e2e["scan"] == ["FINISHED"] and e2e["reconstruct"] == ["FINISHED"] and e2e["build"] == ["FINISHED"]
+    expected = SIZE / DPI * 25.4
+    assert e2e["dimensions_mm"][0] == pytest.approx(expected, abs=0.1)
+    assert e2e["dimensions_mm"][1] == pytest.approx(expected, abs=0.1)
+    assert e2e["report_method"] == "psn"
+
+
+def test_import_session_lists_the_passes(blender):
+    e2e = blender["e2e"]
+    assert e2e["import"] == ["FINISHED"]
+    assert f"{SIZE}×{SIZE} px, {DPI:g} dpi" in e2e["import_summary"] and "pass_01" in e2e["import_summary"]
+    assert e2e["import_wrong"]["result"] == ["CANCELLED"] and "Not a usable session" in e2e["import_wrong"]["error"]
+
+
+def test_node_graph_links_and_colour_spaces(blender):
+    g = blender["e2e"]["graph"]
+    links = {tuple(link) for link in g["links"]}
+    expected = {("base_color", "Color", "Principled BSDF", "Base Color"),
+                ("normal", "Color", "Normal Map", "Color"),
+                ("Normal Map", "Normal", "Principled BSDF", "Normal"),
+                ("roughness", "Color", "Principled BSDF", "Roughness"),
+                ("specular", "Color", "Principled BSDF", "Specular IOR Level"),
+                ("Principled BSDF", "BSDF", "Material Output", "Surface")}
+    assert expected <= links
+    assert g["colorspaces"] == {"base_color": "Linear Rec.709", "normal": "Non-Color", "roughness": "Non-Color",
+                                "specular": "Non-Color", "height": "Non-Color"}
+    assert g["normal_map_space"] == "TANGENT"
+    assert g["distribution"] == "GGX"
+    assert all(name.endswith(".exr") for name in g["image_files"].values())
+
+
+def test_rebuild_is_idempotent_and_undo_restores(blender):
+    e2e = blender["e2e"]
+    assert e2e["counts_after_rebuild"] == e2e["counts_after_build"]
+    assert e2e["nodes_after_rebuild"] == e2e["nodes_after_build"]
+    # Undo itself cannot run headless (no window: ed.undo's poll fails in the bpy module); what is
+    # checked is that the operators that change the scene push an undo step.
+    flags = e2e["undo"]["flags"]
+    assert "UNDO" in flags["build_material"] and "UNDO" in flags["relight_preview"]
+    assert e2e["undo"]["undo_poll_headless"] is False
+
+
+def test_reconstruct_worker_cancels_and_failures_are_reported(blender):
+    j = blender["e2e"]["jobs"]
+    assert j["cancelled"] and not j["cancelled_output_exists"]
+    assert j["thread_fraction"] == 1.0 and j["thread_error"] == "None" and j["thread_method"] == "psn"
+    assert "SessionError" in j["bad_session"] or "not found" in j["bad_session"], j["bad_session"]
+    no_session = blender["e2e"]["reconstruct_without_session"]
+    assert no_session["result"] == ["CANCELLED"] and "scan or import one first" in no_session["error"]
+    wrong = blender["e2e"]["build_from_wrong_folder"]
+    assert wrong["result"] == ["CANCELLED"] and "report.json" in wrong["error"], wrong
+
+
+@pytest.mark.skipif(not (ROOT / "glossscan_core" / "acquisition" / "sane-config").is_dir()
+                    or not shutil.which("scanimage"), reason="needs sane-utils and the SANE test config")
+def test_sane_backend_is_wired_and_its_refusal_reported(blender):
+    sane = blender["e2e"]["sane"]
+    assert sane["result"] == ["CANCELLED"]
+    assert "Scan failed" in sane["error"] and "lamp-off" in sane["error"], sane
+
+
+def test_cycles_render_agrees_with_core_forward_renderer(blender):
+    # The σ, k → Principled mapping on the true maps of a print sheet (σ 0.06/0.1 rad, k 0.1/0.2),
+    # sun of strength π at three lights, 96² px, 32 samples, closest texel per pixel. Measured
+    # (2026-12-12): mean |Cycles − core| / mean core 0.0074–0.0101, mean difference +0.0015 to
+    # +0.0043 of the mean, 0.015–0.019 inside the highlights (lobe > 0.05). The unfitted
+    # derivation (a = 2σ, F0 = 16σ²k, no base-colour compensation) measures 0.013–0.014, mean
+    # difference −0.003 to −0.009, highlights 0.011–0.015 (better at the peak, worse in the tails).
+    for light, f in blender["e2e"]["cycles_vs_core"].items():
+        print(f"true maps, light {light}: " + ", ".join(f"{key} {v:.4g}" for key, v in f.items()))
+    for light, f in blender["e2e"]["cycles_vs_core"].items():
+        assert f["rel_mae"] < 0.015, (light, f)
+        assert abs(f["rel_mean_diff"]) < 0.007, (light, f)
+        if f["highlight_px"] > 50:
+            assert f["highlight_rel_mae"] < 0.03, (light, f)
+
+
+def test_cycles_render_of_reconstructed_maps(blender):
+    # The production material (linear texture filtering) on the maps reconstructed from the Cycles
+    # simulated scan. Measured 0.014–0.021 (mean difference up to +0.012 at 85°, where one region's
+    # σ 0.39 rad lies beyond the fitted range). Texture filtering adds to it at region edges: on
+    # the true maps above, linear filtering gives 0.029–0.031 overall, 0.012–0.015 away from edges.
+    for light, f in blender["e2e"]["cycles_vs_core_reconstructed"].items():
+        print(f"reconstructed maps, light {light}: " + ", ".join(f"{key} {v:.4g}" for key, v in f.items()))
+    for light, f in blender["e2e"]["cycles_vs_core_reconstructed"].items():
+        assert f["rel_mae"] < 0.04, (light, f)
+        assert abs(f["rel_mean_diff"]) < 0.02, (light, f)
+
+
+def test_relight_preview_renders_a_still(blender):
+    assert blender["e2e"]["relight_render"] == ["FINISHED"] and blender["e2e"]["relight_png"]
+
+
+def test_moving_the_light_turns_the_sun(blender):
+    import math
+    e, a = math.radians(30.0), 0.0
+    assert blender["e2e"]["sun_after_move"] == pytest.approx([math.cos(e) * math.cos(a), math.cos(e) * math.sin(a),
+                                                              math.sin(e)], abs=1e-5)
+
+
+def test_packed_images_and_displacement(blender):
+    p = blender["packed"]
+    assert p["packed"] == ["base_color", "height", "normal", "roughness", "specular"]
+    assert p["displacement_method"] == "BOTH" and p["modifiers"] == ["SUBSURF"]
+    links = {tuple(link) for link in p["links"]}
+    assert ("height", "Color", "Displacement", "Height") in links
+    assert ("Displacement", "Displacement", "Material Output", "Displacement") in links
+
+
+def test_gltf_export_holds_the_textures(blender):
+    g = blender["gltf"]
+    assert g["baseColorTexture"] and g["normalTexture"] and g["metallicRoughnessTexture"]
+    assert g["images"] >= 3
+
+
+def test_disable_enable_leaves_nothing(blender):
+    r = blender["reregister"]
+    assert r["after_disable"] == {"classes": [], "scene_property": False, "enabled": False}
+    assert r["after_enable"]["enabled"] and r["after_enable"]["scene_property"]
+    assert r["after_enable"]["classes"] == r["before"]["classes"]
+    assert r["rebuilt_after_enable"] == ["FINISHED"]
+    assert "Traceback" not in blender["stderr"], blender["stderr"][-3000:]
