@@ -57,7 +57,10 @@ def main():
     for stage, seconds in report["timings_s"].items():
         if stage != "total":
             print(f"| {stage} | {seconds:.2f} | {mpx / max(seconds, 1e-9):.1f} |")
-    print(f"| **total (in process)** | **{report['timings_s']['total']:.2f}** | {mpx / report['timings_s']['total']:.1f} |")
+    total = report["timings_s"]["total"]
+    core = total - report["timings_s"].get("joint_refinement", 0.0)
+    print(f"| **total without joint refinement** (issue 2's stages) | **{core:.2f}** | {mpx / core:.1f} |")
+    print(f"| **total (in process)** | **{total:.2f}** | {mpx / total:.1f} |")
     print(f"| wall incl. start-up | {wall:.2f} | |")
     print(f"\npeak resident memory: {peak_gb:.2f} GB")
 

@@ -32,6 +32,17 @@ def angles_from_direction(s):
     return float(np.degrees(np.arcsin(np.clip(s[2], -1, 1)))), float(np.degrees(np.arctan2(s[1], s[0])))
 
 
+def dot(vectors, v):
+    """vectors (..., 3) · v (3,) → (...), float32.
+
+    Written out instead of ``vectors @ v``: numpy hands that to BLAS one row at a time, and
+    BLAS's own threads then fight the band threads of :mod:`glossscan_core.parallel`
+    (measured: the specular residual of an A4 scan 3× slower on two threads than on one).
+    """
+    v = np.asarray(v, dtype=np.float32)
+    return vectors[..., 0] * v[0] + vectors[..., 1] * v[1] + vectors[..., 2] * v[2]
+
+
 def half_vector(light):
     """Unit half vector between the light direction(s) ``light`` (..., 3) and the viewer +z."""
     return unit(np.asarray(light, dtype=float) + VIEW)

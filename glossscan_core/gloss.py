@@ -145,7 +145,7 @@ def local_maps(specular, usable, alpha, cos_theta, labels, region_fits, noise_si
     hb, wb = -(-h // f), -(-w // f)
     n_regions = len(region_fits)
     band_rows = max(f, band_rows - band_rows % f)
-    sums = np.zeros((6, n_regions, hb, wb))
+    sums = [np.zeros((6, hb, wb)) for _ in range(n_regions)]   # per region, freed once filtered
     cols = np.arange(w) // f
 
     def gather(rows):  # the six sums of the cells of one band of rows (whole cell rows)
@@ -160,32 +160,44 @@ def local_maps(specular, usable, alpha, cos_theta, labels, region_fits, noise_si
         wgt = value * value
         size = n_regions * n_cells * wb
         for q, weights in enumerate((wgt, wgt * X, wgt * Y, wgt * X * X, wgt * X * Y, None)):
-            sums[q, :, first:first + n_cells] = np.bincount(cell, weights=weights, minlength=size).reshape(
-                n_regions, n_cells, wb)
+            counts = np.bincount(cell, weights=weights, minlength=size).reshape(n_regions, n_cells, wb)
+            for r in range(n_regions):
+                sums[r][q, first:first + n_cells] = counts[r]
 
     map_chunks(gather, h, band_rows)
     window_cells = max(1, int(round(window / f))) | 1
     cell_maps = np.zeros((n_regions, hb, wb, 3), np.float32)   # σ, k, confidence per cell
     for r, fit in enumerate(region_fits):
+        region_sums, sums[r] = sums[r], None
         if fit.matte:
             cell_maps[r] = (fit.sigma, fit.k, 0.0)
             continue
-        s0, sx, sy, sxx, sxy, count = (uniform_filter(q[r], window_cells, mode="constant") for q in sums)
+        # box-filtered means over the window, then eq. (5) by weighted least squares, in place
+        s0, mx, my, var_x, slope, count = (uniform_filter(q, window_cells, mode="constant") for q in region_sums)
+        del region_sums
         with np.errstate(divide="ignore", invalid="ignore"):
-            mx, my = sx / s0, sy / s0
-            var_x = sxx / s0 - mx * mx
-            slope = (sxy / s0 - mx * my) / var_x
-            intercept = my - slope * mx
+            mx /= s0
+            my /= s0
+            var_x /= s0
+            var_x -= mx * mx
+            slope /= s0
+            slope -= mx * my
+            slope /= var_x
+            intercept = my
+            intercept -= slope * mx
             # se(slope)² = noise² / (Σ I_s² · var_X); the filtered sums are means over the window.
-            se = noise_sigma / np.sqrt(s0 * window_cells**2 * var_x)
-            rel = 0.5 * se / slope
+            rel = s0
+            rel *= window_cells**2 * var_x
+            np.sqrt(rel, out=rel)
+            rel *= slope
+            rel = np.divide(0.5 * noise_sigma, rel, out=rel)
             ok = (count * window_cells**2 >= 8) & (var_x > 1e-10) & (slope > 0) & np.isfinite(rel)
+            del count, var_x, mx
             c = np.where(ok, 1.0 / (1.0 + (rel / 0.1) ** 2), 0.0)
-            s_loc = np.where(ok, 1.0 / np.sqrt(np.where(ok, slope, 1.0)), fit.sigma)
-            k_loc = np.where(ok, np.exp(np.where(ok, intercept, 0.0)), fit.k)
-        cell_maps[r, ..., 0] = c * s_loc + (1 - c) * fit.sigma
-        cell_maps[r, ..., 1] = c * k_loc + (1 - c) * fit.k
-        cell_maps[r, ..., 2] = c
+            cell_maps[r, ..., 0] = c * np.where(ok, 1.0 / np.sqrt(np.where(ok, slope, 1.0)), fit.sigma) \
+                + (1 - c) * fit.sigma
+            cell_maps[r, ..., 1] = c * np.where(ok, np.exp(np.where(ok, intercept, 0.0)), fit.k) + (1 - c) * fit.k
+            cell_maps[r, ..., 2] = c
     del sums
     out = np.empty((h, w, 3), np.float32)
     i0, i1, t = _taps(h, hb, f)

@@ -3,9 +3,13 @@
 numpy releases the GIL inside its large array loops, so splitting an image into bands and
 handing them to a small thread pool uses every core without copying data between processes.
 ``GLOSSSCAN_THREADS`` sets the number of threads (default: the cores this process may use).
+While the bands run, BLAS is held to one thread of its own (threadpoolctl): otherwise its threads
+and the band threads oversubscribe the cores (measured 3× slower on two cores).
 """
 import os
 from concurrent.futures import ThreadPoolExecutor
+
+from threadpoolctl import threadpool_limits
 
 
 def thread_count():
@@ -31,5 +35,5 @@ def map_chunks(function, total, size):
     workers = min(thread_count(), len(parts))
     if workers <= 1:
         return [function(s) for s in parts]
-    with ThreadPoolExecutor(workers) as pool:
+    with threadpool_limits(limits=1, user_api="blas"), ThreadPoolExecutor(workers) as pool:
         return list(pool.map(function, parts))

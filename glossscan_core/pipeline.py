@@ -22,6 +22,7 @@ from .gloss import fit_region, local_maps
 from .height import height_from_normals
 from .imageio import atomic_write_text, write_exr, write_png16
 from .parallel import map_chunks
+from .photometric_stereo import BAND_PIXELS as PS_BAND_PIXELS
 from .photometric_stereo import COPLANAR_TOLERANCE, least_squares, light_conditioning, robust
 from .reflectance import lobe_angles
 from .refine import fit_region_model, lobe_visible, refine_pixels, search_gloss
@@ -114,18 +115,24 @@ def estimate_normals(session, readers, clipped_counts, progress=None, method=Non
     out = {"normal": np.empty((h, w, 3), np.float32), "albedo": np.empty((h, w, c), np.float32),
            "confidence": np.empty((h, w), np.float32), "unsolved": np.empty((h, w), bool)}
     solve = robust if len(diffuse) >= 4 else least_squares
-    for rows in _bands(h):
-        images, valid = [], []
-        for p in diffuse:
-            values, clipped = readers[p.index].read(rows)
-            clipped_counts[p.file.name] += int(clipped.sum())
-            images.append(values)
-            valid.append(~clipped)
-        res = solve(np.stack(images), lights, np.stack(valid))
-        out["normal"][rows] = res.normal
-        out["albedo"][rows] = res.albedo
-        out["confidence"][rows] = res.confidence
-        out["unsolved"][rows] = res.unsolved
+
+    def band(rows):  # bands small enough that the solver does not split them again
+        n = rows.stop - rows.start
+        images = np.empty((len(diffuse), n, w, c), np.float32)
+        valid = np.empty((len(diffuse), n, w), bool)
+        clipped = []
+        for i, p in enumerate(diffuse):
+            images[i], flags = readers[p.index].read(rows)
+            np.logical_not(flags, out=valid[i])
+            clipped.append(int(flags.sum()))
+        res = solve(images, lights, valid)
+        for key in out:
+            out[key][rows] = getattr(res, key)
+        return clipped
+
+    for counts in map_chunks(band, h, max(1, PS_BAND_PIXELS // w)):
+        for p, n in zip(diffuse, counts):
+            clipped_counts[p.file.name] += n
     if progress:
         progress("normals and albedo by photometric stereo")
     return out
@@ -379,8 +386,12 @@ def reconstruct(session_dir, out_dir, method="auto", force=False, window=31, max
                            ~maps["unsolved"], window, clipped_counts)
     timings["gloss"] = time.perf_counter() - clock
     clock = time.perf_counter()
-    gloss, refinement = _refine_jointly(session, readers, maps, gloss, labels, len(centres), window,
-                                        joint_refinement, progress)
+    blocker = _refinement_blocker(session, gloss, joint_refinement)
+    if blocker:
+        refinement = {"applied": False, "reason": blocker}
+    else:
+        fits, gloss = gloss[0], None  # frees the first σ, k maps before the refit makes new ones
+        gloss, refinement = _refine_jointly(session, readers, maps, fits, labels, len(centres), window, progress)
     timings["joint_refinement"] = time.perf_counter() - clock
 
     # §3.1 albedo of each region from the first lamp pass, on a grid of about 4 Mpx.
@@ -424,9 +435,33 @@ def reconstruct(session_dir, out_dir, method="auto", force=False, window=31, max
 
 #: joint refinement: at most this many iterations of the joint σ, k, normals fit per region
 REFINE_ITERATIONS = 40
+#: per-pixel Levenberg–Marquardt of the joint refinement: at most this many steps, and a pixel stops
+#: once a step moves its normal less than the tolerance. Measured on an 8.7 Mpx print (2.1 Mpx
+#: refined): the mean change per step falls below 0.01° after the 8th step, so the 30-step
+#: default of refine_pixels spent most of its time on movements nobody can see.
+REFINE_PIXEL_ITERATIONS = 10
+REFINE_PIXEL_TOLERANCE_DEG = 0.02
 
 
-def _refine_jointly(session, readers, maps, gloss, labels, n_regions, window, enabled, progress):
+def _refinement_blocker(session, gloss, enabled):
+    """Why joint refinement cannot run on this session (a sentence), or None when it can.
+
+    It needs a reflector pass (σ, k to model the lobe with) and lamp + reflector lights that
+    are not coplanar (photometric stereo from three or more lights).
+    """
+    if not enabled:
+        return "disabled (joint_refinement=False)"
+    if gloss is None:
+        return "no reflector pass: no σ, k to model the lobe with"
+    lights = np.array([p.light.direction for p in (*session.diffuse_passes, session.specular_passes[0])])
+    cond = light_conditioning(lights)
+    if cond < COPLANAR_TOLERANCE:
+        return (f"the lamp and reflector lights are coplanar (conditioning {cond:.4f}): the full model "
+                "cannot fix the normal's third component")
+    return None
+
+
+def _refine_jointly(session, readers, maps, fits, labels, n_regions, window, progress):
     """Joint refinement (issue 3, method 4; :mod:`glossscan_core.refine`) after the gloss fit.
 
     Block-coordinate descent of one cost — the full model (Lambert + simplified Torrance–Sparrow
@@ -446,24 +481,16 @@ def _refine_jointly(session, readers, maps, gloss, labels, n_regions, window, en
     converged slowly (measured last session); solving each pixel under the full model does not.
     Per-region σ, k are used in the model, not the per-pixel maps: on uniform sheets the windowed
     maps are noisy and pulled the normals off (measured mean 3.9° against 0.29° with region values).
-    Updates ``maps`` in place; returns (gloss, report dict). Needs a reflector pass and lamp +
-    reflector lights that are not coplanar (photometric stereo from three or more lights).
+    ``fits``: the first gloss fit per region. Updates ``maps`` in place; returns (gloss, report
+    dict). :func:`_refinement_blocker` says first whether it can run.
     """
-    if not enabled:
-        return gloss, {"applied": False, "reason": "disabled (joint_refinement=False)"}
-    if gloss is None:
-        return gloss, {"applied": False, "reason": "no reflector pass: no σ, k to model the lobe with"}
     lamps = np.array([p.light.direction for p in session.diffuse_passes])
     used = (*session.diffuse_passes, session.specular_passes[0])
     lights = np.array([p.light.direction for p in used])
-    cond = light_conditioning(lights)
-    if cond < COPLANAR_TOLERANCE:
-        return gloss, {"applied": False, "reason": f"the lamp and reflector lights are coplanar (conditioning "
-                                                   f"{cond:.4f}): the full model cannot fix the normal's third component"}
     chosen, values, valid_s = _gather_region_samples(session, readers, used, maps, labels, n_regions)
     normal_flat = maps["normal"].reshape(-1, 3)   # a view: follows the refinement
     region_gloss, search = [], []
-    for r, (fit, at) in enumerate(zip(gloss[0], chosen)):
+    for r, (fit, at) in enumerate(zip(fits, chosen)):
         if at is None:
             region_gloss.append((fit.sigma, 0.0 if fit.matte else fit.k))
             continue
@@ -496,7 +523,8 @@ def _refine_jointly(session, readers, maps, gloss, labels, n_regions, window, en
         if not select.any():
             return None
         res = refine_pixels(images[:, select], lights, valid[:, select], normal[select],
-                            sigma_map[rows][select], k_map[rows][select], tolerance_deg=0.01)
+                            sigma_map[rows][select], k_map[rows][select], max_iterations=REFINE_PIXEL_ITERATIONS,
+                            tolerance_deg=REFINE_PIXEL_TOLERANCE_DEG)
         moved = angular_error_deg(res.normal, normal[select])
         maps["normal"][rows][select] = res.normal
         maps["albedo"][rows][select] = res.albedo

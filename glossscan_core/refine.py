@@ -50,7 +50,7 @@ def lobe_visible(normal, lights, sigma, k, threshold=LOBE_THRESHOLD):
 def _residual(p, q, images, lights, valid, sigma, k):
     """(residual (P, N·C), albedo (P, C), normal (P, 3)) of the full model at gradients p, q (P,)."""
     normal = normals_from_gradients(p, q)
-    shading = np.maximum(normal @ lights.T.astype(np.float32), 0.0).T          # (N, P)
+    shading = np.maximum(np.einsum("pi,ni->np", normal, lights.astype(np.float32)), 0.0)  # (N, P), no BLAS threads
     lobe = np.stack([torrance_sparrow(normal, s, sigma, k) for s in lights])   # (N, P)
     y = images - lobe[..., None]                                               # (N, P, C)
     w = valid.astype(np.float32)

@@ -11,14 +11,14 @@ the dichromatic model of the paper's §3.3.
 """
 import numpy as np
 
-from .geometry import half_vector
+from .geometry import dot, half_vector
 
 MIN_COS_THETA = 1e-3
 
 
 def lambert(albedo, normal, light):
     """ρ·max(0, n·s): albedo (..., C) or (...), normal (..., 3), light (3,). float32."""
-    shading = np.maximum(normal @ np.asarray(light, dtype=np.float32), 0.0)
+    shading = np.maximum(dot(normal, light), 0.0)
     if np.ndim(albedo) == np.ndim(shading) + 1:
         shading = shading[..., None]
     return (albedo * shading).astype(np.float32)
@@ -27,7 +27,7 @@ def lambert(albedo, normal, light):
 def lobe_angles(normal, light):
     """(α, cos θ) per pixel for unit normals (..., 3) and one light (3,)."""
     h = half_vector(light).astype(np.float32)
-    cos_alpha = np.clip(normal @ h, -1.0, 1.0)
+    cos_alpha = np.clip(dot(normal, h), -1.0, 1.0)
     return np.arccos(cos_alpha), normal[..., 2]
 
 
@@ -37,7 +37,7 @@ def torrance_sparrow(normal, light, sigma, k):
     Zero where the light is behind the surface (n·s ≤ 0); cos θ is clamped at 1e-3.
     """
     alpha, cos_theta = lobe_angles(normal, light)
-    lit = (normal @ np.asarray(light, dtype=np.float32)) > 0
+    lit = dot(normal, light) > 0
     sigma = np.maximum(sigma, 1e-6)
     value = k * np.exp(-(alpha**2) / (2.0 * sigma**2)) / np.maximum(cos_theta, MIN_COS_THETA)
     return np.where(lit, value, 0.0).astype(np.float32)

@@ -32,7 +32,7 @@ def albedo_to_lab(albedo):
 
 def segment_albedo(albedo, mask=None, max_regions=6, tolerance=DEFAULT_TOLERANCE, min_fraction=0.002,
                    sample_size=20_000, seed=0):
-    """Label map (H, W) int32 of colour regions, and the region centres in L*a*b* (R, 3).
+    """Label map (H, W) uint8 of colour regions, and the region centres in L*a*b* (R, 3).
 
     k-means in L*a*b* on a deterministic sample of ``sample_size`` pixels, for K = 1, 2, …
     ``max_regions``; the smallest K whose mean ΔE*ab to the centres is ≤ ``tolerance`` wins.
@@ -66,7 +66,7 @@ _FINE_STEPS = 8192
 
 
 def label_pixels(albedo, centres, band_pixels=1 << 18):
-    """Label (H, W) int32 of the nearest centre in L*a*b* for every pixel of ``albedo`` (H, W, C).
+    """Label (H, W) uint8 of the nearest centre in L*a*b* for every pixel of ``albedo`` (H, W, C).
 
     Instead of converting every pixel to L*a*b*, the nearest centre is tabulated once on a
     grid of LUT_LEVELS per channel and each pixel looks its cell up (two table reads).
@@ -76,15 +76,15 @@ def label_pixels(albedo, centres, band_pixels=1 << 18):
     fine = np.cbrt((np.arange(_FINE_STEPS) + 0.5) / _FINE_STEPS)
     level = np.clip(np.rint(fine * (LUT_LEVELS - 1)), 0, LUT_LEVELS - 1).astype(np.int32)
     if ch == 1:
-        table = _nearest(albedo_to_lab(grid[:, None]), centres)
+        table = _nearest(albedo_to_lab(grid[:, None]), centres).astype(np.uint8)
         strides = np.array([1])
     else:
         mesh = np.stack(np.meshgrid(grid, grid, grid, indexing="ij"), axis=-1).reshape(-1, 3)
-        table = _nearest(albedo_to_lab(mesh), centres)
+        table = _nearest(albedo_to_lab(mesh), centres).astype(np.uint8)
         strides = np.array([LUT_LEVELS * LUT_LEVELS, LUT_LEVELS, 1])
     level_by_channel = [level * int(st) for st in strides]
     flat = albedo.reshape(-1, ch)
-    labels = np.empty(h * w, np.int32)
+    labels = np.empty(h * w, np.uint8)   # max_regions ≤ 255
     scale = np.float32(_FINE_STEPS / LUT_MAX)
 
     def band(rows):

@@ -42,12 +42,17 @@ def specular_residual(image, albedo, normal, light):
 
 
 def specular_from_residual(residual, valid=None, noise_floor=None, floor_sigmas=3.0):
-    """The specular component from a residual map (H, W): see :func:`separate_specular`."""
+    """The specular component from a residual map (H, W): see :func:`separate_specular`.
+
+    A float32 ``residual`` is zeroed in place where not ``valid`` and becomes the component's
+    ``residual`` (no copy of a full-size map).
+    """
     if valid is None:
         valid = np.ones(residual.shape, bool)
     sigma = estimate_noise(residual, valid)
     floor = float(noise_floor) if noise_floor is not None else max(floor_sigmas * sigma, 1e-4)
-    residual = np.where(valid, residual, 0.0).astype(np.float32)
+    residual = np.asarray(residual, np.float32)
+    residual[~valid] = 0.0        # in place: the caller's residual map becomes the component's
     specular = np.maximum(residual, 0.0)
     return SpecularComponent(specular, residual, valid & (specular > floor), sigma, floor)
 

@@ -84,6 +84,8 @@ def download(platform, core, cache):
     """Unmodified wheels for ``platform`` (cached); returns their paths, numpy left out."""
     dest = cache / platform
     dest.mkdir(parents=True, exist_ok=True)
+    for stale in dest.glob("glossscan_core-*.whl"):  # pip would take its old metadata (dependencies)
+        stale.unlink()
     cmd = [sys.executable, "-m", "pip", "download", "--quiet", "--only-binary=:all:",
            "--python-version", PYTHON_VERSION, "--implementation", "cp", "--dest", dest,
            "--constraint", ROOT / "requirements.txt"]
