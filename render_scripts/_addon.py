@@ -1,0 +1,32 @@
+"""Import a module of the add-on package for the render scripts (repo root on sys.path).
+
+``addon_module("simulator")`` is ``import blender_addon.simulator``. While the package's
+``__init__`` cannot be imported (it registers the add-on's other modules; with bpy present
+importing it is meant to be harmless), the module file is loaded on its own by path instead,
+with a note on stderr, so the render scripts never depend on the add-on's registration code.
+"""
+import importlib
+import importlib.util
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def addon_module(name):
+    """The module ``blender_addon.<name>``."""
+    if str(ROOT) not in sys.path:
+        sys.path.insert(0, str(ROOT))
+    try:
+        return importlib.import_module(f"blender_addon.{name}")
+    except ImportError as exc:
+        key = f"glossscan_render_scripts_{name}"
+        if key in sys.modules:
+            return sys.modules[key]
+        print(f"note: importing blender_addon failed ({exc}); loading blender_addon/{name}.py by path",
+              file=sys.stderr)
+        spec = importlib.util.spec_from_file_location(key, ROOT / "blender_addon" / f"{name}.py")
+        module = importlib.util.module_from_spec(spec)
+        sys.modules[key] = module
+        spec.loader.exec_module(module)
+        return module

@@ -1,0 +1,43 @@
+"""The goniometric check of the simulated materials (paper §6): σ and k measured as the paper did.
+
+Run as ``python render_scripts/gonio_check.py [--variant glossy]`` (bpy module) or
+``blender -b -P render_scripts/gonio_check.py -- ARGS``. For each gloss material of the
+validation sheets a flat patch is rendered by Cycles with the light from −40° to 40° in 5°
+steps, the specular component fitted with eq. (5) (``glossscan_core.gloss``), and the measured
+σ, k printed beside the values the material was designed for (the closed-form Beckmann mapping
+of ``blender_addon.simulator.glossy_from_torrance_sparrow``, or the Principled mapping of
+``glossscan_core.microfacet``).
+"""
+import argparse
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path[:0] = [str(ROOT), str(ROOT / "render_scripts")]
+
+from _addon import addon_module  # noqa: E402
+
+
+def main(argv=None):
+    sim = addon_module("simulator")
+    argv = (sys.argv[sys.argv.index("--") + 1:] if "--" in sys.argv else sys.argv[1:]) if argv is None else argv
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--variant", default="glossy", choices=sim.MATERIAL_VARIANTS)
+    p.add_argument("--kinds", default="bumps,emboss,crumple,print,gold,fibre")
+    args = p.parse_args(argv)
+    print(f"| sheet | material | designed σ | designed k | measured σ | measured k | σ / designed | k / designed "
+          f"| line-fit σ | line-fit k | effective albedo ({args.variant}) |")
+    print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---|")
+    for kind in args.kinds.split(","):
+        spec = sim.make_sheet(kind, 64, 300.0, 0)
+        for i, m in enumerate(spec.materials):
+            rgb = spec.albedo[spec.labels == i].mean(axis=0)
+            g = sim.goniometric_fit(m, rgb, args.variant)
+            print(f"| {kind} | {m.name} | {m.sigma:.3f} | {m.k:.3f} | {g['sigma']:.4f} | {g['k']:.4f} | "
+                  f"{g['sigma'] / m.sigma:.3f} | {g['k'] / m.k:.3f} | {g['sigma_linear']:.4f} | {g['k_linear']:.4f} | "
+                  + ", ".join(f"{v:.3f}" for v in g["albedo_effective"]) + " |")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

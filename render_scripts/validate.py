@@ -1,0 +1,481 @@
+"""Headless validation against Cycles: synthetic sheets → simulated scans → reconstruct → relight → compare.
+
+Run as ``python render_scripts/validate.py [--out out/validate] [--size 256] [--cases bumps,print]``
+(bpy module) or ``blender -b -P render_scripts/validate.py -- [ARGS]``; ``make validate`` runs
+the whole suite.
+
+For every case (a sheet of ``blender_addon.simulator.SHEET_KINDS``) and scanner geometry
+(paper Figure 1 and rotate-and-rescan) the sheet is rendered by Cycles
+(``blender_addon.simulator.render_session``), reconstructed with every normal method that
+``glossscan_core.pipeline`` offers (one that raises is "not available"), and compared with the
+true maps: normal error mean/p95/max (°), albedo ΔE2000 (colour-science), σ and k relative error
+(median over the pixels), height RMSE (mm, after removing the free constant). The map set of the
+method ``auto`` picks is then built into a Blender material by ``blender_addon.material.build_sheet``
+and rendered beside the true sheet under novel directional lights in Cycles; PSNR and ΔE2000
+(mean, p95) compare the two. The report folder gets index.md, results.json, side-by-side PNGs and
+plots.
+"""
+import argparse
+import json
+import shutil
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+import bpy  # noqa: E402
+import numpy as np  # noqa: E402
+
+from glossscan_core.errors import GlossScanError  # noqa: E402
+from glossscan_core.geometry import angular_error_deg, direction_from_angles  # noqa: E402
+from glossscan_core.imageio import atomic_write_text, read_exr, write_png16  # noqa: E402
+from glossscan_core.relight import load_maps, to_display  # noqa: E402
+
+sys.path.insert(0, str(ROOT / "render_scripts"))
+from _addon import addon_module  # noqa: E402
+
+simulator = addon_module("simulator")
+
+CASES = ("bumps", "emboss", "crumple", "print", "gold", "fibre")
+GEOMETRIES = ("one-lamp", "two-lamp", "three-light", "rotate-and-rescan")
+#: novel lightings of the relight comparison: (elevation°, azimuth°), none of them a scanner light.
+NOVEL_LIGHTS = ((60.0, 30.0), (45.0, 135.0), (35.0, -45.0))
+#: targets of issue 5 at 256 px.
+TARGETS = {"normal_mean_two_three": 3.0, "normal_mean_rotate": 1.5, "albedo_de": 2.0, "gloss_rel": 0.15,
+           "psnr": 30.0}
+
+
+# --------------------------------------------------------------------------- metrics
+def lab(rgb):
+    """CIE L*a*b* (D65) of linear sRGB values (..., 3) with 1.0 = diffuse white."""
+    import colour
+    xyz = colour.RGB_to_XYZ(np.clip(rgb, 0.0, None), "sRGB", apply_cctf_decoding=False)
+    return colour.XYZ_to_Lab(xyz, colour.CCS_ILLUMINANTS["CIE 1931 2 Degree Standard Observer"]["D65"])
+
+
+def delta_e2000(a, b):
+    """Per-pixel CIEDE2000 between two linear sRGB images (..., 3)."""
+    import colour
+    return colour.delta_E(lab(a), lab(b), method="CIE 2000")
+
+
+def psnr(a, b):
+    """PSNR (dB) of two linear images clipped to [0, 1] (peak 1 = diffuse white)."""
+    mse = float(np.mean((np.clip(a, 0, 1) - np.clip(b, 0, 1)) ** 2))
+    return float("inf") if mse == 0 else 10.0 * np.log10(1.0 / mse)
+
+
+def sheet_mask(truth_dir, shape, erode_px=2):
+    """Pixels where the errors are measured: the sheet (truth/sheet_mask.exr, eroded by ``erode_px``
+    so its cut edge is left out), or every pixel when the sheet fills the frame."""
+    path = Path(truth_dir) / "sheet_mask.exr"
+    if not path.exists():
+        return np.ones(shape, bool)
+    from scipy.ndimage import binary_erosion
+    return binary_erosion(read_exr(path)[0][..., 0] > 0.5, iterations=erode_px)
+
+
+def compare_maps(maps_dir, truth_dir):
+    """Errors of a reconstructed map set against the true maps (dict of floats)."""
+    albedo, normal, sigma, k = load_maps(maps_dir)
+    t_albedo, t_normal, t_sigma, t_k = load_maps(truth_dir)
+    on = sheet_mask(truth_dir, t_normal.shape[:2])
+    albedo, normal, t_albedo, t_normal = albedo[on], normal[on], t_albedo[on], t_normal[on]
+    if sigma is not None:
+        sigma, k, t_sigma, t_k = sigma[on], k[on], t_sigma[on], t_k[on]
+    err = angular_error_deg(normal, t_normal)
+    de = delta_e2000(albedo[..., :3], t_albedo[..., :3])
+    out = {"normal_mean": float(err.mean()), "normal_p95": float(np.percentile(err, 95)),
+           "normal_max": float(err.max()), "albedo_de_mean": float(de.mean()),
+           "albedo_de_p95": float(np.percentile(de, 95))}
+    if sigma is not None:
+        # per pixel: median over the sheet of |estimate/truth − 1|
+        out["sigma_rel_px"] = float(np.median(np.abs(sigma / t_sigma - 1)))
+        out["k_rel_px"] = float(np.median(np.abs(k / np.maximum(t_k, 1e-9) - 1)))
+        labels_true = np.round(t_sigma * 1e4) * 1e4 + np.round(t_k * 1e4)     # one label per true material
+        out["materials"] = []
+        for value in np.unique(labels_true):
+            m = labels_true == value
+            out["materials"].append({"sigma_true": float(t_sigma[m][0]), "k_true": float(t_k[m][0]),
+                                     "sigma_est_median": float(np.median(sigma[m])),
+                                     "k_est_median": float(np.median(k[m])), "pixels": int(m.sum())})
+        # per material (the paper's Table 2): median estimate over its pixels; the worst material
+        out["sigma_rel"] = max(abs(m["sigma_est_median"] / m["sigma_true"] - 1) for m in out["materials"])
+        out["k_rel"] = max(abs(m["k_est_median"] / max(m["k_true"], 1e-9) - 1) for m in out["materials"])
+    height = read_exr(Path(maps_dir) / "height.exr")[0][..., 0]
+    t_height = read_exr(Path(truth_dir) / "height.exr")[0][..., 0]
+    d = (height.astype(np.float64) - t_height)[on]
+    t_height = t_height[on]
+    out["height_rmse_mm"] = float(np.sqrt(np.mean((d - d.mean()) ** 2)))
+    out["height_range_mm"] = float(t_height.max() - t_height.min())
+    return out
+
+
+# --------------------------------------------------------------------------- relight in Cycles
+def _new_ids(before):
+    """Datablocks created since ``before`` (a snapshot from :func:`_snapshot`)."""
+    return {name: [i for i in getattr(bpy.data, name) if i.as_pointer() not in ptrs] for name, ptrs in before.items()}
+
+
+def _snapshot():
+    return {name: {i.as_pointer() for i in getattr(bpy.data, name)}
+            for name in ("objects", "meshes", "materials", "images", "node_groups")}
+
+
+def _remove_new(before):
+    for name, items in _new_ids(before).items():
+        for item in items:
+            getattr(bpy.data, name).remove(item)
+
+
+def relight_pair(case_spec, variant, maps_dir, lights, samples, seed=0):
+    """(true, reconstructed) Cycles renders (H, W, 3) of the sheet under each (elev°, az°) light.
+
+    The true sheet is the simulator's mesh with its true material; the reconstruction is the
+    plane of ``blender_addon.material.build_sheet`` built from ``maps_dir``. Both are seen by the
+    same orthographic camera, lit by a sun of strength π, in a temporary scene removed afterwards.
+    """
+    material = addon_module("material")
+    h, w = case_spec.height.shape
+    pitch_m = 25.4e-3 / case_spec.dpi
+    true_images, rec_images = [], []
+    with simulator.temporary_scene(samples, seed) as sc:
+        sheet = simulator.add_sheet(sc, case_spec, variant, pitch_m)
+        sc.frame(w, h, pitch_m)
+        for elev, az in lights:
+            sc.sun(direction_from_angles(elev, az))
+            true_images.append(sc.render())
+        sheet.hide_render = True
+        before = _snapshot()
+        try:
+            plane = material.build_sheet(maps_dir, scene=sc.scene, name="glossscan_validate_reconstructed")
+            plane.location = (0.0, 0.0, 0.0)
+            for elev, az in lights:
+                sc.sun(direction_from_angles(elev, az))
+                rec_images.append(sc.render())
+        finally:
+            _remove_new(before)
+    return true_images, rec_images
+
+
+# --------------------------------------------------------------------------- report
+def _side_by_side(path, truth, rec):
+    """[truth | reconstruction | 4·|difference|] as a 16-bit sRGB PNG."""
+    gap = np.ones((truth.shape[0], 4, 3), np.float32)
+    diff = np.clip(4.0 * np.abs(rec - truth), 0, 1)
+    write_png16(path, np.concatenate([to_display(truth), gap, to_display(rec), gap, diff], axis=1))
+
+
+def _plots(report_dir, rows):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    ok = [r for r in rows if r.get("status") == "ok"]
+    if not ok:
+        return []
+    files = []
+    labels = [f"{r['case']}\n{r['geometry']}\n{r['method']}" for r in ok]
+    fig, ax = plt.subplots(figsize=(max(6, 0.45 * len(ok)), 4))
+    x = np.arange(len(ok))
+    ax.bar(x - 0.2, [r["normal_mean"] for r in ok], 0.4, label="mean")
+    ax.bar(x + 0.2, [r["normal_p95"] for r in ok], 0.4, label="p95")
+    ax.axhline(TARGETS["normal_mean_two_three"], color="k", lw=0.8, ls="--", label="target (mean, 2/3 lamps)")
+    ax.set_xticks(x, labels, fontsize=6)
+    ax.set_ylabel("normal error (°)")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(report_dir / "normal_error.png", dpi=110)
+    plt.close(fig)
+    files.append("normal_error.png")
+    fig, axes = plt.subplots(1, 2, figsize=(8, 4))
+    for ax, key, name in ((axes[0], "sigma", "σ (rad)"), (axes[1], "k", "k")):
+        for r in ok:
+            for m in r.get("materials", []):
+                ax.scatter(m[f"{key}_true"], m[f"{key}_est_median"], s=14,
+                           marker={"one-lamp": "v", "two-lamp": "s", "three-light": "o",
+                                   "rotate-and-rescan": "D"}.get(r["geometry"], "x"))
+        lim = ax.get_xlim()[1] * 1.3
+        ax.plot([0, lim], [0, lim], "k--", lw=0.8)
+        ax.plot([0, lim], [0, 1.15 * lim], "k:", lw=0.6)
+        ax.plot([0, lim], [0, 0.85 * lim], "k:", lw=0.6)
+        ax.set_xlabel(f"true {name} (goniometric fit)")
+        ax.set_ylabel(f"estimated {name} (median over the material)")
+    fig.suptitle("gloss per material; markers: ▽ one-lamp, □ two-lamp, ○ three-light, ◇ rotate; dotted ±15 %", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(report_dir / "gloss.png", dpi=110)
+    plt.close(fig)
+    files.append("gloss.png")
+    return files
+
+
+def _fmt(v, digits=2, pct=False):
+    if v is None or (isinstance(v, float) and not np.isfinite(v)):
+        return "–"
+    return f"{100 * v:.1f} %" if pct else f"{v:.{digits}f}"
+
+
+def table(rows):
+    """The results as one markdown table."""
+    head = ("| case | geometry | method | normal mean ° | p95 ° | max ° | albedo ΔE00 | σ rel | k rel | height RMSE mm "
+            "| relit PSNR dB (min) | relit ΔE00 mean / p95 (max) |\n|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+    lines = [head]
+    for r in rows:
+        if r["status"] == "duplicate":
+            lines.append(f"| {r['case']} | {r['geometry']} | {r['method']} | {r['reason']} | | | | | | | | |")
+            continue
+        if r["status"] != "ok":
+            reason = r["reason"].split(";")[0][:90].replace("|", "\\|")
+            lines.append(f"| {r['case']} | {r['geometry']} | {r['method']} | not available ({reason}) "
+                         "| | | | | | | | |")
+            continue
+        relit = r.get("relight")
+        relit_psnr = _fmt(min(x["psnr"] for x in relit), 1) if relit else ""
+        relit_de = (f"{max(x['de_mean'] for x in relit):.2f} / {max(x['de_p95'] for x in relit):.2f}" if relit else "")
+        lines.append(f"| {r['case']} | {r['geometry']} | {r['method']} | {_fmt(r['normal_mean'])} | "
+                     f"{_fmt(r['normal_p95'])} | {_fmt(r['normal_max'], 1)} | {_fmt(r['albedo_de_mean'])} | "
+                     f"{_fmt(r.get('sigma_rel'), pct=True)} | {_fmt(r.get('k_rel'), pct=True)} | "
+                     f"{_fmt(r['height_rmse_mm'], 4)} | {relit_psnr} | {relit_de} |")
+    return "\n".join(lines)
+
+
+def methods_available():
+    """Normal methods the core offers now (METHODS without "auto")."""
+    from glossscan_core.pipeline import METHODS
+    return [m for m in METHODS if m != "auto"]
+
+
+def run_case(case, geometry, work, size, samples, bit_depth, seed, variant, gonio, relight, report_dir, quiet,
+             margin=0, shift=0.0):
+    """Rows of the table for one case and geometry (one per method), relighting the auto choice."""
+    from glossscan_core.pipeline import reconstruct
+    # only rotate-and-rescan needs the sheet's edges (registration); elsewhere the sheet fills the frame
+    spec = simulator.on_platen(simulator.make_sheet(case, size, 300.0, seed),
+                               margin if geometry == "rotate-and-rescan" else 0)
+    session = work / case / geometry / "session"
+    if session.exists():
+        shutil.rmtree(session)
+    t0 = time.perf_counter()
+    simulator.render_session(session, spec, geometry, size=size, dpi=300, samples=samples, bit_depth=bit_depth,
+                             seed=seed, variant=variant, gonio=gonio, rescan_shift_px=shift if geometry ==
+                             "rotate-and-rescan" else 0.0)
+    for g in json.loads((session / "truth" / "gonio.json").read_text()):
+        gonio[g["material"]] = g
+    t_render = time.perf_counter() - t0
+    rows = []
+    auto = None
+    try:
+        auto_report = reconstruct(session, work / case / geometry / "maps_auto", method="auto", force=True)
+        auto = auto_report["method"]
+    except GlossScanError as exc:
+        auto_reason = str(exc)
+    for method in methods_available():
+        row = {"case": case, "geometry": geometry, "method": method, "render_s": round(t_render, 2)}
+        maps = work / case / geometry / f"maps_{method}"
+        t0 = time.perf_counter()
+        try:
+            report = reconstruct(session, maps, method=method, force=True)
+        except Exception as exc:       # a method that raises is reported, never fatal (issue 5)
+            row.update(status="not available", reason=f"{type(exc).__name__}: {str(exc).splitlines()[0]}")
+            rows.append(row)
+            continue
+        row.update(status="ok", reconstruct_s=round(time.perf_counter() - t0, 2), method_reason=report["method_reason"],
+                   auto=method == auto, maps=str(maps), **compare_maps(maps, session / "truth"))
+        if relight and method == auto:
+            t0 = time.perf_counter()
+            try:
+                true_imgs, rec_imgs = relight_pair(spec, variant, maps, NOVEL_LIGHTS, samples, seed)
+                row["relight"] = []
+                on = sheet_mask(session / "truth", true_imgs[0].shape[:2])
+                for (elev, az), a, b in zip(NOVEL_LIGHTS, true_imgs, rec_imgs):
+                    de = delta_e2000(b[on], a[on])
+                    png = f"relit_{case}_{geometry}_{method}_e{elev:g}_a{az:g}.png"
+                    _side_by_side(report_dir / png, a, b)
+                    row["relight"].append({"elevation": elev, "azimuth": az, "psnr": psnr(b[on], a[on]),
+                                           "de_mean": float(de.mean()), "de_p95": float(np.percentile(de, 95)),
+                                           "png": png})
+            except Exception as exc:
+                row["relight_error"] = f"{type(exc).__name__}: {exc}"
+            row["relight_s"] = round(time.perf_counter() - t0, 2)
+        rows.append(row)
+        if not quiet:
+            print(f"  {case:8s} {geometry:18s} {method:6s} normal {row['normal_mean']:.2f}° "
+                  f"ΔE {row['albedo_de_mean']:.2f}" + (f" σ {row['sigma_rel']:.1%} k {row['k_rel']:.1%}"
+                                                      if "sigma_rel" in row else ""), file=sys.stderr, flush=True)
+    if auto is None:
+        for row in rows:
+            row.setdefault("auto_reason", auto_reason)
+    return rows
+
+
+def mark_duplicates(rows):
+    """A method whose normal map is bit-identical to another method's on the same session did not run
+    an estimator of its own (the core fell back): keep the auto choice's row, mark the others."""
+    groups = {}
+    for r in rows:
+        if r["status"] == "ok" and Path(r.get("maps", "")).is_dir():
+            normal = read_exr(Path(r["maps"]) / "normal.exr")[0]
+            groups.setdefault((r["case"], r["geometry"], normal.tobytes().__hash__()), []).append(r)
+    for group in groups.values():
+        if len(group) < 2:
+            continue
+        keep = next((r for r in group if r.get("auto")), group[0])
+        for r in group:
+            if r is not keep:
+                r["status"] = "duplicate"
+                r["reason"] = f"maps bit-identical to {keep['method']}'s: the core did not run a {r['method']} estimator"
+    return rows
+
+
+def write_report(report_dir, rows, gonio, args, elapsed):
+    plots = _plots(report_dir, rows)
+    date = time.strftime("%Y-%m-%d", time.gmtime())
+    md = [f"# GlossScan validation against Cycles ({date})", "",
+          f"`{' '.join(args.command)}` — {len(args.cases)} cases, {args.size} px at 300 dpi, {args.samples} "
+          f"samples, {args.bit_depth}-bit scans, material variant `{args.variant}`, seed {args.seed}; "
+          f"{elapsed:.0f} s in all.", "",
+          "Normal error in degrees over every pixel; albedo ΔE2000 (CIE 2000, D65, linear sRGB reflectance); "
+          "σ and k: |median estimate over a material's pixels / truth − 1| for the worst material of the "
+          "sheet (results.json also has the per-pixel median); height RMSE after removing the "
+          "free constant. Relit: the true sheet (displaced mesh, true material) and the reconstruction "
+          "(plane built by `blender_addon.material.build_sheet`) rendered by Cycles under "
+          + ", ".join(f"elevation {e:g}° azimuth {a:g}°" for e, a in NOVEL_LIGHTS)
+          + "; the worst of the three is shown. Only the method `auto` picks is relit.", "",
+          table(rows), "",
+          "## Ground truth of the gloss (paper §6: passes from −40° to 40° in 5° steps, eq. 5)", "",
+          "| material | designed σ, k | measured σ, k (refined) | paper's line fit σ, k | effective albedo |",
+          "|---|---|---|---|---|"]
+    for g in gonio.values():
+        md.append(f"| {g['material']} | {g['sigma_design']:.3f}, {g['k_design']:.3f} | {g['sigma']:.4f}, {g['k']:.4f} | "
+                  f"{g['sigma_linear']:.4f}, {g['k_linear']:.4f} | "
+                  + ", ".join(f"{v:.3f}" for v in g["albedo_effective"]) + " |")
+    md += ["", "## Targets (issue 5)", ""] + check_targets(rows) + [""]
+    md += ["## Plots", ""] + [f"![{p}]({p})" for p in plots] + ["", "## Relit side by side (truth | reconstruction | 4×|difference|)", ""]
+    for r in rows:
+        for x in r.get("relight", []):
+            md.append(f"- {r['case']}, {r['geometry']}, {r['method']}, elevation {x['elevation']:g}° azimuth "
+                      f"{x['azimuth']:g}°: PSNR {x['psnr']:.1f} dB, ΔE00 {x['de_mean']:.2f} / {x['de_p95']:.2f} "
+                      f"![]({x['png']})")
+    atomic_write_text(report_dir / "index.md", "\n".join(md) + "\n")
+    atomic_write_text(report_dir / "results.json", json.dumps({"rows": rows, "gonio": list(gonio.values()),
+                                                               "targets": TARGETS, "elapsed_s": elapsed,
+                                                               "command": args.command}, indent=1) + "\n")
+
+
+def check_targets(rows):
+    """Lines saying, per target of issue 5, the measured worst case and whether it is met."""
+    # the targets hold for what a user gets (the method auto picks) on the scanners with two or more
+    # lamp directions; one-lamp shape from shading is reported without a target (the paper's worst)
+    ok = [r for r in rows if r["status"] == "ok" and r.get("auto", "relight" in r) and r["geometry"] != "one-lamp"]
+    out = []
+
+    def line(name, values, limit, higher=False):
+        if not values:
+            out.append(f"- {name}: no measurement")
+            return
+        worst = min(values, key=lambda v: v[0]) if higher else max(values, key=lambda v: v[0])
+        met = worst[0] >= limit if higher else worst[0] <= limit
+        out.append(f"- {name}: worst {worst[0]:.2f} ({worst[1]}) — target {'≥' if higher else '≤'} {limit:g}: "
+                   f"{'met' if met else 'NOT met'}")
+
+    line("normal mean °, two-lamp and three-light",
+         [(r["normal_mean"], f"{r['case']} {r['geometry']} {r['method']}") for r in ok
+          if r["geometry"] in ("two-lamp", "three-light")], TARGETS["normal_mean_two_three"])
+    line("normal mean °, rotate-and-rescan",
+         [(r["normal_mean"], f"{r['case']} {r['method']}") for r in ok if r["geometry"] == "rotate-and-rescan"],
+         TARGETS["normal_mean_rotate"])
+    line("albedo ΔE2000 mean", [(r["albedo_de_mean"], f"{r['case']} {r['geometry']} {r['method']}") for r in ok],
+         TARGETS["albedo_de"])
+    for key in ("sigma_rel", "k_rel"):
+        line(f"{'σ' if key == 'sigma_rel' else 'k'} relative error (worst material)",
+             [(r[key], f"{r['case']} {r['geometry']} {r['method']}") for r in ok if key in r], TARGETS["gloss_rel"])
+    line("relit PSNR dB (every novel light)",
+         [(x["psnr"], f"{r['case']} {r['geometry']} e{x['elevation']:g} a{x['azimuth']:g}") for r in ok
+          for x in r.get("relight", [])], TARGETS["psnr"], higher=True)
+    return out
+
+
+def parse_args(argv):
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--out", default="out/validate", help="report folder (replaced if it holds an earlier report)")
+    p.add_argument("--size", type=int, default=256, help="sheet size, pixels")
+    p.add_argument("--samples", type=int, default=16, help="Cycles samples per pixel")
+    p.add_argument("--bit-depth", type=int, default=16, choices=(8, 16))
+    p.add_argument("--variant", default="glossy", choices=simulator.MATERIAL_VARIANTS)
+    p.add_argument("--cases", default=",".join(CASES), help="comma-separated sheet kinds")
+    p.add_argument("--geometries", default=",".join(GEOMETRIES), help="comma-separated scanner geometries")
+    p.add_argument("--no-relight", action="store_true", help="skip the Cycles relight comparison")
+    p.add_argument("--margin", type=int, default=16,
+                   help="rotate-and-rescan: pixels of the scanner lid's backing around the sheet, whose edges "
+                        "registration needs (the other geometries: the sheet fills the frame)")
+    p.add_argument("--rescan-shift", type=float, default=0.4,
+                   help="rotate-and-rescan: each turned pass placed off by up to this many pixels per axis")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--quiet", action="store_true")
+    p.add_argument("--report-only", action="store_true",
+                   help="rewrite index.md from an earlier run's results.json and work/ in --out (no rendering)")
+    args = p.parse_args(argv)
+    args.cases = [c for c in args.cases.split(",") if c]
+    args.geometries = [g for g in args.geometries.split(",") if g]
+    for c in args.cases:
+        if c not in simulator.SHEET_KINDS:
+            p.error(f"unknown case {c!r}; choose from {', '.join(simulator.SHEET_KINDS)}")
+    for g in args.geometries:
+        if g not in simulator.ALL_GEOMETRIES:
+            p.error(f"unknown geometry {g!r}; choose from {', '.join(simulator.ALL_GEOMETRIES)}")
+    return args
+
+
+MARKER = ".glossscan-validate"
+
+
+def main(argv=None):
+    argv = script_argv() if argv is None else argv
+    args = parse_args(argv)
+    args.command = ["python", "render_scripts/validate.py", *argv]
+    report_dir = Path(args.out)
+    if args.report_only:
+        earlier = json.loads((report_dir / "results.json").read_text())
+        for r in earlier["rows"]:
+            r.setdefault("auto", "relight" in r)
+            r.setdefault("maps", str(report_dir / "work" / r["case"] / r["geometry"] / f"maps_{r['method']}"))
+        args.command = earlier.get("command", args.command)
+        rows = mark_duplicates(earlier["rows"])
+        gonio = {g["material"]: g for g in earlier["gonio"]}
+        write_report(report_dir, rows, gonio, args, earlier.get("elapsed_s", float("nan")))
+        print(table(rows) + "\n\n" + "\n".join(check_targets(rows)))
+        return 0
+    if report_dir.exists() and any(report_dir.iterdir()) and not (report_dir / MARKER).exists():
+        print(f"validate: error: {report_dir} exists, is not empty and is not an earlier validation report; "
+              "choose another --out", file=sys.stderr)
+        return 2
+    if report_dir.exists():
+        shutil.rmtree(report_dir)
+    report_dir.mkdir(parents=True)
+    (report_dir / MARKER).write_text("made by render_scripts/validate.py; a later run replaces this folder\n")
+    work = report_dir / "work"
+    t0 = time.perf_counter()
+    rows, gonio = [], {}
+    for case in args.cases:
+        for geometry in args.geometries:
+            rows += run_case(case, geometry, work, args.size, args.samples, args.bit_depth, args.seed, args.variant,
+                             gonio, not args.no_relight, report_dir, args.quiet, args.margin, args.rescan_shift)
+    elapsed = time.perf_counter() - t0
+    mark_duplicates(rows)
+    write_report(report_dir, rows, gonio, args, elapsed)
+    print(table(rows))
+    print()
+    print("\n".join(check_targets(rows)))
+    print(f"\nreport: {report_dir / 'index.md'} ({elapsed:.0f} s)")
+    return 0
+
+
+def script_argv():
+    """Arguments after ``--`` under ``blender -b -P``, else sys.argv[1:]."""
+    return sys.argv[sys.argv.index("--") + 1:] if "--" in sys.argv else sys.argv[1:]
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,151 @@
+"""Round trips through Cycles (bpy module): render a synthetic sheet → reconstruct → build material → relight.
+
+Tolerances come from measured results (bpy 5.0.1, Cycles CPU, seed 0), quoted beside each.
+"""
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+bpy = pytest.importorskip("bpy")
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "render_scripts"))
+from _addon import addon_module  # noqa: E402
+
+from glossscan_core.imageio import read_image  # noqa: E402
+from glossscan_core.reflectance import render  # noqa: E402
+from glossscan_core.session import load_session  # noqa: E402
+from glossscan_core.synthetic import normals_from_height  # noqa: E402
+
+sim = addon_module("simulator")
+
+
+def _counts():
+    return {name: len(getattr(bpy.data, name)) for name in
+            ("scenes", "objects", "meshes", "materials", "images", "lights", "cameras", "worlds")}
+
+
+def test_cycles_lambert_matches_the_forward_model_and_leaves_nothing_behind():
+    """Without interreflections a matte sheet in Cycles reads ρ·max(0, n·s) (DESIGN §3) in the
+    sheet frame: this pins the orientation, the sun's strength and the black world."""
+    spec = sim.make_sheet("bumps", 64, 300.0, seed=1)
+    spec.materials[0].k = 0.0
+    before = _counts()
+    light = np.array([0.6123724, 0.3535534, 0.7071068])
+    with sim.temporary_scene(samples=8, seed=0, bounces=0) as sc:
+        sim.add_sheet(sc, spec)
+        sc.frame(64, 64, 25.4e-3 / 300.0)
+        sc.sun(light)
+        image = sc.render()
+    assert _counts() == before
+    reference = render(spec.albedo, normals_from_height(spec.height, 300.0), light)
+    diff = np.abs(image - reference)
+    # measured at 128 px: mean 1.5e-4 to 3.1e-4, p99 1.2e-3 (cast shadows give the max)
+    assert diff.mean() < 1e-3
+    assert np.percentile(diff, 99) < 5e-3
+
+
+def test_goniometric_truth_of_the_glossy_beckmann_lobe():
+    """The paper's ground truth (§6): −40°…40° in 5° steps, eq. (5). For narrow lobes the closed-form
+    Beckmann mapping holds (measured σ 0.0805 for 0.08, 0.1222 for 0.12; k within 0.2 %)."""
+    for sigma, k in ((0.08, 0.3), (0.12, 0.25)):
+        g = sim.goniometric_fit(sim.GlossMaterial("m", sigma, k), (0.5, 0.4, 0.3))
+        assert g["sigma"] == pytest.approx(sigma, rel=0.03)
+        assert g["k"] == pytest.approx(k, rel=0.03)
+        assert g["albedo_effective"] == pytest.approx([0.5, 0.4, 0.3], abs=2e-3)
+    # a broad lobe departs from the closed form (tan α vs α, G): measured σ 0.357 for 0.30
+    g = sim.goniometric_fit(sim.GlossMaterial("broad", 0.30, 0.05))
+    assert 0.32 < g["sigma"] < 0.40
+
+
+def test_round_trip_print_three_light(tmp_path):
+    """render (128 px, 8 samples) → reconstruct (psn) → build_sheet → relight in Cycles."""
+    from glossscan_core.pipeline import reconstruct
+    session = sim.render_session(tmp_path / "session", "print", "three-light", size=128, samples=8, seed=0)
+    s = load_session(session)
+    assert [p.role for p in s.passes] == ["diffuse", "diffuse", "diffuse", "specular"]
+    assert s.dpi == 300.0 and s.width == s.height == 128
+    maps = tmp_path / "maps"
+    report = reconstruct(session, maps, method="psn")
+    assert report["method"] == "psn"
+
+    validate = _validate()
+    errors = validate.compare_maps(maps, session / "truth")
+    # measured: normal mean 0.84°, p95 1.78°; albedo ΔE2000 mean 1.00; height RMSE 0.030 mm
+    assert errors["normal_mean"] < 1.5
+    assert errors["normal_p95"] < 3.0
+    assert errors["albedo_de_mean"] < 1.6
+    assert errors["height_rmse_mm"] < 0.06
+    ink = [m for m in errors["materials"] if m["sigma_true"] < 0.1][0]
+    # measured: glossy ink σ 0.0817 vs 0.0805 (1.4 %), k 0.297 vs 0.3005 (1.3 %)
+    assert ink["sigma_est_median"] == pytest.approx(ink["sigma_true"], rel=0.08)
+    assert ink["k_est_median"] == pytest.approx(ink["k_true"], rel=0.08)
+
+    if (ROOT / "blender_addon" / "material.py").exists():
+        before = _counts()
+        spec = sim.make_sheet("print", 128, 300.0, seed=0)
+        truth, rec = validate.relight_pair(spec, "glossy", maps, validate.NOVEL_LIGHTS, samples=8)
+        assert _counts() == before
+        for a, b in zip(truth, rec):
+            # measured: PSNR 33.7–35 dB, ΔE2000 mean 0.97 at worst
+            assert validate.psnr(b, a) > 31.0
+            assert validate.delta_e2000(b, a).mean() < 1.6
+
+
+def test_rotate_and_rescan_passes_are_turned_like_the_sheet(tmp_path):
+    """Each file shows the sheet turned by rotation_deg; turned back it is the sheet lit by the
+    lamp in the sheet frame (R_z(−rot)·s), which the forward model reproduces."""
+    spec = sim.make_sheet("bumps", 64, 300.0, seed=2)
+    spec.materials[0].k = 0.0
+    session = sim.render_session(tmp_path / "s", spec, "rotate-and-rescan", samples=8, bit_depth=16, seed=0,
+                                 bounces=0, read_noise=0.0, shot_noise=0.0)
+    doc = json.loads((session / "session.json").read_text())
+    assert [p.get("rotation_deg", 0) for p in doc["passes"]] == [0, 90, 180, 270, 0]
+    normal = normals_from_height(spec.height, 300.0)
+    for p in doc["passes"][:4]:
+        rot = p.get("rotation_deg", 0)
+        raw = read_image(session / p["file"])
+        values = np.rot90(raw.array.astype(np.float64), -rot // 90) / raw.max_code / p["light"]["intensity"]
+        expected = render(spec.albedo, normal, sim.sheet_direction(p["light"]["direction"], rot))
+        # measured: mean |difference| 2e-4 (cast shadows aside)
+        assert np.median(np.abs(values - expected)) < 2e-3, rot
+
+
+def _validate():
+    import importlib
+    return importlib.import_module("validate")
+
+
+def test_rotate_and_rescan_on_the_platen_reconstructs(tmp_path):
+    """Turned passes placed back off by up to 0.4 px, the sheet on the lid's backing (its edges are
+    what registration needs): the core registers and solves them."""
+    from glossscan_core.pipeline import reconstruct
+    session = sim.render_session(tmp_path / "s", "bumps", "rotate-and-rescan", size=128, samples=8, seed=0,
+                                 margin_px=12, rescan_shift_px=0.4)
+    report = reconstruct(session, tmp_path / "m")
+    errors = _validate().compare_maps(tmp_path / "m", session / "truth")
+    # measured: normal mean 1.26°, albedo ΔE2000 0.60, σ 11 %, k 1.6 % (one material)
+    assert errors["normal_mean"] < 2.0, report["method_reason"]
+    assert errors["albedo_de_mean"] < 1.2
+
+
+def test_linear_lamp_moved_like_a_carriage_is_calibrated_by_its_white(tmp_path):
+    """A finite linear lamp (300 mm long, 20 mm away) rendered in bands, with a white reference
+    scanned the same way: the calibrated lamp passes read ρ·max(0, n·s) like a directional light."""
+    from glossscan_core.session import open_pass
+    spec = sim.make_sheet("bumps", 64, 300.0, seed=3)
+    spec.materials[0].k = 0.0
+    session = sim.render_session(tmp_path / "s", spec, "three-light", samples=16, bounces=0, lamp="linear",
+                                 band_rows=8, read_noise=0.0, shot_noise=0.0)
+    s = load_session(session)
+    assert all(p.white is not None for p in s.diffuse_passes)
+    normal = normals_from_height(spec.height, 300.0)
+    for p in s.diffuse_passes:
+        values, _ = open_pass(s, p).read(slice(None))
+        expected = render(spec.albedo, normal, p.light.direction)
+        # measured: mean ratio 1.0002–1.0012, mean |difference| 0.005–0.008 (finite lamp, 16 samples)
+        assert values.mean() / expected.mean() == pytest.approx(1.0, abs=0.01)
+        assert np.abs(values - expected).mean() < 0.015
