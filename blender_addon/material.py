@@ -216,3 +216,44 @@ def build_sheet(maps_dir, *, scene=None, name=None, pack_images=False, displacem
     obj["glossscan_size_mm"] = [width_m * 1000.0, height_m * 1000.0]
     obj["glossscan_dpi"] = dpi
     return obj
+
+
+def rebake_base_color(obj, illuminant="", adaptation=None):
+    """Re-bake the sheet's Base Color for ``illuminant``; returns the light colour (r, g, b).
+
+    ``illuminant``: "" for the albedo as reconstructed (light white), else a name that
+    ``glossscan illuminants`` lists (A, D50, D65, FL11, LED-B3, …) or the path of a CSV spectral
+    power distribution; ``adaptation`` a chromatic adaptation transform (e.g. "CAT02") or None.
+    The albedo under the illuminant comes from
+    :func:`glossscan_core.spectral.albedo_under_illuminant` (the spectral map when the folder has
+    one, else the characterised RGB albedo), goes through the same Base Color correction as
+    :func:`derive_images`, and replaces the image of the material's ``base_color`` node.
+    """
+    from glossscan_core import errors, imageio, microfacet
+    maps_dir = Path(obj.get(PROP_MAPS, ""))
+    material = obj.active_material
+    node = material.node_tree.nodes.get("base_color") if material and material.node_tree else None
+    if not maps_dir.is_dir() or node is None:
+        raise SheetError(f"{obj.name} is not a GlossScan sheet with a base colour node: build the material again")
+    path = maps_dir / DERIVED_DIR / TEXTURES["base_color"][0]
+    light = (1.0, 1.0, 1.0)
+    if illuminant:
+        from glossscan_core.spectral import albedo_under_illuminant
+        try:
+            albedo, light_rgb = albedo_under_illuminant(maps_dir, illuminant, adaptation or None)
+            level = imageio.read_exr(maps_dir / DERIVED_DIR / TEXTURES["specular"][0])[0][..., 0]
+        except errors.GlossScanError as exc:
+            raise SheetError(str(exc)) from exc
+        light = tuple(float(v) for v in light_rgb)
+        safe = "".join(c if c.isalnum() or c in "-_." else "_" for c in Path(illuminant).stem)
+        path = path.with_name(f"base_color_{safe}{'_' + adaptation if adaptation else ''}.exr")
+        imageio.write_exr(path, microfacet.base_color_from_albedo(albedo, level),
+                          attributes={"glossscan:illuminant": str(illuminant),
+                                      "glossscan:adaptation": str(adaptation or "none")})
+    elif not path.is_file():
+        derive_images(maps_dir)
+    packed = node.image is not None and node.image.packed_file is not None
+    node.image = _load_image(node.image.name if node.image else f"{obj.name} base_color", path,
+                             TEXTURES["base_color"][1], packed)
+    obj["glossscan_illuminant"] = illuminant
+    return light

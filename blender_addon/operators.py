@@ -312,8 +312,16 @@ class GLOSSSCAN_OT_relight_preview(bpy.types.Operator):
             self.report({"ERROR"}, "No GlossScan sheet in the scene: build the material first")
             return {"CANCELLED"}
         scene = context.scene
+        from .material import SheetError, rebake_base_color
+        try:  # issue 7: the base colour and the light colour for the chosen illuminant
+            light = rebake_base_color(obj, props.illuminant.strip(),
+                                      None if props.adaptation == "NONE" else props.adaptation)
+        except SheetError as exc:
+            self.report({"ERROR"}, f"Illuminant {props.illuminant!r}: {exc}")
+            return {"CANCELLED"}
         lighting.setup_relight(scene, obj, props.light_elevation, props.light_azimuth, props.sun_strength,
                                props.environment_strength, self.samples, self.resolution)
+        bpy.data.lights[lighting.SUN].color = light
         for area in context.screen.areas if context.screen else ():
             if area.type == "VIEW_3D":
                 area.spaces.active.shading.type = "RENDERED"

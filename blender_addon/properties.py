@@ -73,6 +73,15 @@ class GlossScanSceneProperties(bpy.types.PropertyGroup):
                                           description="π: renders read in the scan's pixel units")
     environment_strength: bpy.props.FloatProperty(name="Environment", default=0.1, min=0.0, update=_move_sun)
     preview_path: bpy.props.StringProperty(name="Preview", subtype="FILE_PATH", default="")
+    illuminant: bpy.props.StringProperty(
+        name="Illuminant", default="",
+        description="Re-bake the base colour under this illuminant: empty = as reconstructed; a name from "
+                    "'glossscan illuminants' (A, D50, D65, FL11, LED-B3, …) or the path of an SPD CSV file")
+    adaptation: bpy.props.EnumProperty(
+        name="Adaptation", default="NONE", description="Chromatic adaptation to D65 (the light then stays white)",
+        items=[("NONE", "None", "The light takes the illuminant's colour"),
+               ("CAT02", "CAT02", "CIECAM02's transform"), ("Bradford", "Bradford", "The Bradford transform"),
+               ("CAT16", "CAT16", "CAM16's transform")])
 
 
 def register():

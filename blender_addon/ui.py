@@ -109,6 +109,9 @@ class GLOSSSCAN_PT_relight(_Panel, bpy.types.Panel):
         col.prop(props, "light_azimuth")
         col.prop(props, "sun_strength")
         col.prop(props, "environment_strength")
+        col = layout.column(align=True)
+        col.prop(props, "illuminant")
+        col.prop(props, "adaptation")
         layout.prop(props, "preview_path")
         layout.operator("glossscan.relight_preview", icon="LIGHT_SUN")
 

@@ -201,6 +201,44 @@ def blender_side(ships, zip_path, work, result_path):
     e2e["relight_render"] = sorted(bpy.ops.glossscan.relight_preview(render=True, resolution=32, samples=2))
     e2e["relight_png"] = (work / "relit.png").is_file() and (work / "relit.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
+    # issue 7: the Relight panel's illuminant re-bakes the base colour and colours the sun
+    import numpy as np
+    from glossscan_core import microfacet
+    from glossscan_core.imageio import read_exr
+    from glossscan_core.spectral import albedo_under_illuminant
+    node = obj.active_material.node_tree.nodes["base_color"]
+    as_built = read_exr(bpy.path.abspath(node.image.filepath))[0]
+    props.illuminant = "A"
+    e2e["illuminant_a"] = sorted(bpy.ops.glossscan.relight_preview(render=False, resolution=32, samples=2))
+    baked = read_exr(bpy.path.abspath(node.image.filepath))[0]
+    albedo_a, light_a = albedo_under_illuminant(work / "maps", "A")
+    level = read_exr(work / "maps" / "principled" / "specular_ior_level.exr")[0][..., 0]
+    e2e["illuminant_a_file"] = Path(node.image.filepath).name
+    e2e["illuminant_a_error"] = float(np.abs(baked - microfacet.base_color_from_albedo(albedo_a, level)).max())
+    e2e["illuminant_a_sun"] = list(bpy.data.lights["GlossScan Sun"].color)
+    e2e["illuminant_a_light"] = [float(v) for v in light_a]
+    e2e["illuminant_unchanged"] = float(np.abs(baked - as_built).max())    # RGB path: the light takes A's colour
+    props.adaptation = "CAT02"                                               # adapted: colours change, light white
+    bpy.ops.glossscan.relight_preview(render=False, resolution=32, samples=2)
+    adapted = read_exr(bpy.path.abspath(node.image.filepath))[0]
+    albedo_cat, _ = albedo_under_illuminant(work / "maps", "A", "CAT02")
+    e2e["adapted_file"] = Path(node.image.filepath).name
+    e2e["adapted_error"] = float(np.abs(adapted - microfacet.base_color_from_albedo(albedo_cat, level)).max())
+    e2e["adapted_changed"] = float(np.abs(adapted - as_built).mean())
+    e2e["adapted_sun"] = list(bpy.data.lights["GlossScan Sun"].color)
+    props.adaptation = "NONE"
+    props.illuminant = "no such lamp"
+    try:  # an operator that reports an error raises in a script
+        bpy.ops.glossscan.relight_preview(render=False, resolution=32, samples=2)
+        e2e["illuminant_bad"] = "no error"
+    except RuntimeError as exc:
+        e2e["illuminant_bad"] = str(exc)
+    e2e["illuminant_bad_file"] = Path(node.image.filepath).name
+    props.illuminant = ""
+    bpy.ops.glossscan.relight_preview(render=False, resolution=32, samples=2)
+    e2e["illuminant_reset_file"] = Path(node.image.filepath).name
+    e2e["illuminant_reset_sun"] = list(bpy.data.lights["GlossScan Sun"].color)
+
     # moving the light (a property update) turns the sun without re-running the operator
     props.light_elevation, props.light_azimuth = 30.0, 0.0
     bpy.context.view_layer.update()
@@ -394,6 +432,22 @@ def test_cycles_render_of_reconstructed_maps(blender):
 
 def test_relight_preview_renders_a_still(blender):
     assert blender["e2e"]["relight_render"] == ["FINISHED"] and blender["e2e"]["relight_png"]
+
+
+def test_relight_panel_rebakes_the_base_colour_for_an_illuminant(blender):
+    e2e = blender["e2e"]
+    assert e2e["illuminant_a"] == ["FINISHED"] and e2e["illuminant_a_file"] == "base_color_A.exr"
+    # the baked image is the core's albedo under CIE A through the Base Color correction (float EXR);
+    # on the RGB path without adaptation the albedo stays and the sun takes the illuminant's colour
+    assert e2e["illuminant_a_error"] < 1e-5 and e2e["illuminant_unchanged"] < 1e-5
+    assert e2e["illuminant_a_sun"] == pytest.approx(e2e["illuminant_a_light"], abs=1e-6)
+    assert e2e["illuminant_a_sun"][0] > e2e["illuminant_a_sun"][2]          # A is warm: red above blue
+    # with CAT02 the colours are adapted to D65 (they change) and the sun is white
+    assert e2e["adapted_file"] == "base_color_A_CAT02.exr" and e2e["adapted_error"] < 1e-5
+    assert e2e["adapted_changed"] > 1e-3 and e2e["adapted_sun"] == pytest.approx([1.0, 1.0, 1.0], abs=1e-6)
+    assert "unknown illuminant" in e2e["illuminant_bad"] and "glossscan illuminants" in e2e["illuminant_bad"]
+    assert e2e["illuminant_bad_file"] == "base_color_A_CAT02.exr"           # reported, nothing changed
+    assert e2e["illuminant_reset_file"] == "base_color.exr" and e2e["illuminant_reset_sun"] == [1.0, 1.0, 1.0]
 
 
 def test_moving_the_light_turns_the_sun(blender):
