@@ -12,6 +12,9 @@ sys.path.insert(0, sys.argv[1])  # the repository
 
 results = {}
 G = "/sys/kernel/config/usb_gadget/glmp"
+#: writable scratch space of the guest (vm.py mounts a tmpfs there; the host's /tmp stays visible)
+SCRATCH = os.environ.get("GLOSSSCAN_GUEST_TMP", "/tmp")
+FFS_MOUNT = os.path.join(SCRATCH, "ffs-lamp")
 
 
 def write(path, text):
@@ -37,8 +40,8 @@ def main():
     os.makedirs(G + "/functions/ffs.lamp", exist_ok=True)
     if not os.path.exists(G + "/configs/c.1/ffs.lamp"):
         os.symlink(G + "/functions/ffs.lamp", G + "/configs/c.1/ffs.lamp")
-    os.makedirs("/tmp/ffs-lamp", exist_ok=True)
-    assert os.system("mount -t functionfs lamp /tmp/ffs-lamp") == 0
+    os.makedirs(FFS_MOUNT, exist_ok=True)
+    assert os.system(f"mount -t functionfs lamp {FFS_MOUNT}") == 0
     class Model(FirmwareModel):  # can be told to stop answering GET_STATE (a hung MCU)
         hang = 0.0
 
@@ -48,7 +51,7 @@ def main():
             return super().setup(rt, req, value, index, length, data)
     model = Model(channels=3, watchdog_ms=2000)
     ready = threading.Event()
-    server = threading.Thread(target=serve_functionfs, args=("/tmp/ffs-lamp", model, ready), daemon=True)
+    server = threading.Thread(target=serve_functionfs, args=(FFS_MOUNT, model, ready), daemon=True)
     server.start()
     assert ready.wait(10)
     udc = sorted(os.listdir("/sys/class/udc"))[0]
@@ -108,7 +111,7 @@ def plug(udc, model):
     """Serve FunctionFS again (an unbind closed ep0) and bind the gadget: the cable goes back in."""
     from glossscan_core.acquisition.lamp_ffs import serve_functionfs
     ready = threading.Event()
-    threading.Thread(target=serve_functionfs, args=("/tmp/ffs-lamp", model, ready), daemon=True).start()
+    threading.Thread(target=serve_functionfs, args=(FFS_MOUNT, model, ready), daemon=True).start()
     assert ready.wait(10)
     from glossscan_core.acquisition.lamps import LampController
     from glossscan_core.errors import LampControllerError
@@ -137,7 +140,7 @@ def session_phase(udc, model):
     print("guest: session phase imported", results["import_s"], flush=True)
     c = plug(udc, model)
     c.set_watchdog(2000)
-    out = "/tmp/session"
+    out = os.path.join(SCRATCH, "session")
 
     def progress(p):
         if p.step == 5 and p.lines and os.path.exists(G + "/UDC") and open(G + "/UDC").read().strip():

@@ -81,10 +81,12 @@ mount -t proc proc /proc; mount -t sysfs sys /sys; mount -t devtmpfs dev /dev
 for m in $(cat /modules.order); do insmod /lib/modules/$m || echo "insmod $m failed"; done
 mkdir -p /host
 mount -t 9p -o trans=virtio,version=9p2000.L,ro,msize=262144 hostroot /host || echo "9p mount failed"
-mount -t tmpfs tmp /host/tmp
 mount --bind /proc /host/proc; mount --bind /sys /host/sys; mount --bind /dev /host/dev
 mount -t configfs none /host/sys/kernel/config
 mount -t tmpfs run /host/run
+# the guest's scratch space: not a tmpfs over /tmp, which would hide a checkout or venv kept there
+mkdir -p /host/run/glossscan
+export TMPDIR=/run/glossscan GLOSSSCAN_GUEST_TMP=/run/glossscan
 # udevd re-announces kernel uevents; libusb (built with udev) learns of plugs and unplugs from it
 chroot /host /lib/systemd/systemd-udevd --daemon --resolve-names=never 2>/dev/null || echo "no udevd"
 REPO=$(sed -n 's/.*glossscan.repo=\\([^ ]*\\).*/\\1/p' /proc/cmdline)
