@@ -508,8 +508,8 @@ def _refine_jointly(session, readers, maps, fits, labels, n_regions, window, pro
                                       max_iterations=REFINE_ITERATIONS)
         region_gloss[r] = (sig, kk)
         history.append(h)
-    sigma_map = np.array([g[0] for g in region_gloss], np.float32)[labels]
-    k_map = np.array([g[1] for g in region_gloss], np.float32)[labels]
+    region_sigma = np.array([g[0] for g in region_gloss], np.float32)   # looked up per band: no full-size maps
+    region_k = np.array([g[1] for g in region_gloss], np.float32)
     totals = {"pixels": 0, "lm_iterations": 0, "change_sum": 0.0, "change_max": 0.0, "cost_start": 0.0,
               "cost_end": 0.0, "samples": 0, "change_per_iteration": []}
 
@@ -517,13 +517,14 @@ def _refine_jointly(session, readers, maps, fits, labels, n_regions, window, pro
         band, clipped = zip(*(readers[p.index].read(rows) for p in used))
         images, valid = np.stack(band), ~np.stack(clipped)
         normal = maps["normal"][rows]
-        select = lobe_visible(normal, lamps, sigma_map[rows], k_map[rows])
-        select |= ((normal @ lamps.T.astype(np.float32)) < 0.05).any(axis=-1)
-        select &= ~maps["unsolved"][rows] & (valid.sum(axis=0) >= 3) & (k_map[rows] > 0)
+        sigma, k = region_sigma[labels[rows]], region_k[labels[rows]]
+        select = lobe_visible(normal, lamps, sigma, k)
+        select |= (np.einsum("hwi,ni->hwn", normal, lamps.astype(np.float32)) < 0.05).any(axis=-1)
+        select &= ~maps["unsolved"][rows] & (valid.sum(axis=0) >= 3) & (k > 0)
         if not select.any():
             return None
         res = refine_pixels(images[:, select], lights, valid[:, select], normal[select],
-                            sigma_map[rows][select], k_map[rows][select], max_iterations=REFINE_PIXEL_ITERATIONS,
+                            sigma[select], k[select], max_iterations=REFINE_PIXEL_ITERATIONS,
                             tolerance_deg=REFINE_PIXEL_TOLERANCE_DEG)
         moved = angular_error_deg(res.normal, normal[select])
         maps["normal"][rows][select] = res.normal
