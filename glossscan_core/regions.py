@@ -13,8 +13,11 @@ with warnings.catch_warnings():   # colour-science warns that matplotlib (plotti
     import colour
 from scipy.cluster.vq import kmeans2
 
+from .errors import GlossScanError
 from .parallel import map_chunks
 
+#: most regions a label map can hold (labels are uint8).
+MAX_REGIONS = 255
 #: Largest mean ΔE*ab from a pixel to its cluster centre that still counts as one colour.
 DEFAULT_TOLERANCE = 4.0
 
@@ -39,12 +42,15 @@ def segment_albedo(albedo, mask=None, max_regions=6, tolerance=DEFAULT_TOLERANCE
     Clusters holding less than ``min_fraction`` of the sample are merged into the nearest
     other one. Pixels outside ``mask`` get the label of their nearest centre too.
     """
+    if not 1 <= int(max_regions) <= MAX_REGIONS:
+        raise GlossScanError(f"max_regions is {max_regions}; give a number of colour regions from 1 to {MAX_REGIONS}")
     h, w = albedo.shape[:2]
     rng = np.random.default_rng(seed)
     flat_idx = np.flatnonzero(mask) if mask is not None else np.arange(h * w)
     if flat_idx.size == 0:
         flat_idx = np.arange(h * w)
-    pick = rng.choice(flat_idx, min(sample_size, flat_idx.size), replace=False)
+    # drawn with replacement and deduplicated: O(sample_size), unlike a permutation of every pixel
+    pick = flat_idx[np.unique(rng.integers(0, flat_idx.size, min(sample_size, flat_idx.size)))]
     sample = albedo_to_lab(albedo.reshape(-1, albedo.shape[-1])[pick])
     centres = sample.mean(axis=0, keepdims=True)
     for k in range(1, max_regions + 1):
@@ -84,7 +90,7 @@ def label_pixels(albedo, centres, band_pixels=1 << 18):
         strides = np.array([LUT_LEVELS * LUT_LEVELS, LUT_LEVELS, 1])
     level_by_channel = [level * int(st) for st in strides]
     flat = albedo.reshape(-1, ch)
-    labels = np.empty(h * w, np.uint8)   # max_regions ≤ 255
+    labels = np.empty(h * w, np.uint8)   # len(centres) ≤ MAX_REGIONS
     scale = np.float32(_FINE_STEPS / LUT_MAX)
 
     def band(rows):

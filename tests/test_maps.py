@@ -61,3 +61,13 @@ def test_specular_separation_recovers_the_lobe():
     alpha, cos_theta = lobe_angles(sheet.normal, reflector.astype(np.float32))
     true = sheet.k * np.exp(-alpha**2 / (2 * sheet.sigma**2)) / cos_theta
     np.testing.assert_allclose(comp.specular, true, atol=1e-5)
+
+
+def test_region_count_out_of_range_is_refused():
+    """Labels are uint8: more than 255 regions (or none) cannot be asked for."""
+    import pytest
+    from glossscan_core.errors import GlossScanError
+    albedo = np.full((8, 8, 3), 0.5, np.float32)
+    for bad in (0, 256):
+        with pytest.raises(GlossScanError, match="from 1 to 255"):
+            segment_albedo(albedo, max_regions=bad)
