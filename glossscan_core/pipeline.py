@@ -340,7 +340,7 @@ def estimate_gloss(session, readers, normal, albedo, labels, n_regions, usable, 
     fits = []
     for r in range(n_regions):
         m = (labels == r) & valid
-        noise = estimate_noise(comp.residual[m])
+        noise = estimate_noise(comp.residual, m)
         fits.append(fit_region(comp.residual[m], alpha[m], cos_theta[m], noise, max(3.0 * noise, comp.noise_floor)))
     sigma_map, k_map, conf = local_maps(comp.specular, comp.above_floor, alpha, cos_theta, labels, fits,
                                         comp.noise_sigma, window)

@@ -21,14 +21,20 @@ class SpecularComponent:
     noise_floor: float     # the threshold used, pixel units
 
 
-def estimate_noise(residual, valid=None):
+def estimate_noise(residual, valid=None, max_samples=2_000_000):
     """Noise σ of a residual whose noise-free part is ≥ 0, from its negative values.
 
     The specular component is non-negative, so negative residuals are noise alone
     (half-normal) plus, where the normals are off, model error; the median of |r| over
     r < 0 is 0.6745·σ for half-normal noise and is not pulled up by a few large errors.
+    Large maps are sampled on a regular stride of at most ``max_samples`` pixels (the
+    median of two million values is within ~0.1 % of the full one).
     """
-    r = residual if valid is None else residual[valid]
+    r = np.asarray(residual).ravel()
+    step = max(1, r.size // max_samples)
+    r = r[::step]
+    if valid is not None:
+        r = r[np.asarray(valid).ravel()[::step]]
     neg = r[r < 0]
     if neg.size < 16:
         return 0.0
