@@ -26,8 +26,11 @@ $(STAMP): requirements.txt pyproject.toml | system-deps
 	$(BIN)/pip install -q --no-deps -e .
 	touch $(STAMP)
 
+# The main job: a two-material print rendered in Cycles under the three-light scanner, reconstructed
+# with every method, relit beside the truth under three novel suns (≈ 1 min). `glossscan demo` is
+# the same chain on the core's own forward model (seconds).
 run: setup
-	$(BIN)/glossscan demo --out out/demo --force
+	$(BIN)/python render_scripts/validate.py --out out/demo --cases print --geometries three-light --size 256
 
 test: setup
 	$(BIN)/python -m pytest -q
