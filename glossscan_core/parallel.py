@@ -11,6 +11,8 @@ from concurrent.futures import ThreadPoolExecutor
 
 from threadpoolctl import threadpool_limits
 
+from .errors import GlossScanError
+
 
 def thread_count():
     """Threads to use: ``GLOSSSCAN_THREADS`` if set, else the cores available to this process."""
@@ -19,7 +21,8 @@ def thread_count():
         try:
             return max(1, int(env))
         except ValueError:
-            raise ValueError(f"GLOSSSCAN_THREADS={env!r} is not a whole number of threads") from None
+            raise GlossScanError(f"GLOSSSCAN_THREADS={env!r} is not a whole number of threads; "
+                                 "set it to 1, 2, … or unset it to use every core") from None
     return max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1)
 
 
