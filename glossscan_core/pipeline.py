@@ -22,8 +22,8 @@ from .gloss import fit_region, local_maps
 from .height import height_from_normals
 from .imageio import atomic_write_text, write_exr, write_png16
 from .parallel import map_chunks
-from .photometric_stereo import BAND_PIXELS as PS_BAND_PIXELS
-from .photometric_stereo import COPLANAR_TOLERANCE, least_squares, light_conditioning, robust
+from .photometric_stereo import (BAND_PIXELS as PS_BAND_PIXELS, COPLANAR_TOLERANCE, least_squares,
+                                 light_conditioning, robust)
 from .reflectance import lobe_angles
 from .refine import fit_region_model, lobe_visible, refine_pixels, search_gloss
 from .regions import segment_albedo

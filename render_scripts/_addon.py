@@ -1,4 +1,4 @@
-"""Import a module of the add-on package for the render scripts (repo root on sys.path).
+"""What the render scripts share: the add-on's modules (repo root on sys.path) and their arguments.
 
 ``addon_module("simulator")`` is ``import blender_addon.simulator``. While the package's
 ``__init__`` cannot be imported (it registers the add-on's other modules; with bpy present
@@ -30,3 +30,8 @@ def addon_module(name):
         sys.modules[key] = module
         spec.loader.exec_module(module)
         return module
+
+
+def script_argv():
+    """Arguments after ``--`` under ``blender -b -P``, else sys.argv[1:]."""
+    return sys.argv[sys.argv.index("--") + 1:] if "--" in sys.argv else sys.argv[1:]

@@ -15,12 +15,12 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path[:0] = [str(ROOT), str(ROOT / "render_scripts")]
 
-from _addon import addon_module  # noqa: E402
+from _addon import addon_module, script_argv  # noqa: E402
 
 
 def main(argv=None):
     sim = addon_module("simulator")
-    argv = (sys.argv[sys.argv.index("--") + 1:] if "--" in sys.argv else sys.argv[1:]) if argv is None else argv
+    argv = script_argv() if argv is None else argv
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--variant", default="glossy", choices=sim.MATERIAL_VARIANTS)
     p.add_argument("--kinds", default="bumps,emboss,crumple,print,gold,fibre")

@@ -35,7 +35,7 @@ from glossscan_core.imageio import atomic_write_text, read_exr, write_png16  # n
 from glossscan_core.relight import load_maps, to_display  # noqa: E402
 
 sys.path.insert(0, str(ROOT / "render_scripts"))
-from _addon import addon_module  # noqa: E402
+from _addon import addon_module, script_argv  # noqa: E402
 
 simulator = addon_module("simulator")
 
@@ -470,11 +470,6 @@ def main(argv=None):
     print("\n".join(check_targets(rows)))
     print(f"\nreport: {report_dir / 'index.md'} ({elapsed:.0f} s)")
     return 0
-
-
-def script_argv():
-    """Arguments after ``--`` under ``blender -b -P``, else sys.argv[1:]."""
-    return sys.argv[sys.argv.index("--") + 1:] if "--" in sys.argv else sys.argv[1:]
 
 
 if __name__ == "__main__":
