@@ -269,6 +269,7 @@ class SaneBackend(Backend):
         header = None
         last_data = time.monotonic()
         cancelled = False
+        reported = None  # when scanimage printed a sane_start/sane_read error
         try:
             while sel.get_map():
                 if cancel is not None and cancel.is_set() and not cancelled:
@@ -284,6 +285,8 @@ class SaneBackend(Backend):
                         continue
                     if key.data == "err":
                         err += chunk
+                        if reported is None and _REPORTED.search(err.decode("utf-8", "replace")):
+                            reported = time.monotonic()
                         continue
                     out += chunk
                     last_data = time.monotonic()
@@ -293,6 +296,10 @@ class SaneBackend(Backend):
                         w, h, c, maxval, start = header
                         row = w * c * (2 if maxval > 255 else 1)
                         progress(min(h, (len(out) - start) // row), h)
+                if reported is not None and proc.poll() is None and time.monotonic() - reported > REPORTED_GRACE_S:
+                    # scanimage has said why it stopped but sometimes hangs in its SIGPIPE handler
+                    # (measured: 1 run in 10 with the test device's injected cover-open error)
+                    os.killpg(proc.pid, signal.SIGKILL)
                 if not cancelled and time.monotonic() - last_data > self.stall_timeout_s:
                     os.killpg(proc.pid, signal.SIGKILL)
                     proc.wait()
@@ -380,20 +387,33 @@ def _typed(value: str):
             return value
 
 
-def _advice_for_text(text: str) -> str:
+def _code_for_text(text: str) -> int | None:
+    """The SANE status a message names (cover open, jammed, …), or None."""
     t = text.casefold()
     for words, code in (("cover", 8), ("jam", 6), ("i/o", 9), ("busy", 3), ("no more doc", 7), ("denied", 11)):
         if words in t:
-            return SANE_STATUS[code][1]
-    return "check the scanner and resume the session"
+            return code
+    return None
+
+
+def _advice_for_text(text: str) -> str:
+    code = _code_for_text(text)
+    return SANE_STATUS[code][1] if code is not None else "check the scanner and resume the session"
+
+
+#: a scanimage stderr line that reports why the scan stopped
+_REPORTED = re.compile(r"sane_(start|read): ")
+#: seconds scanimage may take to exit after reporting an error before it is killed
+REPORTED_GRACE_S = 2.0
 
 
 def _status_error(rc: int, stderr: str, what: str) -> ScannerError:
     lines = [line.strip() for line in stderr.splitlines() if line.strip()]
     said = lines[-1] if lines else "no message"
-    name, advice = SANE_STATUS.get(rc, (f"exit status {rc}", _advice_for_text(said)))
+    code = rc if rc in SANE_STATUS else _code_for_text(said)   # killed after reporting: the text says which
+    name, advice = SANE_STATUS.get(code, (f"exit status {rc}", _advice_for_text(said)))
     err = ScannerError(f"{what} failed: {said} ({name}); {advice}")
-    err.status = rc
+    err.status = code if code is not None else rc
     return err
 
 
