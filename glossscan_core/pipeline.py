@@ -369,8 +369,11 @@ def reconstruct(session_dir, out_dir, method="auto", force=False, window=31, max
 
     clock = time.perf_counter()
     readers = {p.index: open_pass(scan, p) for p in scan.passes}
-    # rotate-and-rescan: turned passes are turned back and registered to the first pass
+    # turned passes turned back; passes registered at acquisition (or turned) warped onto the first
     readers, registration = register_passes(scan, readers)
+    for entry in registration.values():
+        if "warning" in entry:
+            progress(entry["warning"])
     # counted as the passes are read; only the first reflector pass is used
     clipped_counts = {p.file.name: 0 for p in (*session.diffuse_passes, *session.specular_passes[:1])}
     timings["read"] = time.perf_counter() - clock

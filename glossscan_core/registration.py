@@ -39,6 +39,13 @@ MAX_ANGLE_DEG = 2.0
 MAX_SCALE_ERROR = 0.03
 #: feature pixels weaker than this fraction of the strongest are left out (shading, not edges).
 EDGE_FRACTION = 0.3
+#: a stored registration that moves no pixel by this much (px) is not applied: resampling would only
+#: blur (forward-model passes of a print with no placement error register to ≤ 0.05 px, measured)
+MIN_WARP_PX = 0.1
+#: below this correlation of reference and warped features the registration followed shading, not the
+#: sheet (measured: sheets on the platen lid 0.93–0.999, a print filling the scan 0.75–0.84, uniform
+#: bumps with no edges 0.29–0.47, a flat blank sheet ≈ 0; Cycles crumple on the lid 0.19–0.35)
+MIN_FEATURE_CORRELATION = 0.6
 
 
 @dataclass(frozen=True)
@@ -69,6 +76,18 @@ class Affine:
         return {"shift_row_px": round(self.shift_row, 4), "shift_col_px": round(self.shift_col, 4),
                 "angle_deg": round(self.angle_deg, 5), "scale_row": round(self.scale_row, 6),
                 "scale_col": round(self.scale_col, 6)}
+
+    @classmethod
+    def from_dict(cls, d):
+        """The inverse of :meth:`as_dict` (session.json ``registration``; extra keys ignored)."""
+        return cls(float(d["shift_row_px"]), float(d["shift_col_px"]), float(d["angle_deg"]),
+                   float(d["scale_row"]), float(d["scale_col"]))
+
+    def max_displacement_px(self, shape):
+        """Largest |A·p − p| over the corners of an (H, W) image, px: how far the map moves any pixel."""
+        h, w = shape[:2]
+        corners = np.array([[0, 0], [0, w - 1], [h - 1, 0], [h - 1, w - 1]], np.float64)
+        return float(np.max(np.linalg.norm(self.apply(corners, (np.array([h, w]) - 1) / 2.0) - corners, axis=1)))
 
 
 def unrotate(image, rotation_deg):
@@ -148,12 +167,31 @@ class Registration:
     displacement_se_px: float      # standard error of the displacement at the image corners, px
     residual_shift_px: float       # |shift| left between the warped features and the reference (check by phase correlation), px
     samples: int
+    feature_correlation: float = 1.0  # Pearson correlation of reference and warped features at the samples
+
+    @property
+    def reliable(self):
+        """Whether the features agree after the fit (:data:`MIN_FEATURE_CORRELATION`)."""
+        return bool(self.feature_correlation >= MIN_FEATURE_CORRELATION and np.isfinite(self.displacement_se_px))
+
+    def problem(self):
+        """Why the registration is not to be trusted (a sentence), or None."""
+        if self.reliable:
+            return None
+        if not np.isfinite(self.displacement_se_px):
+            return "the fit is degenerate (too few features to pin all five parameters); add printed fiducials"
+        return (f"its features correlate only {self.feature_correlation:.2f} with the reference's after the fit "
+                f"(at least {MIN_FEATURE_CORRELATION} when the sheet's edges or print are what registered), so "
+                "shading moved it; scan the sheet with some platen lid around it, or add printed fiducials")
 
     def as_dict(self):
-        return {**self.affine.as_dict(), "rms_feature_residual": round(self.rms_residual, 6),
-                "rms_feature_residual_start": round(self.rms_residual_start, 6),
-                "displacement_se_px": round(self.displacement_se_px, 4),
-                "residual_shift_px": round(self.residual_shift_px, 4), "samples": self.samples}
+        """JSON-ready (non-finite figures left out: session.json holds finite numbers only)."""
+        d = {**self.affine.as_dict(), "rms_feature_residual": round(self.rms_residual, 6),
+             "rms_feature_residual_start": round(self.rms_residual_start, 6),
+             "displacement_se_px": round(self.displacement_se_px, 4),
+             "residual_shift_px": round(self.residual_shift_px, 4), "samples": self.samples,
+             "feature_correlation": round(self.feature_correlation, 4), "reliable": self.reliable}
+        return {k: v for k, v in d.items() if not isinstance(v, float) or np.isfinite(v)}
 
 
 def register(reference, moving, reference_valid=None, moving_valid=None, max_samples=MAX_SAMPLES):
@@ -220,24 +258,35 @@ def register(reference, moving, reference_valid=None, moving_valid=None, max_sam
             d = np.zeros(5)
             d[i] = eps[i]
             jp[:, i] = (Affine(*(fit.x + d)).apply(corner, centre) - Affine(*fit.x).apply(corner, centre)) / eps[i]
-        se = max(se, float(np.sqrt(max(np.trace(jp @ cov @ jp.T), 0.0))))
+        with np.errstate(invalid="ignore", over="ignore"):
+            var = float(np.trace(jp @ cov @ jp.T))
+        se = max(se, float(np.sqrt(max(var, 0.0))) if np.isfinite(var) else np.inf)
     warped = warp(fm, affine, fr.shape)
     left = phase_correlation(fr, warped)
+    moved = r * scale + target
+    correlation = float(np.corrcoef(moved, target)[0, 1]) if moved.std() > 0 and target.std() > 0 else 0.0
     return Registration(affine, float(np.sqrt(np.mean(r**2))) * scale, float(np.sqrt(np.mean(start**2))) * scale,
-                        se, float(np.hypot(*left)), int(points.shape[0]))
+                        se, float(np.hypot(*left)), int(points.shape[0]), correlation)
 
 
-def warp(image, affine, shape, order=1, cval=0.0):
-    """``image`` resampled onto the reference grid of ``shape`` (H, W): out(p) = image(A·p) (bilinear)."""
+def warp(image, affine, shape, order=1, cval=0.0, band_rows=512):
+    """``image`` resampled onto the reference grid of ``shape`` (H, W): out(p) = image(A·p) (bilinear),
+    in bands of ``band_rows`` rows so the coordinate arrays stay small on a full-page scan."""
     h, w = shape[:2]
     centre = (np.array([h, w]) - 1) / 2.0
-    rr, cc = np.mgrid[0:h, 0:w].astype(np.float64)
-    p = affine.apply(np.stack([rr, cc], axis=-1), centre)
-    coords = [p[..., 0], p[..., 1]]
-    if image.ndim == 2:
-        return ndimage.map_coordinates(image, coords, order=order, mode="constant", cval=cval).astype(np.float32)
-    return np.stack([ndimage.map_coordinates(image[..., c], coords, order=order, mode="constant", cval=cval)
-                     for c in range(image.shape[2])], axis=-1).astype(np.float32)
+    out = np.empty((h, w) + image.shape[2:], np.float32)
+    cc = np.arange(w, dtype=np.float64)
+    for a in range(0, h, band_rows):
+        b = min(a + band_rows, h)
+        rr = np.arange(a, b, dtype=np.float64)
+        p = affine.apply(np.stack(np.broadcast_arrays(rr[:, None], cc[None, :]), axis=-1), centre)
+        coords = [p[..., 0], p[..., 1]]
+        if image.ndim == 2:
+            out[a:b] = ndimage.map_coordinates(image, coords, order=order, mode="constant", cval=cval)
+        else:
+            for c in range(image.shape[2]):
+                out[a:b, :, c] = ndimage.map_coordinates(image[..., c], coords, order=order, mode="constant", cval=cval)
+    return out
 
 
 def warp_valid(valid, affine, shape):
@@ -270,35 +319,89 @@ def _readonly(a):
     return a
 
 
-def register_passes(session, readers, reference=None):
-    """Turn back and register every rotated pass of ``session`` onto the reference pass.
+def reference_pass(session):
+    """The pass every other one is registered to: the first unrotated pass, else the first pass."""
+    return next((p for p in session.passes if not p.rotation), session.passes[0])
 
-    session: as loaded (lights in the scanner frame); readers: {pass index: PassReader}.
-    ``reference``: the pass to register to (default: the first unrotated pass, else the first).
-    Returns (readers with RegisteredPass objects for the rotated passes, report dict per pass file).
+
+def _sheet_view(reader, p):
+    """(values, clipped) of pass ``p`` in the sheet's orientation (turned back)."""
+    values, clipped = reader.read(slice(None))
+    return unrotate(values, p.rotation), unrotate(clipped, p.rotation)
+
+
+def _relative(session, path):
+    return path.relative_to(session.root).as_posix()
+
+
+def register_session(session, readers):
+    """Register every pass of ``session`` to :func:`reference_pass`, as acquisition does (issue 6).
+
+    session: as loaded (scanner frame); readers: {pass index: PassReader}. Returns
+    {pass file (relative): session.json ``registration`` entry} — the reference's file, the pass's
+    rotation, the affine (:meth:`Affine.as_dict`) and its residuals. Raises RegistrationError when a
+    pass has no features to register on.
     """
-    rotated = [p for p in session.passes if p.rotation]
-    if not rotated:
-        return readers, {}
-    if reference is None:
-        reference = next((p for p in session.passes if not p.rotation), session.passes[0])
-    ref_values, ref_clipped = readers[reference.index].read(slice(None))
-    ref_values, ref_clipped = unrotate(ref_values, reference.rotation), unrotate(ref_clipped, reference.rotation)
-    shape = ref_values.shape[:2]
-    out = dict(readers)
-    report = {}
+    reference = reference_pass(session)
+    ref_values, ref_clipped = _sheet_view(readers[reference.index], reference)
+    entries, problems = {}, {}
     for p in session.passes:
-        if p.rotation == 0 and p is not reference and reference.rotation == 0:
-            continue
         if p is reference:
-            if p.rotation:
-                out[p.index] = RegisteredPass(np.ascontiguousarray(ref_values), np.ascontiguousarray(ref_clipped))
             continue
-        values, clipped = readers[p.index].read(slice(None))
-        values, clipped = unrotate(values, p.rotation), unrotate(clipped, p.rotation)
+        values, clipped = _sheet_view(readers[p.index], p)
         reg = register(ref_values, values, ~ref_clipped, ~clipped)
-        warped = warp(values, reg.affine, shape)
-        valid = warp_valid(~clipped, reg.affine, shape)
-        out[p.index] = RegisteredPass(warped, ~valid)
-        report[p.file.name] = {"rotation_deg": p.rotation, "reference": reference.file.name, **reg.as_dict()}
+        if reg.reliable:
+            entries[p.index] = {"reference": _relative(session, reference.file), **reg.as_dict()}
+        else:
+            problems[_relative(session, p.file)] = f"not registered to {_relative(session, reference.file)}: {reg.problem()}"
+    return entries, problems
+
+
+def register_passes(session, readers):
+    """Turn back every rotated pass and put every registered pass onto the reference pass's grid.
+
+    session: as loaded (lights in the scanner frame); readers: {pass index: PassReader}. A pass
+    whose session entry carries a ``registration`` (written at acquisition) is warped by it; a
+    rotated pass without one is registered now (:func:`register`). A stored map that moves no
+    pixel by :data:`MIN_WARP_PX` or more is not applied: resampling would only blur.
+    Returns (readers with RegisteredPass objects where a pass was turned or warped, report dict
+    per pass file).
+    """
+    reference = reference_pass(session)
+    todo = [p for p in session.passes if p is not reference and (p.rotation or p.registration)]
+    if not todo and not reference.rotation:
+        return readers, {}
+    shape = (session.width, session.height) if reference.rotation in (90, 270) else (session.height, session.width)
+    ref_view = None  # read only when a pass must be registered here
+    out = dict(readers)
+    if reference.rotation:
+        ref_view = _sheet_view(readers[reference.index], reference)
+        out[reference.index] = RegisteredPass(*map(np.ascontiguousarray, ref_view))
+    report = {}
+    for p in todo:
+        name = _relative(session, p.file)
+        if p.registration:
+            if p.registration["reference"] != _relative(session, reference.file):
+                raise RegistrationError(
+                    f"{name}: its registration in session.json is to {p.registration['reference']}, but the "
+                    f"reference pass is {_relative(session, reference.file)}; remove the stale registration "
+                    "entries (they are recomputed for rotated passes) or restore session.json")
+            affine = Affine.from_dict(p.registration)
+            entry = {"source": "session.json", "rotation_deg": p.rotation, **p.registration}
+            if not p.rotation and affine.max_displacement_px(shape) < MIN_WARP_PX:
+                report[name] = {**entry, "applied": False}
+                continue
+            values, clipped = _sheet_view(readers[p.index], p)
+        else:
+            if ref_view is None:
+                ref_view = _sheet_view(readers[reference.index], reference)
+            values, clipped = _sheet_view(readers[p.index], p)
+            reg = register(ref_view[0], values, ~ref_view[1], ~clipped)
+            affine = reg.affine
+            entry = {"source": "computed", "rotation_deg": p.rotation, "reference": _relative(session, reference.file),
+                     **reg.as_dict()}
+            if not reg.reliable:
+                entry["warning"] = f"{name} may be misregistered: {reg.problem()}"
+        out[p.index] = RegisteredPass(warp(values, affine, shape), ~warp_valid(~clipped, affine, shape))
+        report[name] = {**entry, "applied": True}
     return out, report

@@ -91,6 +91,9 @@ class Pass:
     saturation: float | None = None
     #: spectral response of the channels (session.json ``band``: sensor/lamp/filter or response), or None
     band: dict | None = field(default=None, compare=False, hash=False)
+    #: the map onto the reference pass found at acquisition (session.json ``registration``,
+    #: :mod:`glossscan_core.registration`), or None
+    registration: dict | None = field(default=None, compare=False, hash=False)
 
     @property
     def rotation_deg(self) -> int:
@@ -303,7 +306,7 @@ def _load(root, problems: _Problems) -> Session | None:
         if light is not None and paths["file"] is not None:
             passes.append(Pass(i, paths["file"], raw["role"], light, paths["white"],
                                paths["dark"] or session_dark, int(rotation),
-                               raw.get("saturation"), band=raw.get("band")))
+                               raw.get("saturation"), band=raw.get("band"), registration=raw.get("registration")))
 
     probes = {}  # path -> (h, w, c, is_float); probe each file once
     for where, path in images.items():
@@ -331,7 +334,13 @@ def _load(root, problems: _Problems) -> Session | None:
                 problems.add(ImageMismatchError(
                     f"{where} {path.name} has {c} channel(s) but {ref[0]} {ref[1].name} has {rc}; "
                     "every image of a session must have the same channel count"))
+    pass_files = {p.file for p in passes}
     for p in passes:
+        if p.registration and locate(p.registration["reference"], f"passes[{p.index}].registration.reference") \
+                not in pass_files | {None}:
+            problems.add(SessionError(
+                f"passes[{p.index}].registration.reference {p.registration['reference']!r} is not the file of "
+                "a pass of this session; it must name the pass this one was registered to"))
         ints = [f for f in (p.file, p.white) if probes.get(f) is not None and not probes[f][3]]
         if p.saturation is not None and p.saturation > 1 and ints:
             problems.add(SessionError(
@@ -545,4 +554,10 @@ def describe_session(session: Session) -> str:
             + (f", intensity {p.light.intensity:g}" if p.light.intensity != 1 else "")
             + (f", rotation {p.rotation}°" if p.rotation else "")
             + (f", saturation {p.saturation:g}" if p.saturation is not None else ""))
+        if p.registration:
+            r = p.registration
+            lines.append(f"      registered to {r['reference']}: shift ({r['shift_row_px']:+.3f}, {r['shift_col_px']:+.3f}) px "
+                         f"(row, col), {r['angle_deg']:+.4f}°, scale {r['scale_row']:.5f} × {r['scale_col']:.5f}")
+    unregistered = (doc.get("metadata") or {}).get("registration", {}).get("unregistered", {})
+    lines.extend(f"  {name}: {why}" for name, why in unregistered.items())
     return "\n".join(lines)

@@ -246,10 +246,16 @@ def simulate_rotated_pass(maps, scanner_direction, rotation_deg, placement=None,
     rng = np.random.default_rng(0) if rng is None else rng
     v = exposure * render(maps.albedo, maps.normal, rotate_direction(scanner_direction, -rotation_deg), maps.sigma, maps.k)
     if placement is not None:
-        inverse = _inverse_affine(placement)
-        v = np.stack([_warp_nearest_edge(v[..., c], inverse) for c in range(v.shape[2])], axis=-1)
+        v = place(v, placement)
     image = quantise(v, bit_depth, read_noise, shot_noise, rng)
     return np.ascontiguousarray(np.rot90(image, rotation_deg // 90, axes=(0, 1)))
+
+
+def place(image, placement):
+    """(H, W, C) ``image`` of the sheet as a scan shows it with the sheet at ``placement`` (a
+    registration.Affine from sheet pixels to scan pixels): the inverse warp, bicubic, edges extended."""
+    inverse = _inverse_affine(placement)
+    return np.stack([_warp_nearest_edge(image[..., c], inverse) for c in range(image.shape[2])], axis=-1)
 
 
 def _inverse_affine(a):

@@ -1,6 +1,7 @@
 """Acquisition sessions: the runner's journal, kill -9 and resume, cancel, folder import, the CLI."""
 
 import json
+import shutil
 import signal
 import subprocess
 import sys
@@ -19,7 +20,7 @@ from glossscan_core.acquisition.runner import encode_scan
 from glossscan_core.acquisition.simulated import SimulatedBackend
 from glossscan_core.errors import (FolderImportError, GlossScanError, JournalError, ScanCancelledError,
                                    ScanPlanError)
-from glossscan_core.imageio import read_image
+from glossscan_core.imageio import read_exr, read_image
 from glossscan_core.reflectance import render
 from glossscan_core.session import load_session, open_pass
 from glossscan_core.synthetic import synthetic_sheet
@@ -291,3 +292,72 @@ def test_cli_scan_and_status(tmp_path):
     assert main(["scan", "run", "--out", str(out), "--size", "16", "--yes", "--quiet"]) == 2  # exists: refused
     assert main(["scan", "resume", str(out), "--yes"]) == 0
     assert main(["info", str(out)]) == 0
+
+
+def _placed_truth(backend, shape, dpi, placement):
+    """The backend's true normals as the reference pass shows them (placed by its placement)."""
+    from glossscan_core.geometry import unit
+    from glossscan_core.synthetic import place
+    return unit(place(backend._sheet(shape, dpi, "sheet").normal, placement))
+
+
+def test_passes_are_registered_at_acquisition_and_reconstruct_uses_it(tmp_path):
+    """Every pass lies a little elsewhere (placement up to 1.5 px, 0.5 % carriage scale, 0.1°):
+    session.json carries each pass's map onto the first, the raw scans stay as scanned, and
+    reconstruct warps the passes by the stored maps."""
+    from glossscan_core.geometry import angular_error_deg
+    from glossscan_core.pipeline import reconstruct
+    from glossscan_core.registration import Affine
+    size, margin = 112, 12
+    backend = SimulatedBackend(kind="bumps", size_px=(size, size), sigma=0.3, k=0.1, margin_px=margin,
+                               placement_px=1.5, scale_error=0.005, angle_deg=0.1)
+    plan = plan_from_geometry("three-light", 300.0, dark=False, white=False)
+    folder = run_session(tmp_path / "s", plan, backend)
+    doc = json.loads((folder / "session.json").read_text())
+    records = [r for r in Journal(folder).records() if r["event"] == "pass"]
+    placed = {r["file"]: Affine.from_dict(r["metadata"]["placement"]) for r in records}
+    first = doc["passes"][0]["file"]
+    assert "registration" not in doc["passes"][0]
+    centre = np.array([size - 1, size - 1]) / 2.0
+    corners = np.array([[0, 0], [0, size - 1], [size - 1, 0], [size - 1, size - 1]], float)
+    for p in doc["passes"][1:]:
+        reg = p["registration"]
+        assert reg["reference"] == first and reg["reliable"]
+        # the stored map takes reference pixel P_0(q) to P_i(q): measured ≤ 0.15 px at the corners
+        found = Affine.from_dict(reg).apply(placed[first].apply(corners, centre), centre)
+        assert np.abs(found - placed[p["file"]].apply(corners, centre)).max() < 0.25
+    # the repeat of the first pass is registered to it too (drift in placement, not only brightness)
+    drift = doc["metadata"]["drift"]["registration"]
+    assert drift["reliable"] and max(abs(drift["shift_row_px"]), abs(drift["shift_col_px"])) < 3
+    for r in records:  # raw scans as scanned
+        assert sha256_file(folder / r["file"]) == r["sha256"]
+
+    report = reconstruct(folder, tmp_path / "maps", method="psn")
+    assert {e["source"] for e in report["registration"].values()} == {"session.json"}
+    unregistered = tmp_path / "unregistered"
+    shutil.copytree(folder, unregistered)
+    for p in doc["passes"]:
+        p.pop("registration", None)
+    (unregistered / "session.json").write_text(json.dumps(doc))
+    reconstruct(unregistered, tmp_path / "maps-unregistered", method="psn")
+    truth = _placed_truth(backend, (size, size), 300.0, placed[first])
+    inside = (slice(margin + 4, size - margin - 4),) * 2
+    errors = [float(angular_error_deg(read_exr(tmp_path / m / "normal.exr")[0][inside], truth[inside]).mean())
+              for m in ("maps", "maps-unregistered")]
+    # measured: 0.0 ° registered against 0.0 ° unregistered
+    print("normal error registered, unregistered (°):", errors)
+    assert errors[0] < 0.5 * errors[1], errors
+
+
+def test_a_sheet_with_nothing_to_register_on_is_left_unregistered(tmp_path):
+    """Uniform bumps filling the scan: the passes' features are shading only, so no transform is
+    stored (a flat-bed pass that the sheet did not move between is taken as lying in place), and
+    session.json says why."""
+    folder = run_session(tmp_path / "s", plan_from_geometry("three-light", 300.0, dark=False, white=False, drift=False),
+                         SimulatedBackend(kind="bumps", size_px=(96, 96)))
+    doc = json.loads((folder / "session.json").read_text())
+    assert not any("registration" in p for p in doc["passes"])
+    why = doc["metadata"]["registration"]["unregistered"]
+    assert set(why) == {p["file"] for p in doc["passes"][1:]}
+    assert all("correlate only" in w and "fiducials" in w for w in why.values())
+    assert load_session(folder).passes[1].registration is None

@@ -11,14 +11,8 @@ from glossscan_core.imageio import read_exr
 from glossscan_core.pipeline import reconstruct
 from glossscan_core.reflectance import render
 from glossscan_core.session import load_session
-from glossscan_core.synthetic import (_inverse_affine, _warp_nearest_edge, on_platen, sheet_mask, synthetic_sheet,
-                                      write_rotated_session, write_synthetic_session)
-
-
-def _displaced(image, affine):
-    """The image as a scan placed by ``affine`` shows it (the inverse warp, bicubic)."""
-    inverse = _inverse_affine(affine)
-    return np.stack([_warp_nearest_edge(image[..., c], inverse) for c in range(image.shape[2])], axis=-1)
+from glossscan_core.synthetic import (on_platen, place, sheet_mask, synthetic_sheet, write_rotated_session,
+                                      write_synthetic_session)
 
 
 @pytest.fixture(scope="module")
@@ -44,7 +38,7 @@ def test_subpixel_shift_and_half_percent_scale_across_lights(platen_sheet, azimu
     truth = reg.Affine(1.37, -2.61, 0.0, 1.005, 1.0)
     ref = render(platen_sheet.albedo, platen_sheet.normal, direction_from_angles(45, -90), platen_sheet.sigma,
                  platen_sheet.k)
-    moving = _displaced(render(platen_sheet.albedo, platen_sheet.normal, direction_from_angles(45, azimuth),
+    moving = place(render(platen_sheet.albedo, platen_sheet.normal, direction_from_angles(45, azimuth),
                                platen_sheet.sigma, platen_sheet.k), truth)
     result = reg.register(ref, moving)
     h, w = ref.shape[:2]

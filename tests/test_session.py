@@ -207,6 +207,10 @@ def test_unsupported_version(good):
     (lambda d: d.update(transfer="gamma"), r"transfer: 'gamma' is not one of"),
     (lambda d: d.update(passes=[]), r"passes: \[\] should be non-empty"),
     (lambda d: d.pop("dpi"), r"'dpi' is a required property"),
+    (lambda d: d["passes"][1].update(registration={**REGISTRATION, "scale_row": 1.5}),
+     r"passes\[1\]\.registration\.scale_row: 1.5 is greater than the maximum of 1.1"),
+    (lambda d: d["passes"][1].update(registration={"reference": "pass_0.png"}),
+     r"passes\[1\]\.registration: 'shift_row_px' is a required property"),
 ])
 def test_schema_violations(good, change, phrase):
     edit(good, change)
@@ -294,6 +298,18 @@ def test_symlink_inside_folder_is_fine(good):
     (good / "alias.png").symlink_to(good / "pass_1.png")
     edit(good, lambda d: d["passes"][1].update(file="alias.png"))
     assert load_session(good).passes[1].file == (good / "pass_1.png").resolve()
+
+
+REGISTRATION = {"reference": "pass_0.png", "shift_row_px": 0.4, "shift_col_px": -0.2, "angle_deg": 0.01,
+                "scale_row": 1.004, "scale_col": 1.0, "feature_correlation": 0.97, "reliable": True}
+
+
+def test_stored_registration_loads_and_must_name_a_pass(good):
+    edit(good, lambda d: d["passes"][1].update(registration=REGISTRATION))
+    assert load_session(good).passes[1].registration == REGISTRATION
+    edit(good, lambda d: d["passes"][1]["registration"].update(reference="white.png"))
+    with pytest.raises(SessionError, match=r"passes\[1\]\.registration\.reference 'white.png' is not the file of a pass"):
+        load_session(good)
 
 
 def test_saturation_above_one_for_integer_file(good):

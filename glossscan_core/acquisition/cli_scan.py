@@ -27,7 +27,9 @@ def _backend(args):
     from . import make_backend
     if args.backend == "simulated":
         return make_backend({"backend": "simulated", "kind": args.kind, "size_px": [args.size, args.size],
-                             "seed": args.seed, "seconds_per_pass": args.seconds_per_pass})
+                             "seed": args.seed, "seconds_per_pass": args.seconds_per_pass,
+                             "margin_px": args.margin, "placement_px": args.placement_error,
+                             "scale_error": args.scale_error})
     config = {"backend": args.backend, "engine": args.engine}
     if args.device:
         config["device"] = args.device
@@ -103,7 +105,22 @@ def cmd_scan_run(args):
                                                   _printer(args.quiet), cancel))
     print(f"session written: {out} ({len(plan.steps())} scans); reconstruct it with "
           f"`glossscan reconstruct {out} --out MAPS`")
+    _print_registration(out)
     return 0
+
+
+def _print_registration(folder):
+    """The registration of every pass to the first, as stored in session.json."""
+    from ..session import load_session
+    session = load_session(folder)
+    for p in session.passes[1:]:
+        r = p.registration
+        if r:
+            print(f"  {p.file.name}: registered to {r['reference']}, shift ({r['shift_row_px']:+.3f}, "
+                  f"{r['shift_col_px']:+.3f}) px, scale {r['scale_row']:.5f} × {r['scale_col']:.5f}, "
+                  f"feature correlation {r.get('feature_correlation', float('nan')):.3f}")
+    for name, why in session.document.get("metadata", {}).get("registration", {}).get("unregistered", {}).items():
+        print(f"  {name}: {why}")
 
 
 def cmd_scan_resume(args):
@@ -119,6 +136,7 @@ def cmd_scan_resume(args):
     lights = _lights(args, None)
     out = _with_cancel(lambda cancel: resume_session(args.session, None, lights, prompt, _printer(args.quiet), cancel))
     print(f"session written: {out}")
+    _print_registration(out)
     return 0
 
 
@@ -169,6 +187,11 @@ def add_scan_parser(sub) -> None:
         p.add_argument("--size", type=int, default=128, help="simulated sheet size, pixels")
         p.add_argument("--seed", type=int, default=0, help="simulated sheet and noise seed")
         p.add_argument("--seconds-per-pass", type=float, default=0.0, help="simulated scan duration, seconds")
+        p.add_argument("--margin", type=int, default=0, help="simulated: platen lid around the sheet, pixels")
+        p.add_argument("--placement-error", type=float, default=0.0,
+                       help="simulated: each pass placed off by up to this many pixels per axis")
+        p.add_argument("--scale-error", type=float, default=0.0,
+                       help="simulated: carriage scale error along the scan, fraction (e.g. 0.005)")
         p.add_argument("--engine", default="auto", choices=("auto", "scanimage", "python-sane"),
                        help="SANE: python-sane's arr_scan() or the scanimage program (auto: python-sane if installed)")
         p.add_argument("--sane-config", help="SANE: config folder (SANE_CONFIG_DIR), e.g. "

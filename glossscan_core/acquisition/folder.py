@@ -31,9 +31,10 @@ import tifffile
 
 from ..errors import FolderImportError, GlossScanError
 from ..geometry import direction_from_angles
-from ..imageio import SUPPORTED_EXTENSIONS, atomic_write_bytes, atomic_write_text, read_image
-from ..session import SESSION_FILE, load_session
+from ..imageio import SUPPORTED_EXTENSIONS, atomic_write_bytes, read_image
+from ..session import SESSION_FILE
 from .journal import Journal, sha256_file
+from .runner import write_registered_session
 
 __all__ = ["import_folder", "file_dpi", "match_pattern"]
 
@@ -235,9 +236,8 @@ def import_folder(source, dest, sidecar=None, pattern: str | None = None, dpi: f
         doc["white_reflectance"] = float(white_reflectance)
     if "dark" in desc:
         doc["dark"] = rename[desc["dark"]]
-    atomic_write_text(dest / SESSION_FILE, json.dumps(doc, indent=2) + "\n")
     try:
-        load_session(dest)
+        write_registered_session(dest, doc, journal)
     except GlossScanError as exc:
         raise FolderImportError(f"the imported session does not load: {exc}") from exc
     journal.append("complete", session=SESSION_FILE)

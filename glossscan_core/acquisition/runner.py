@@ -9,7 +9,8 @@ moment (even kill -9) resumes with :func:`resume_session`: the journal says whic
 done, each of their files must still match its checksum, temporary files are removed, and a
 finished file that missed its journal record is moved aside (never overwritten, never taken
 for whole) and scanned again. When every step is done the runner writes session.json
-(format v1, :mod:`glossscan_core.session`) with the drift between the first pass and its repeat.
+(format v1, :mod:`glossscan_core.session`) with the drift between the first pass and its repeat,
+and with every pass registered to the first (:func:`write_registered_session`).
 """
 
 from __future__ import annotations
@@ -27,14 +28,16 @@ import imagecodecs
 import numpy as np
 import tifffile
 
-from ..errors import AcquisitionError, JournalError, ScanCancelledError, ScanPlanError
+from ..errors import AcquisitionError, JournalError, RegistrationError, ScanCancelledError, ScanPlanError
 from ..imageio import atomic_write_bytes, atomic_write_text, read_image
-from ..session import SESSION_FILE, load_session
+from ..registration import register, register_session
+from ..session import SESSION_FILE, load_session, open_pass
 from .base import Backend, Light, ScanResult, check_cancel
 from .journal import Journal, now_iso, sha256_file
 from .plan import ScanPlan, Step, with_settings
 
-__all__ = ["run_session", "resume_session", "SessionProgress", "Lights", "session_state", "encode_scan"]
+__all__ = ["run_session", "resume_session", "SessionProgress", "Lights", "session_state", "encode_scan",
+           "write_registered_session"]
 
 
 @dataclass(frozen=True)
@@ -249,6 +252,8 @@ def _carry_out(folder, journal, plan, backend, lights, prompt, progress, cancel)
         lights.off()
         raise
     lights.off()
+    if progress is not None:
+        progress(SessionProgress(n, n, "registration", "", message="registering every pass to the first"))
     path = _write_session(folder, journal, plan, backend)
     journal.append("complete", session=SESSION_FILE)
     return path
@@ -282,14 +287,46 @@ def _check_result(result: ScanResult, plan: ScanPlan, step: Step, folder: Path, 
 
 
 def _drift(folder: Path, first: str, again: str) -> dict:
+    """Change of the repeat of the first pass: brightness (lamp drift) and placement (registration)."""
     a = read_image(folder / first)
     b = read_image(folder / again)
-    fa, fb = a.array.astype(np.float64), b.array.astype(np.float64)
-    mean_a = fa.reshape(-1, fa.shape[2]).mean(0)
-    mean_b = fb.reshape(-1, fb.shape[2]).mean(0)
-    return {"file": again, "of": first,
-            "relative_mean_change": [round(float(x), 6) for x in (mean_b / np.maximum(mean_a, 1e-12) - 1)],
-            "rms_difference": round(float(np.sqrt(np.mean((fb - fa) ** 2)) / a.max_code), 6)}
+    fa, fb = a.array.astype(np.float32), b.array.astype(np.float32)
+    mean_a = fa.reshape(-1, fa.shape[2]).mean(0, dtype=np.float64)
+    mean_b = fb.reshape(-1, fb.shape[2]).mean(0, dtype=np.float64)
+    drift = {"file": again, "of": first,
+             "relative_mean_change": [round(float(x), 6) for x in (mean_b / np.maximum(mean_a, 1e-12) - 1)],
+             "rms_difference": round(float(np.sqrt(np.mean((fb - fa) ** 2, dtype=np.float64)) / a.max_code), 6)}
+    try:
+        drift["registration"] = register(fa, fb).as_dict()
+    except RegistrationError as exc:
+        drift["registration"] = {"error": str(exc)}
+    return drift
+
+
+def write_registered_session(folder: Path, doc: dict, journal: Journal) -> Path:
+    """Write session.json ``doc``, register every pass to the first (issue 6) and write it again with
+    the transforms and residuals (``passes[i].registration``).
+
+    The raw scans are never resampled: reconstruct warps them as it reads. Registration uses the
+    shading-invariant features of :mod:`glossscan_core.registration` (the sheet's edges, print,
+    fiducials). A pass that does not register reliably (:attr:`Registration.reliable`) gets no
+    transform; why is recorded in the journal and in ``metadata.registration.unregistered``.
+    """
+    atomic_write_text(folder / SESSION_FILE, json.dumps(doc, indent=2) + "\n")
+    session = load_session(folder)
+    try:
+        entries, problems = register_session(session, {p.index: open_pass(session, p) for p in session.passes})
+    except RegistrationError as exc:
+        entries, problems = {}, {"reference": str(exc)}
+    for index, entry in entries.items():
+        doc["passes"][index]["registration"] = entry
+    if problems:  # those passes are taken as lying where the reference lies; rotated ones are retried by reconstruct
+        doc["metadata"]["registration"] = {"unregistered": problems}
+    journal.append("registration", passes={doc["passes"][i]["file"]: e for i, e in entries.items()},
+                   unregistered=problems)
+    atomic_write_text(folder / SESSION_FILE, json.dumps(doc, indent=2) + "\n")
+    load_session(folder)  # what is written must load
+    return folder
 
 
 def _write_session(folder: Path, journal: Journal, plan: ScanPlan, backend: Backend) -> Path:
@@ -317,6 +354,4 @@ def _write_session(folder: Path, journal: Journal, plan: ScanPlan, backend: Back
     doc = {"format": "glossscan-session", "version": 1, "dpi": plan.settings.dpi,
            "created": records[0]["time"], "device": {**backend.config(), "bit_depth": plan.settings.bit_depth},
            "transfer": "linear", "white_reflectance": plan.white_reflectance, "passes": passes, "metadata": metadata}
-    atomic_write_text(folder / SESSION_FILE, json.dumps(doc, indent=2) + "\n")
-    load_session(folder)  # what the runner writes must load
-    return folder
+    return write_registered_session(folder, doc, journal)

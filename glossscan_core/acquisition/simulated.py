@@ -17,6 +17,13 @@ A sheet turned by ``light.rotation`` degrees (counter-clockwise as seen from the
 platen is rendered under the light as its own frame sees it, R_z(−rotation)·s, then turned in
 the image with ``np.rot90`` (as ``synthetic.simulate_rotated_pass`` does): the file shows the
 sheet turned, ``light.direction`` stays in the scanner frame (session.json ``rotation_deg``).
+
+A real sheet does not lie in the same place for every pass, and a carriage does not move at
+exactly the same speed: with ``placement_px`` or ``scale_error`` each sheet pass is placed by an
+affine map drawn from the pass's seed (:func:`glossscan_core.synthetic.place`; the map is in the
+result's metadata as ``placement``), so the registration at acquisition has something to find.
+``margin_px`` lays the sheet on the matte platen lid (:func:`glossscan_core.synthetic.on_platen`):
+its edges are what registration between lights uses on a sheet with no print.
 """
 
 from __future__ import annotations
@@ -28,8 +35,9 @@ from typing import Callable
 
 import numpy as np
 
-from ..registration import rotate_direction
-from ..synthetic import SHEET_KINDS, SheetMaps, quantise, simulate_scan, synthetic_sheet
+from ..reflectance import render
+from ..registration import Affine, rotate_direction
+from ..synthetic import SHEET_KINDS, SheetMaps, on_platen, place, quantise, simulate_scan, synthetic_sheet
 from .base import Backend, Capabilities, DeviceInfo, Light, ScanProgress, ScanResult, ScanSettings, check_cancel
 
 __all__ = ["SimulatedBackend", "Renderer"]
@@ -47,24 +55,33 @@ class SimulatedBackend(Backend):
     seconds_per_pass : wall time a pass takes, spread over its bands (a real scan takes time;
         the kill -9 test relies on it).
     renderer : see the module docstring; None uses the core forward model.
+    margin_px : platen lid around the sheet, px (0: the sheet fills the scan; forward model only).
+    placement_px, scale_error, angle_deg : largest placement shift per axis (px), carriage scale
+        error along the scan (fraction) and turn (°) of each sheet pass (module docstring).
     """
 
     name = "simulated"
 
     def __init__(self, kind: str = "print", size_px=(128, 128), seed: int = 0, sigma: float = 0.1,
                  k: float = 0.2, exposure: float = 0.5, seconds_per_pass: float = 0.0,
-                 renderer: Renderer | None = None):
+                 renderer: Renderer | None = None, margin_px: int = 0, placement_px: float = 0.0,
+                 scale_error: float = 0.0, angle_deg: float = 0.0):
         if kind not in SHEET_KINDS:
             raise ValueError(f"unknown sheet kind {kind!r}; choose one of {', '.join(SHEET_KINDS)}")
         self.kind, self.size_px, self.seed = kind, (int(size_px[0]), int(size_px[1])), int(seed)
         self.sigma, self.k, self.exposure = float(sigma), float(k), float(exposure)
         self.seconds_per_pass, self.renderer = float(seconds_per_pass), renderer
+        self.margin_px, self.placement_px = int(margin_px), float(placement_px)
+        self.scale_error, self.angle_deg = float(scale_error), float(angle_deg)
+        if self.margin_px < 0 or self.placement_px < 0 or not 0 <= self.scale_error < 0.1 or abs(self.angle_deg) > 5:
+            raise ValueError("margin_px and placement_px must be ≥ 0, scale_error in [0, 0.1), |angle_deg| ≤ 5")
         self._maps: dict = {}
 
     def config(self) -> dict:
         return {"backend": self.name, "kind": self.kind, "size_px": list(self.size_px), "seed": self.seed,
                 "sigma": self.sigma, "k": self.k, "exposure": self.exposure,
-                "seconds_per_pass": self.seconds_per_pass}
+                "seconds_per_pass": self.seconds_per_pass, "margin_px": self.margin_px,
+                "placement_px": self.placement_px, "scale_error": self.scale_error, "angle_deg": self.angle_deg}
 
     def devices(self) -> list[DeviceInfo]:
         return [DeviceInfo("simulated:0", "GlossScan", "forward-model flat-bed", "virtual")]
@@ -81,7 +98,11 @@ class SimulatedBackend(Backend):
     def _sheet(self, size, dpi, target) -> SheetMaps:
         key = (size, float(dpi), target)
         if key not in self._maps:
-            maps = synthetic_sheet(self.kind, size, dpi, self.sigma, self.k, self.seed)
+            m = self.margin_px
+            if min(size) <= 2 * m + 8:
+                raise ValueError(f"a {size[1]} × {size[0]} px scan leaves no sheet inside a {m} px platen margin")
+            maps = synthetic_sheet(self.kind, (size[0] - 2 * m, size[1] - 2 * m), dpi, self.sigma, self.k, self.seed)
+            maps = on_platen(maps, m) if m else maps
             if target != "sheet":  # a matte white reference, or nothing at all for a dark frame
                 h, w = size
                 normal = np.zeros((h, w, 3), np.float32)
@@ -105,13 +126,20 @@ class SimulatedBackend(Backend):
         bands = range(0, h, _BAND_ROWS)
         pause = self.seconds_per_pass / max(1, len(bands))
         out = np.empty((h, w, 3), np.uint16 if settings.bit_depth == 16 else np.uint8)
+        placement = self._placement(seed) if target == "sheet" else None
+        values = None
         if self.renderer is not None:
             check_cancel(cancel)
             values = np.asarray(self.renderer(target, light, (h, w), settings.dpi), np.float32)
+        elif placement is not None:
+            m = self._sheet((h, w), settings.dpi, target)
+            values = render(m.albedo, m.normal, direction, m.sigma, m.k)
+        if placement is not None:
+            values = place(values, placement)
         for i, a in enumerate(bands):
             check_cancel(cancel)
             b = min(a + _BAND_ROWS, h)
-            if self.renderer is None:
+            if values is None:
                 m = self._sheet((h, w), settings.dpi, target)
                 band = SheetMaps(m.albedo[a:b], m.normal[a:b], m.height[a:b], m.sigma[a:b], m.k[a:b], m.dpi)
                 out[a:b] = simulate_scan(band, [direction], settings.bit_depth, self.exposure, seed=seed + i)[0]
@@ -128,5 +156,16 @@ class SimulatedBackend(Backend):
                            ).astype(out.dtype)[..., None]
         meta = {"backend": self.name, "sheet": self.kind, "seed": self.seed, "exposure": self.exposure,
                 "renderer": "forward model" if self.renderer is None else getattr(self.renderer, "__name__", "custom")}
+        if placement is not None:
+            meta["placement"] = placement.as_dict()
         return ScanResult(out, float(settings.dpi), meta)
+
+    def _placement(self, seed: int) -> Affine | None:
+        """Where this pass's sheet lies (sheet pixels → scan pixels, before any turn), or None."""
+        if not (self.placement_px or self.scale_error or self.angle_deg):
+            return None
+        rng = np.random.default_rng(seed + 104729)
+        shift = rng.uniform(-self.placement_px, self.placement_px, 2)
+        return Affine(float(shift[0]), float(shift[1]), float(rng.uniform(-self.angle_deg, self.angle_deg)),
+                      1.0 + float(rng.uniform(-self.scale_error, self.scale_error)), 1.0)
 
