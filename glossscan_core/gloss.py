@@ -21,6 +21,9 @@ from .reflectance import MIN_COS_THETA
 MATTE_SIGMA = 1.0
 #: fewest above-noise samples for a region fit.
 MIN_SAMPLES = 20
+#: a region fit reads at most about this many pixels (a regular stride): the paper's line over
+#: 2 M pixels has a standard error far below the model error, and a page holds 35 M.
+MAX_FIT_PIXELS = 2_000_000
 
 
 @dataclass
@@ -75,16 +78,22 @@ def _confidence(rel_sigma, rel_k):
     return float(1.0 / (1.0 + (np.hypot(rel_sigma, rel_k) / 0.1) ** 2))
 
 
-def fit_region(residual, alpha, cos_theta, noise_sigma, noise_floor, max_samples=100_000, seed=0):
+def fit_region(residual, alpha, cos_theta, noise_sigma, noise_floor, max_samples=100_000, seed=0,
+               max_pixels=MAX_FIT_PIXELS):
     """σ and k of one homogeneous region (paper §3.3).
 
     residual: the signed specular residual per pixel (1-D, pixel units: reflector pass minus
     the Lambertian prediction); alpha (rad) and cos_theta per pixel, from the estimated normal.
     First the paper's least squares of eq. (5) over the pixels above ``noise_floor``, then a
     robust (soft-L1) nonlinear least squares of eq. (1) over up to ``max_samples`` pixels
-    (drawn with ``seed``), residuals scaled by the noise σ. Returns a :class:`GlossFit`.
+    (drawn with ``seed``), residuals scaled by the noise σ. A region of more than
+    ``max_pixels`` pixels is fitted on a regular stride of about that many. Returns a
+    :class:`GlossFit`.
     """
     residual, alpha, cos_theta = (np.asarray(v).ravel() for v in (residual, alpha, cos_theta))
+    if residual.size > max_pixels:
+        stride = -(-residual.size // max_pixels)
+        residual, alpha, cos_theta = residual[::stride], alpha[::stride], cos_theta[::stride]
     ok = np.isfinite(residual) & np.isfinite(alpha) & (cos_theta > 0.05)
     above = ok & (residual > noise_floor)
     n_above = int(above.sum())

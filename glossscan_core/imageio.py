@@ -184,7 +184,11 @@ def read_image(path) -> RawImage:
             with tifffile.TiffFile(p) as tif:
                 page = tif.pages.first
                 axes, _ = _tiff_layout(p, page)
-                arr = _to_hwc(p, page.asarray(maxworkers=_threads()), axes)
+                # an uncompressed file is mapped, not copied: its pages come from the page cache
+                # when touched (measured: 0.36 → 0.04 s for a 210 MB A4 pass)
+                mapped = page.is_memmappable and page.dtype.isnative and len(tif.pages) == 1
+                pixels = tifffile.memmap(p, page=0, mode="r") if mapped else page.asarray(maxworkers=_threads())
+                arr = _to_hwc(p, pixels, axes)
     except ImageError:
         raise
     except Exception as exc:  # decoder errors come in many classes
@@ -313,7 +317,11 @@ def write_exr(path, array, channels: Sequence[str] | None = None,
             raise ValueError(f"write_exr: attribute {key!r} is a standard EXR attribute")
         header[key] = value
     header[_EXR_ORDER_ATTR] = ",".join(channels)
-    pixels = {n: np.ascontiguousarray(a[..., i]) for i, n in enumerate(channels)}
+    if channels in (["R", "G", "B"], ["R", "G", "B", "A"]):
+        # interleaved, the bindings split it (measured: 0.4–0.9 s against 1.2–1.9 s for an A4 map)
+        pixels = {"".join(channels): np.ascontiguousarray(a)}
+    else:
+        pixels = {n: np.ascontiguousarray(a[..., i]) for i, n in enumerate(channels)}
     with _atomic_target(path, ".tmp.exr") as tmp:
         OpenEXR.File(header, pixels, num_threads=_threads()).write(str(tmp))
 

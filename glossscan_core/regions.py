@@ -46,11 +46,7 @@ def segment_albedo(albedo, mask=None, max_regions=6, tolerance=DEFAULT_TOLERANCE
         raise GlossScanError(f"max_regions is {max_regions}; give a number of colour regions from 1 to {MAX_REGIONS}")
     h, w = albedo.shape[:2]
     rng = np.random.default_rng(seed)
-    flat_idx = np.flatnonzero(mask) if mask is not None else np.arange(h * w)
-    if flat_idx.size == 0:
-        flat_idx = np.arange(h * w)
-    # drawn with replacement and deduplicated: O(sample_size), unlike a permutation of every pixel
-    pick = flat_idx[np.unique(rng.integers(0, flat_idx.size, min(sample_size, flat_idx.size)))]
+    pick = _sample_pixels(None if mask is None else np.asarray(mask, bool).ravel(), h * w, sample_size, rng)
     sample = albedo_to_lab(albedo.reshape(-1, albedo.shape[-1])[pick])
     centres = sample.mean(axis=0, keepdims=True)
     for k in range(1, max_regions + 1):
@@ -61,6 +57,22 @@ def segment_albedo(albedo, mask=None, max_regions=6, tolerance=DEFAULT_TOLERANCE
             break
     centres = _merge_small(sample, np.asarray(centres, np.float32), min_fraction)
     return label_pixels(albedo, centres), centres
+
+
+def _sample_pixels(mask, size, count, rng):
+    """Flat indices (sorted) of about ``count`` distinct pixels drawn from ``mask`` (None: all ``size``).
+
+    Drawn with replacement and deduplicated, O(count) unlike a permutation of every pixel; from a
+    mask that holds most pixels by rejection, without listing the masked pixels (35 M on an A4 page).
+    """
+    share = 1.0 if mask is None else float(np.count_nonzero(mask)) / size
+    if share == 0.0:
+        mask, share = None, 1.0
+    if share >= 0.05:
+        drawn = np.unique(rng.integers(0, size, int(min(count, share * size) / share)))
+        return drawn if mask is None else drawn[mask[drawn]]
+    inside = np.flatnonzero(mask)
+    return inside[np.unique(rng.integers(0, inside.size, min(count, inside.size)))]
 
 
 #: Levels per channel of the labelling table, spaced evenly in ρ^(1/3) over [0, LUT_MAX]

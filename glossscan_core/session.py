@@ -461,13 +461,30 @@ class PassReader:
             return img.array.dtype.type(code)
         return None if sat is None else np.float32(sat)
 
-    def _linear(self, img: RawImage, rows: slice) -> np.ndarray:
+    def _linear(self, img: RawImage, rows: slice, scale: float = 1.0) -> np.ndarray:
+        """Linear values × ``scale`` of ``rows``, float32 (a linear integer file: one multiply,
+        3× faster than the table)."""
         band = img.array[rows]
-        return band if img.max_code is None else _lut(img.max_code, self.session.transfer)[band]
+        if img.max_code is None:
+            return band * np.float32(scale) if scale != 1.0 else band
+        if self.session.transfer == "linear":
+            out = band.astype(np.float32)
+            out *= np.float32(scale / img.max_code)
+            return out
+        out = _lut(img.max_code, self.session.transfer)[band]
+        if scale != 1.0:
+            out *= np.float32(scale)
+        return out
 
     @staticmethod
     def _clipped(img: RawImage, level, rows: slice) -> np.ndarray | None:
-        return None if level is None else (img.array[rows] >= level).any(axis=2)
+        if level is None:
+            return None
+        band = img.array[rows]
+        out = band[..., 0] >= level
+        for c in range(1, band.shape[2]):   # channel by channel: 2.5× faster than any(axis=2)
+            out |= band[..., c] >= level
+        return out
 
     def read(self, rows: slice = slice(None)) -> tuple[np.ndarray, np.ndarray]:
         """Calibrated values and clip flags of the rows ``rows`` (a slice of image rows).
@@ -495,8 +512,11 @@ class PassReader:
         return values, clipped
 
     def _read(self, rows: slice) -> tuple[np.ndarray, np.ndarray]:
-        raw = self._linear(self._raw, rows)
         clipped = self._clipped(self._raw, self._raw_level, rows)
+        if self._white is None and self._dark is None:   # v = raw / intensity in one pass
+            values = self._linear(self._raw, rows, 1.0 / self.pass_.light.intensity).astype(np.float32, copy=False)
+            return values, np.zeros(values.shape[:2], dtype=bool) if clipped is None else clipped
+        raw = self._linear(self._raw, rows)
         if clipped is None:
             clipped = np.zeros(raw.shape[:2], dtype=bool)
         dark = None if self._dark is None else self._linear(self._dark, rows)
