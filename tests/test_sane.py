@@ -7,6 +7,7 @@ only `test`, so no real scanner on the machine is touched.
 import importlib.util
 import shutil
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -117,6 +118,22 @@ def test_cancel_mid_scan_stops_scanimage():
                                     extra={"read-delay": True, "read-delay-duration": 200000}), LIGHT,
                        progress=progress, cancel=cancel)
     assert seen and 0 < seen[-1][0] < seen[-1][1] == 196  # stopped before the last of 196 lines
+
+
+@pytest.mark.skipif(importlib.util.find_spec("sane") is None, reason="python-sane is not installed: run `make setup`")
+def test_cancel_mid_scan_stops_python_sane():
+    """The same slow scan through python-sane: a watcher thread calls sane_cancel, the blocked read
+    returns CANCELLED, and the scan ends long before the ≈ 0.8 s it takes whole."""
+    cancel = threading.Event()
+    timer = threading.Timer(0.25, cancel.set)
+    timer.start()
+    t0 = time.monotonic()
+    with pytest.raises(ScanCancelledError, match="cancelled"):
+        backend("python-sane").scan(ScanSettings("test:0", 100, 16, True, (0, 0, 50, 50),
+                                                 extra={"read-delay": True, "read-delay-duration": 200000}),
+                                    LIGHT, cancel=cancel)
+    timer.cancel()
+    assert time.monotonic() - t0 < 0.6   # measured: 0.28 s (cancel at 0.25 s; the whole scan takes 0.82 s)
 
 
 def test_settings_are_checked_against_the_device():

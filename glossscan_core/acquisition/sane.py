@@ -6,7 +6,9 @@ Two engines:
   down with it; progress comes from the bytes read, cancel is SIGINT (scanimage then calls
   ``sane_cancel``), and a scanner that sends nothing for ``stall_timeout_s`` is killed.
 - python-sane's ``arr_scan()`` where the binding is importable (its ``scan()``/``snap()`` are
-  broken at 16 bit). It blocks until the scan ends: no line progress, no cancel mid-scan.
+  broken at 16 bit). It reads the whole image in one call (no line progress); cancel is
+  ``sane_cancel`` from a watcher thread (the SANE standard allows it while a read is in progress,
+  and ``arr_snap`` releases the GIL around each ``sane_read``), which ends the read.
 
 ``engine="auto"`` uses python-sane when importable, else scanimage. Options always come from
 the device itself: ``scanimage -A`` is parsed into :class:`Capabilities` (modes, bit depths,
@@ -244,7 +246,7 @@ class SaneBackend(Backend):
         check_cancel(cancel)
         t0 = time.monotonic()
         if self.engine == "python-sane":
-            image = self._scan_python_sane(device, args, progress)
+            image = self._scan_python_sane(device, args, progress, cancel)
         else:
             image = self._scan_scanimage(device, args, progress, cancel)
         if image.shape[2] == 1 and settings.colour:
@@ -329,7 +331,7 @@ class SaneBackend(Backend):
         image = np.frombuffer(bytes(out[start:start + need]), dtype).reshape(h, w, c)
         return image.astype(np.uint16 if maxval > 255 else np.uint8)
 
-    def _scan_python_sane(self, device, args, progress) -> np.ndarray:
+    def _scan_python_sane(self, device, args, progress, cancel=None) -> np.ndarray:
         sane = _python_sane()
         if self.config_dir:
             os.environ["SANE_CONFIG_DIR"] = self.config_dir  # read by sane_init below
@@ -352,10 +354,25 @@ class SaneBackend(Backend):
                 dev.br_y = float(area.get("-t", 0)) + float(area["-y"])
             if progress is not None:
                 progress(0, 0)
+            done = threading.Event()
+
+            def watch():  # cancel → sane_cancel, which makes the blocked sane_read return CANCELLED
+                while not done.wait(0.05):
+                    if cancel is not None and cancel.is_set():
+                        dev.cancel()
+                        return
+            watcher = threading.Thread(target=watch, name="glossscan-sane-cancel", daemon=True)
+            watcher.start()
             try:
                 image = dev.arr_scan()
             except Exception as exc:
+                if cancel is not None and cancel.is_set():
+                    raise ScanCancelledError(f"the scan with {device} was cancelled; the pass was not kept") from exc
                 raise ScannerError(f"scanning with {device} failed: {exc}; " + _advice_for_text(str(exc))) from exc
+            finally:
+                done.set()
+                watcher.join()
+            check_cancel(cancel)   # cancelled as the last line came in: the pass is not kept either
         finally:
             dev.close()
         image = np.asarray(image)
