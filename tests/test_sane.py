@@ -129,8 +129,10 @@ def test_cancel_mid_scan_stops_python_sane():
     timer.start()
     t0 = time.monotonic()
     with pytest.raises(ScanCancelledError, match="cancelled"):
+        # the test device keeps options across opens in one process: undo an earlier injected error
         backend("python-sane").scan(ScanSettings("test:0", 100, 16, True, (0, 0, 50, 50),
-                                                 extra={"read-delay": True, "read-delay-duration": 200000}),
+                                                 extra={"read-delay": True, "read-delay-duration": 200000,
+                                                        "read-return-value": "Default"}),
                                     LIGHT, cancel=cancel)
     timer.cancel()
     assert time.monotonic() - t0 < 0.6   # measured: 0.28 s (cancel at 0.25 s; the whole scan takes 0.82 s)
