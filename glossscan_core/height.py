@@ -18,26 +18,32 @@ def integrate_gradients(p, q, pixel_pitch):
     Rows run down the image, so the row-wise derivative is −q. The result has median 0
     (the sheet's base plane), float32.
     """
-    gx = (p * pixel_pitch).astype(np.float32)          # ∂z per column step
-    gy = (-q * pixel_pitch).astype(np.float32)         # ∂z per row step (rows go down, y goes up)
-    h, w = gx.shape
-    # Divergence of the gradient field on the 5-point stencil with Neumann boundaries:
-    # gradients on the cell faces are averages of the two pixel-centre values.
-    fx = np.zeros((h, w + 1), np.float32)
-    fx[:, 1:-1] = 0.5 * (gx[:, 1:] + gx[:, :-1])
-    fy = np.zeros((h + 1, w), np.float32)
-    fy[1:-1, :] = 0.5 * (gy[1:, :] + gy[:-1, :])
-    div = (fx[:, 1:] - fx[:, :-1]) + (fy[1:, :] - fy[:-1, :])
-    del fx, fy
-    d = fft.dctn(div, type=2, norm="ortho", workers=-1)
+    p = np.asarray(p, np.float32)
+    q = np.asarray(q, np.float32)
+    h, w = p.shape
+    # Divergence of the gradient field on the 5-point stencil with Neumann boundaries: the
+    # gradients on the cell faces are averages of the two pixel-centre values, each face flux
+    # added to the pixel on one side and taken from the other. ∂z per column step is p·pitch,
+    # per row step −q·pitch (rows go down, y goes up).
+    div = np.zeros((h, w), np.float32)
+    face = p[:, 1:] + p[:, :-1]
+    face *= np.float32(0.5 * pixel_pitch)
+    div[:, :-1] += face
+    div[:, 1:] -= face
+    face = q[1:, :] + q[:-1, :]
+    face *= np.float32(-0.5 * pixel_pitch)
+    div[:-1, :] += face
+    div[1:, :] -= face
+    del face
+    d = fft.dctn(div, type=2, norm="ortho", workers=-1, overwrite_x=True)
     del div
     ky = 2.0 * np.cos(np.pi * np.arange(h, dtype=np.float32) / h) - 2.0
     kx = 2.0 * np.cos(np.pi * np.arange(w, dtype=np.float32) / w) - 2.0
-    denom = ky[:, None] + kx[None, :]
-    denom[0, 0] = 1.0
-    d /= denom
+    with np.errstate(divide="ignore", invalid="ignore"):   # the mean (0, 0) has a zero divisor
+        for a in range(0, h, 256):   # d / (ky + kx) in bands: no full-size denominator
+            d[a:a + 256] /= ky[a:a + 256, None] + kx[None, :]
     d[0, 0] = 0.0
-    z = fft.idctn(d, type=2, norm="ortho", workers=-1).astype(np.float32)
+    z = fft.idctn(d, type=2, norm="ortho", workers=-1, overwrite_x=True).astype(np.float32, copy=False)
     z -= np.float32(np.median(z[:: max(1, h // 512), :: max(1, w // 512)]))
     return z
 
