@@ -140,7 +140,7 @@ def local_maps(specular, usable, alpha, cos_theta, labels, region_fits, noise_si
     In a ``window``×``window`` neighbourhood restricted to the pixel's own region, eq. (5) is
     fitted by weighted least squares with weights I_s² (the inverse variance of ln I_s for
     additive noise). The sums it needs are gathered on a grid of ``block``×``block`` cells
-    (default window/8, so the window is rounded to whole cells), box-filtered there and
+    (default window/5: the window is rounded to about five whole cells), box-filtered there and
     interpolated bilinearly back to the pixels, which keeps large scans fast. The local
     estimate is blended with the region's fit by its confidence c = 1/(1 + (δσ/σ / 0.1)²),
     δσ/σ the relative standard error of the local σ: σ_px = c·σ_local + (1 − c)·σ_region.
@@ -150,28 +150,37 @@ def local_maps(specular, usable, alpha, cos_theta, labels, region_fits, noise_si
     each (H, W) float32.
     """
     h, w = specular.shape
-    f = block or max(1, window // 8)
+    f = block or max(1, window // 5)
     hb, wb = -(-h // f), -(-w // f)
     n_regions = len(region_fits)
     band_rows = max(f, band_rows - band_rows % f)
     sums = [np.zeros((6, hb, wb)) for _ in range(n_regions)]   # per region, freed once filtered
-    cols = np.arange(w) // f
 
     def gather(rows):  # the six sums of the cells of one band of rows (whole cell rows)
-        first = rows.start // f
-        n_cells = -(-(rows.stop - rows.start) // f)
-        safe = usable[rows] & (specular[rows] > 0) & (cos_theta[rows] > 0.05)
-        r_idx, c_idx = np.nonzero(safe)
-        cell = (labels[rows][safe].astype(np.int64) * n_cells + r_idx // f) * wb + cols[c_idx]
-        value = specular[rows][safe].astype(np.float64)
-        X = -0.5 * np.square(alpha[rows][safe], dtype=np.float64)
-        Y = np.log(value) + np.log(cos_theta[rows][safe].astype(np.float64))
-        wgt = value * value
-        size = n_regions * n_cells * wb
-        for q, weights in enumerate((wgt, wgt * X, wgt * Y, wgt * X * X, wgt * X * Y, None)):
-            counts = np.bincount(cell, weights=weights, minlength=size).reshape(n_regions, n_cells, wb)
-            for r in range(n_regions):
-                sums[r][q, first:first + n_cells] = counts[r]
+        # block sums by reshaping, region by region: unlike np.bincount they release the GIL, so
+        # the bands run in parallel (measured 5 → 1 ms per band and quantity, serial)
+        first, n = rows.start // f, rows.stop - rows.start
+        n_cells = -(-n // f)
+        value, cos = specular[rows], cos_theta[rows]
+        safe = usable[rows] & (value > 0) & (cos > 0.05)
+        value = np.where(safe, value, np.float32(1.0))
+        wgt = np.where(safe, value * value, np.float32(0.0))
+        X = np.square(alpha[rows], dtype=np.float32)
+        X *= np.float32(-0.5)
+        Y = np.log(value)
+        Y += np.log(np.where(safe, cos, np.float32(1.0)))
+        q = np.zeros((6, n_cells * f, wb * f), np.float32)    # zero-padded to whole cells
+        view = q[:, :n, :w]
+        for r in range(n_regions):
+            inside = safe & (labels[rows] == r) if n_regions > 1 else safe
+            np.multiply(wgt, inside, out=view[0])
+            np.multiply(view[0], X, out=view[1])
+            np.multiply(view[0], Y, out=view[2])
+            np.multiply(view[1], X, out=view[3])
+            np.multiply(view[1], Y, out=view[4])
+            view[5] = inside
+            cells = q.reshape(6, n_cells, f, wb * f).sum(axis=2).reshape(6, n_cells, wb, f).sum(axis=-1)
+            sums[r][:, first:first + n_cells] = cells
 
     map_chunks(gather, h, band_rows)
     window_cells = max(1, int(round(window / f))) | 1
@@ -212,16 +221,23 @@ def local_maps(specular, usable, alpha, cos_theta, labels, region_fits, noise_si
     i0, i1, t = _taps(h, hb, f)
     j0, j1, u = _taps(w, wb, f)
     u = u[None, :, None]
+    # flat index of a pixel's left/right cell within its band: row·wb + j, per band height
+    offsets = {n: (np.arange(n)[:, None] * wb + j0, np.arange(n)[:, None] * wb + j1)
+               for n in {band_rows, h % band_rows} if n}
 
     def upsample(rows):  # bilinear in the pixel's own region: rows at cell resolution, then columns
         tt = t[rows, None, None]
         along = cell_maps[:, i0[rows]] * (1 - tt) + cell_maps[:, i1[rows]] * tt   # (R, n, wb, 3)
         n = rows.stop - rows.start
-        base = ((labels[rows].astype(np.int64) * n + np.arange(n)[:, None]) * wb).ravel()
+        region = labels[rows].astype(np.int64) * (n * wb)
         flat = along.reshape(-1, 3)
-        left = flat[base + np.tile(j0, n)].reshape(n, w, 3)
-        right = flat[base + np.tile(j1, n)].reshape(n, w, 3)
-        out[rows] = left + (right - left) * u
+        # np.take, not flat[index]: 3.7× faster for rows of three (measured)
+        left = np.take(flat, (region + offsets[n][0]).ravel(), axis=0).reshape(n, w, 3)
+        right = np.take(flat, (region + offsets[n][1]).ravel(), axis=0).reshape(n, w, 3)
+        right -= left
+        right *= u
+        right += left
+        out[rows] = right
 
     map_chunks(upsample, h, band_rows)
     return out[..., 0], out[..., 1], out[..., 2]
