@@ -23,7 +23,7 @@ Coordinates are array (row, col) pixels. The map from a reference pixel p to the
 from dataclasses import dataclass, replace
 
 import numpy as np
-from scipy import ndimage, optimize
+from scipy import fft, ndimage, optimize
 
 from .errors import RegistrationError
 from .photometric_stereo import grey
@@ -115,7 +115,8 @@ def features(image, valid=None, blur_px=FEATURE_BLUR_PX):
     fiducials and print register across lights; smooth shading gives weak gradients.
     """
     g = grey(image) if image.ndim == 3 else np.asarray(image, np.float32)
-    positive = g[g > 0]
+    step = max(1, int(np.sqrt(g.size / 4e6)))   # the floor's percentile from ≤ 4 Mpx
+    positive = g[::step, ::step][g[::step, ::step] > 0]
     eps = max(float(np.percentile(positive, 1)) * 0.5 if positive.size else 1e-3, 1e-4)
     log = np.log(np.maximum(g, eps)).astype(np.float32)
     if valid is not None and not valid.all():
@@ -136,11 +137,16 @@ def phase_correlation(reference, moving, whitening=0.5):
     down the sheet's edges, which are the features that register (measured: a Hann window sent the
     180° pass of a 152 px session 47 px off; without it every pass starts within 1 px).
     """
-    h, w = reference.shape
-    fa = np.fft.rfft2(reference - reference.mean())
-    fb = np.fft.rfft2(moving - moving.mean())
-    cross = fb * np.conj(fa)
-    corr = np.fft.irfft2(cross / np.maximum(np.abs(cross), 1e-12) ** whitening, s=(h, w))
+    # zero-padded to sizes with small prime factors, single precision, on every core: an A4 page
+    # (7016 = 8·877 rows) took 10 s per correlation in numpy's double-precision FFT
+    h, w = (fft.next_fast_len(n, real=True) for n in reference.shape)
+    fa = fft.rfft2(np.asarray(reference - reference.mean(), np.float32), s=(h, w), workers=-1)
+    fb = fft.rfft2(np.asarray(moving - moving.mean(), np.float32), s=(h, w), workers=-1)
+    fb *= np.conj(fa)
+    del fa
+    fb /= np.maximum(np.abs(fb), np.float32(1e-12)) ** np.float32(whitening)
+    corr = fft.irfft2(fb, s=(h, w), workers=-1)
+    del fb
     peak = np.unravel_index(int(np.argmax(corr)), corr.shape)
     shift = []
     for axis, size in enumerate((h, w)):
@@ -194,14 +200,16 @@ class Registration:
         return {k: v for k, v in d.items() if not isinstance(v, float) or np.isfinite(v)}
 
 
-def register(reference, moving, reference_valid=None, moving_valid=None, max_samples=MAX_SAMPLES):
+def register(reference, moving, reference_valid=None, moving_valid=None, max_samples=MAX_SAMPLES,
+             reference_features=None):
     """Affine registration of ``moving`` onto ``reference`` (both already in the sheet's orientation).
 
-    reference, moving: (H, W[, C]) calibrated images (any lights); *_valid: (H, W) bool.
+    reference, moving: (H, W[, C]) calibrated images (any lights); *_valid: (H, W) bool;
+    ``reference_features``: :func:`features` of the reference, when registering several passes to it.
     Returns a :class:`Registration` whose ``affine`` maps reference pixels into ``moving``.
     Raises RegistrationError when the images hold no features to register on.
     """
-    fr = features(reference, reference_valid)
+    fr = features(reference, reference_valid) if reference_features is None else reference_features
     fm = features(moving, moving_valid)
     if fr.shape != fm.shape:  # a turned pass of a non-square sheet: pad/crop to the reference for the start
         pad = np.zeros_like(fr)
@@ -344,12 +352,13 @@ def register_session(session, readers):
     """
     reference = reference_pass(session)
     ref_values, ref_clipped = _sheet_view(readers[reference.index], reference)
+    ref_features = features(ref_values, ~ref_clipped)
     entries, problems = {}, {}
     for p in session.passes:
         if p is reference:
             continue
         values, clipped = _sheet_view(readers[p.index], p)
-        reg = register(ref_values, values, ~ref_clipped, ~clipped)
+        reg = register(ref_values, values, ~ref_clipped, ~clipped, reference_features=ref_features)
         if reg.reliable:
             entries[p.index] = {"reference": _relative(session, reference.file), **reg.as_dict()}
         else:
