@@ -1,4 +1,8 @@
-"""Rotate-and-rescan: passes scanned with the sheet turned on the platen, turned back and registered.
+"""Registration of passes to the first: at acquisition for every pass, and for rotate-and-rescan.
+
+A sheet does not lie in exactly the same place for every pass, so acquisition registers every
+pass to the reference pass (:func:`register_session`) and stores the map in session.json; the
+estimators read the passes warped by it (:func:`register_passes`).
 
 A pass whose session entry declares ``rotation_deg`` r ∈ {90, 180, 270} shows the sheet turned
 counter-clockwise by r as seen from the sensor. It is turned back exactly (``np.rot90``), then
