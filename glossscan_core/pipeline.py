@@ -16,7 +16,7 @@ import numpy as np
 
 from . import __version__
 from .albedo import histogram_peak_albedo
-from .errors import GlossScanError, OutputExistsError, TooFewPassesError
+from .errors import AlbedoVariesError, GlossScanError, OutputExistsError, TooFewPassesError
 from .geometry import angular_error_deg
 from .gloss import fit_region, local_maps
 from .height import height_from_normals
@@ -73,7 +73,8 @@ def choose_method(session, method="auto"):
                            "histogram peak per region, sign of n_x by integrability")
         else:
             return "ps2", (f"{n} diffuse passes with coplanar lights: two-lamp photometric stereo (§4.1) with the "
-                           f"histogram-peak albedo per region; the sign of the normal's out-of-plane component is "
+                           f"histogram-peak albedo per region (fitted with the lamps' lobes where a reflector pass "
+                           f"lies in the lamps' plane); the sign of the normal's out-of-plane component is "
                            f"resolved by integrability from the multiple-root pixels{reflector}")
     elif method == "ps2":
         raise TooFewPassesError(f"method ps2: the session has {n} diffuse pass{'es' if n != 1 else ''}, two-lamp "
@@ -91,7 +92,7 @@ def _bands(height, rows=BAND_ROWS):
         yield slice(start, min(start + rows, height))
 
 
-def estimate_normals(session, readers, clipped_counts, progress=None, method=None):
+def estimate_normals(session, readers, clipped_counts, progress=None, method=None, fallback=False):
     """Normals and albedo by ``method`` (default: what :func:`choose_method` picks); full-size maps.
 
     psn is local and runs band by band (BAND_ROWS rows): the lamp passes are taken as diffuse, as
@@ -100,13 +101,33 @@ def estimate_normals(session, readers, clipped_counts, progress=None, method=Non
     with tracemalloc (256–384² px): two_lamp 376 bytes per pixel, remove_lamp_lobes 491,
     shape_from_shading 387, plus the passes read (N·C·4 bytes per pixel for N passes of C
     channels): ≈ 4.5 GB for an A4 sheet at 300 dpi (8.7 Mpx), ≈ 18 GB at 600 dpi. Time: ps2
-    ≈ 45 µs per pixel (lobe removal; two_lamp itself 1.4), sfs ≈ 0.14 ms per pixel per SFS run
+    ≈ 45 µs per pixel (lobe removal; two_lamp itself 1.4) before the joint in-plane fit, which
+    makes it 1.4× slower (measured side by side at 256², one region: 123 against 87 µs per
+    pixel, whole reconstruct peak memory 2216 against 2165 bytes per pixel; a sheet of several
+    regions fits the lobes twice), sfs ≈ 0.14 ms per pixel per SFS run
     and up to five runs with a reflector pass (≈ 1.7 h for 8.7 Mpx): scan at 150–300 dpi or in tiles.
-    Clipped pixels are counted into ``clipped_counts``.
+    Clipped pixels are counted into ``clipped_counts``. With ``fallback`` (what ``--method auto``
+    asks for), ps2 on a sheet whose albedo varies within its colour regions (AlbedoVariesError:
+    ill-posed for two lamps, §4.1) falls back to sfs, and the maps carry ``fallback`` = (method,
+    reason) for the report; without it the error is raised.
     """
     method = method if method not in (None, "auto") else choose_method(session)[0]
     if method == "ps2":
-        return _normals_two_lamp(session, readers, clipped_counts, progress)
+        counted = dict(clipped_counts)
+        try:
+            return _normals_two_lamp(session, readers, clipped_counts, progress)
+        except AlbedoVariesError as exc:
+            if not fallback:
+                raise
+            clipped_counts.update(counted)      # sfs reads its pass again
+            if progress:
+                progress(f"two-lamp photometric stereo is ill-posed here ({exc}); falling back to shape from shading")
+            maps = _normals_sfs(session, readers, clipped_counts, progress)
+            maps["fallback"] = ("sfs", "two-lamp photometric stereo refused the session: " + str(exc)
+                                + " — fell back to shape from shading (§3.2) on the first lamp pass with the "
+                                "histogram-peak albedo per region; its normals are less certain (scan the sheet "
+                                "rotated as well for photometric stereo)")
+            return maps
     if method == "sfs":
         return _normals_sfs(session, readers, clipped_counts, progress)
     diffuse = session.diffuse_passes
@@ -157,13 +178,6 @@ def _region_albedo(pseudo_albedo, image, light, mask, max_regions=6):
     return peak[labels].astype(np.float32), labels
 
 
-#: ps2 takes the lamps' lobes off only where, fitted, they lift a flat pixel (n = +z) by at least
-#: this fraction of its diffuse value: a fainter lobe shows only in a few highlight pixels, which
-#: two_lamp() handles, and removing it would add the fit's error to every pixel (measured: the
-#: print sheet, σ 0.1 k 0.2, 2.1° kept against 9.0° removed; the study's σ 0.2 k 0.3, 10 %: removed).
-TWO_LAMP_LOBE_MIN = 0.01
-
-
 def _normals_two_lamp(session, readers, clipped_counts, progress):
     """ps2: two-lamp photometric stereo (§4.1) over the whole image, albedo per region (§3.1)."""
     from .two_lamp import TwoLampError, lamp_plane, remove_lamp_lobes, two_lamp
@@ -189,21 +203,36 @@ def _normals_two_lamp(session, readers, clipped_counts, progress):
     lobes = None
     if session.specular_passes:
         sp = session.specular_passes[0]
-        specular, _ = _read_whole(sp, readers, clipped_counts)
+        specular, specular_ok = _read_whole(sp, readers, clipped_counts)
         specular_light = sp.light.direction
         try:   # the lamps' own highlights, fitted sign-free from the reflector pass, come off first
-            lobes = remove_lamp_lobes(images, lights, specular, specular_light, labels, valid)
+            # one region first: the highlights lift |g_in| (measured: 30 % of a σ 0.2, k 0.5 sheet
+            # by 10 L*), so segmenting the raw pseudo-albedo split a uniform sheet in two and the
+            # lifted "region" got a lobe fit at its bounds; the regions come from the cleaned passes
+            lobes = remove_lamp_lobes(images, lights, specular, specular_light, None, valid, specular_valid=specular_ok)
+            clean = np.linalg.norm(np.einsum("kn,nhwc->hwck", pinv, lobes.images), axis=-1)
+            albedo_map, labels = _region_albedo(clean, clean, np.array([0.0, 0.0, 1.0]), mask)
+            del clean
+            if labels.max() > 0:
+                lobes = remove_lamp_lobes(images, lights, specular, specular_light, labels, valid,
+                                          specular_valid=specular_ok)
         except TwoLampError:
             lobes = None                      # reflector off the lamps' plane: passes taken as diffuse
-        if lobes is not None and lobes.report["lobe_at_up"] >= TWO_LAMP_LOBE_MIN:
+        if lobes is not None:
             images = lobes.images
             albedo_map = lobes.albedo[labels].astype(np.float32)
-    res = two_lamp(images, lights, albedo_map, specular, specular_light, valid)
+    # with a lobe in every region, the albedo was fitted jointly with σ, k and the in-plane normals
+    # (refine.fit_in_plane_model) and two_lamp() keeps it: its rescaling by the least curl picked
+    # ρ·0.9925 on a bump of variance 4 mm², which flattened it (3.9° mean against 1.2°); a matte
+    # region leaves ρ and |u| inseparable, and the histogram peak with the curl's factor stays
+    joint = lobes is not None and all(lobes.report["albedo_fitted"])
+    res = two_lamp(images, lights, albedo_map, specular, specular_light, valid,
+                   **({"albedo_factors": ()} if joint else {}))
     if lobes is not None:
         res.report["lamp_lobes"] = {"sigma": lobes.sigma.round(5).tolist(), "k": lobes.k.round(5).tolist(),
                                     "lobe_max": round(lobes.report["lobe_max"], 5),
-                                    "lobe_at_up": round(lobes.report["lobe_at_up"], 5),
-                                    "removed": bool(lobes.report["lobe_at_up"] >= TWO_LAMP_LOBE_MIN)}
+                                    "lobe_at_up": round(lobes.report["lobe_at_up"], 5), "removed": True,
+                                    "albedo_joint_fit": joint, "joint": lobes.report["joint"]}
     if progress:
         progress(f"normals by two-lamp photometric stereo ({int(labels.max()) + 1} albedo region(s), "
                  f"{res.report['components']} sign component(s))")
@@ -364,6 +393,7 @@ def reconstruct(session_dir, out_dir, method="auto", force=False, window=31, max
     session = sheet_frame_session(scan)  # what the estimators see: lights in the sheet frame
     out_dir = Path(out_dir).resolve()
     _check_output(session.root, out_dir, force)
+    requested = method
     method, reason = choose_method(session, method)
     progress(f"method {method}: {reason}")
 
@@ -379,7 +409,8 @@ def reconstruct(session_dir, out_dir, method="auto", force=False, window=31, max
     timings["read"] = time.perf_counter() - clock
 
     clock = time.perf_counter()
-    maps = estimate_normals(session, readers, clipped_counts, progress, method=method)
+    maps = estimate_normals(session, readers, clipped_counts, progress, method=method, fallback=requested == "auto")
+    method, reason = maps.pop("fallback", (method, reason))
     timings["normals"] = time.perf_counter() - clock
     clock = time.perf_counter()
     labels, centres = segment_albedo(maps["albedo"], mask=~maps["unsolved"], max_regions=max_regions)
@@ -460,7 +491,8 @@ def _refinement_blocker(session, gloss, enabled):
     cond = light_conditioning(lights)
     if cond < COPLANAR_TOLERANCE:
         return (f"the lamp and reflector lights are coplanar (conditioning {cond:.4f}): the full model "
-                "cannot fix the normal's third component")
+                "cannot fix the normal's third component; with two lamps (ps2) σ, k, the albedo and the "
+                "in-plane normals were fitted jointly under it before the solve (normals.lamp_lobes.joint)")
     return None
 
 

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .geometry import angular_error_deg, gradients_from_normals, half_vector, normals_from_gradients, unit
-from .reflectance import torrance_sparrow
+from .reflectance import MIN_COS_THETA, torrance_sparrow
 
 #: a pixel is refined where the predicted lobe in some pass exceeds this (pixel units)
 LOBE_THRESHOLD = 2e-3
@@ -290,3 +290,157 @@ def fit_region_model(images, lights, valid, normal, sigma, k, max_iterations=40,
     history.append({"sigma": round(sigma, 5), "k": round(k, 5), "mean_change_deg": round(float(moved.mean()), 4),
                     "iterations": iterations, "per_iteration": trace})
     return sigma, k, history
+
+
+# --------------------------------------------------------------------------- lights in one plane
+# On the two-lamp scanner (paper §4.1, Figure 1 b) the lamps, the reflector and the viewer lie in the
+# y–z plane, so every pass — Lambert term and lobe — sees the normal only through its in-plane part
+# u = Eᵀn (E: (3, 2) in-plane basis, :func:`two_lamp.lamp_plane`); |n·m| = √(1 − |u|²) follows from
+# the unit length, its sign from the two-lamp solution. The per-pixel albedo cannot be eliminated
+# here as above: ρ|u| is all the Lambert terms see, so ρ is held per region (§3.1) and u is fitted.
+
+def in_plane_residual(u, images, lights_in, half_in, z_in, valid, albedo, sigma, k):
+    """Residual (P, N·C), model − data, of the full model (§3.3, eq. 1) for lights in one plane.
+
+    u: (P, 2) in-plane part of the unit normal; images (N, P, C); lights_in, half_in: (N, 2) the
+    in-plane parts of the lights and their half vectors; z_in (2,) of the viewer; valid (N, P);
+    albedo (P, C) or (C,); sigma, k: (P,) or scalars. The lobe k·exp(−α²/2σ²)/cos θ with
+    cos α = u·h', cos θ = max(u·z', MIN_COS_THETA), zero where u·s' ≤ 0, as :func:`reflectance.torrance_sparrow`.
+    """
+    dots = u @ np.asarray(lights_in, u.dtype).T                                  # (P, N)
+    shading = np.maximum(dots, 0.0)
+    cos_a = np.clip(u @ np.asarray(half_in, u.dtype).T, -1.0, 1.0)
+    cos_t = np.maximum(u @ np.asarray(z_in, u.dtype), MIN_COS_THETA)
+    sigma = np.maximum(np.asarray(sigma, u.dtype), 1e-6)
+    lobe = np.where(dots > 0, np.asarray(k, u.dtype)[..., None] * np.exp(-np.arccos(cos_a) ** 2
+                                                                        / (2.0 * sigma[..., None] ** 2))
+                    / cos_t[:, None], 0.0)                                       # (P, N)
+    model = shading[..., None] * np.asarray(albedo, u.dtype)[..., None, :] + lobe[..., None]
+    r = (model - np.transpose(images, (1, 0, 2))) * np.transpose(valid, (1, 0))[..., None]
+    return r.reshape(r.shape[0], -1)
+
+
+def _project_in_plane(u, max_norm=1.0):
+    """u with |u| ≤ ``max_norm`` (a unit normal's in-plane part); unchanged for None."""
+    if max_norm is None:
+        return u
+    norm = np.linalg.norm(u, axis=-1, keepdims=True)
+    return np.where(norm > max_norm, u * (max_norm / np.maximum(norm, 1e-12)), u)
+
+
+def refine_in_plane(images, lights_in, half_in, z_in, valid, u, albedo, sigma, k, max_iterations=20,
+                    tolerance=1e-5, step=1e-5):
+    """In-plane normal parts u (P, 2) of P pixels under the full model, albedo and gloss held.
+
+    Levenberg–Marquardt per pixel (vectorised, forward differences) on :func:`in_plane_residual`
+    over every pass and channel, |u| ≤ 1 kept by projection. A pixel stops once a step moves u
+    by less than ``tolerance`` or its damping runs away. Returns (u, cost per pixel).
+    """
+    u = _project_in_plane(np.asarray(u, np.float64))
+    images = np.asarray(images, np.float64)
+    albedo = np.asarray(albedo, np.float64)
+    per_pixel_albedo = albedo.ndim == 2
+    sigma = np.broadcast_to(np.asarray(sigma, np.float64), u.shape[:1])
+    k = np.broadcast_to(np.asarray(k, np.float64), u.shape[:1])
+
+    def res(uu, idx):
+        return in_plane_residual(uu, images[:, idx], lights_in, half_in, z_in, valid[:, idx],
+                                 albedo[idx] if per_pixel_albedo else albedo, sigma[idx], k[idx])
+
+    everyone = np.arange(u.shape[0])
+    r = res(u, everyone)
+    cost = np.einsum("pj,pj->p", r, r)
+    lam = np.full(u.shape[0], 1e-3)
+    active = everyone
+    for _ in range(max_iterations):
+        if not active.size:
+            break
+        a = active
+        ra = r[a]
+        j0 = (res(u[a] + [step, 0.0], a) - ra) / step
+        j1 = (res(u[a] + [0.0, step], a) - ra) / step
+        a11, a12, a22 = (j0 * j0).sum(1), (j0 * j1).sum(1), (j1 * j1).sum(1)
+        b1, b2 = (j0 * ra).sum(1), (j1 * ra).sum(1)
+        d11, d22 = a11 * (1 + lam[a]) + 1e-12, a22 * (1 + lam[a]) + 1e-12
+        det = d11 * d22 - a12 * a12
+        det = np.where(np.abs(det) > 1e-30, det, 1e-30)
+        du = np.stack([-(d22 * b1 - a12 * b2) / det, -(d11 * b2 - a12 * b1) / det], -1)
+        u_new = _project_in_plane(u[a] + du)
+        r_new = res(u_new, a)
+        cost_new = np.einsum("pj,pj->p", r_new, r_new)
+        better = cost_new < cost[a]
+        ok = a[better]
+        moved = np.linalg.norm(u_new - u[a], axis=-1)
+        u[ok], r[ok], cost[ok] = u_new[better], r_new[better], cost_new[better]
+        lam[a] = np.where(better, lam[a] * 0.3, lam[a] * 10.0)
+        done = (better & (moved < tolerance)) | (lam[a] > 1e6)
+        active = a[~done]
+    return u, cost
+
+
+def fit_in_plane_model(images, lights_in, half_in, z_in, valid, u, albedo_of, sigma, k, extra=(), max_iterations=40,
+                       tolerance=1e-6, step=1e-5, max_norm=None):
+    """σ, k of a region and the in-plane normal parts u of its sample pixels, jointly (lights in one plane).
+
+    The coplanar counterpart of :func:`fit_region_model`: one Levenberg–Marquardt over
+    (log σ, k, u_1, …, u_P) on :func:`in_plane_residual` (every pass, lamps and reflector, every
+    channel), the region's albedo tied to σ, k by ``albedo_of(σ, k) → (C,)`` (§3.1: the histogram
+    peak less the lobe it holds). Block-arrow normal equations, solved by the Schur complement on
+    (σ, k, ``extra``). Alternating σ, k with u (the fixed point of :func:`two_lamp.remove_lamp_lobes`'
+    first rounds) stalls in the valley where a broader, weaker lobe trades with the albedo
+    (measured: σ 0.20, k 0.22 for a true 0.3, 0.3); the joint step does not. ``extra``: more shared
+    parameters passed on to ``albedo_of`` (unbounded; two_lamp: a log scale per channel).
+    ``max_norm``: bound on |u| (None: free; a bound biases ρ on noisy flat pixels).
+    Returns (σ, k, u (P, 2), report dict: iterations, cost per sample before and after, extra).
+    """
+    images = np.asarray(images, np.float64)
+    u = _project_in_plane(np.asarray(u, np.float64), max_norm)
+    extra = [float(e) for e in extra]
+    g = np.array([np.log(np.clip(sigma, 0.011, 2.9)), float(np.clip(k, 1e-4, 9.9)), *extra])
+    lo = np.array([np.log(0.01), 0.0] + [-np.inf] * len(extra))
+    hi = np.array([np.log(3.0), 10.0] + [np.inf] * len(extra))
+    steps = np.eye(g.size) * step
+    samples = max(int(np.asarray(valid).sum()) * images.shape[2], 1)
+
+    def res(uu, gg):
+        s, kk = float(np.exp(gg[0])), float(gg[1])
+        return in_plane_residual(uu, images, lights_in, half_in, z_in, valid, albedo_of(s, kk, *gg[2:]), s, kk)
+
+    r = res(u, g)
+    cost = float((r * r).sum())
+    cost_start = cost
+    lam, iterations = 1e-3, 0
+    for iterations in range(1, max_iterations + 1):
+        A = np.stack([(res(u + [step, 0.0], g) - r) / step, (res(u + [0.0, step], g) - r) / step], -1)  # (P, m, 2)
+        B = np.stack([(res(u, g + d) - r) / step for d in steps], -1)                                  # (P, m, G)
+        AtA = np.einsum("pmi,pmj->pij", A, A)
+        AtB = np.einsum("pmi,pmj->pij", A, B)
+        BtB = np.einsum("pmi,pmj->ij", B, B)
+        Atr = np.einsum("pmi,pm->pi", A, r)
+        Btr = np.einsum("pmi,pm->i", B, r)
+        while True:
+            damped = AtA + lam * (np.eye(2) * (np.einsum("pii->pi", AtA)[:, :, None] + 1e-12))
+            det = damped[:, 0, 0] * damped[:, 1, 1] - damped[:, 0, 1] * damped[:, 1, 0]
+            det = np.where(np.abs(det) > 1e-30, det, 1e-30)
+            inv = np.stack([np.stack([damped[:, 1, 1], -damped[:, 0, 1]], -1),
+                            np.stack([-damped[:, 1, 0], damped[:, 0, 0]], -1)], -2) / det[:, None, None]  # (P, 2, 2)
+            BtA_inv = np.einsum("pji,pjk->pik", AtB, inv)
+            S = BtB + lam * np.diag(np.diag(BtB) + 1e-12) - np.einsum("pik,pkj->ij", BtA_inv, AtB)
+            dg = -np.linalg.solve(S, Btr - np.einsum("pik,pk->i", BtA_inv, Atr))
+            du = -np.einsum("pij,pj->pi", inv, Atr + np.einsum("pij,j->pi", AtB, dg))
+            g_new = np.clip(g + dg, lo, hi)
+            u_new = _project_in_plane(u + du, max_norm)
+            r_new = res(u_new, g_new)
+            cost_new = float((r_new * r_new).sum())
+            if cost_new < cost or lam > 1e8:
+                break
+            lam *= 10.0
+        if cost_new >= cost:
+            break
+        decrease = (cost - cost_new) / max(cost, 1e-30)
+        u, g, r, cost = u_new, g_new, r_new, cost_new
+        lam = max(lam * 0.3, 1e-9)
+        if decrease < tolerance:
+            break
+    return float(np.exp(g[0])), float(g[1]), u, {"iterations": iterations, "cost_start": cost_start / samples,
+                                                 "cost_end": cost / samples, "extra": [float(e) for e in g[2:]]}

@@ -33,7 +33,9 @@ s1, s2 lie in the y–z plane and g = ρn is seen only in that plane. With the a
    solved again (up to 4 times): this mends a component merged across a bridge of noise.
 
 Glossy sheets: the 45° passes carry the lamps' own lobes. :func:`remove_lamp_lobes` fits σ, k
-from the reflector pass and takes the lobes off before the solve; it needs no sign of n_x, since
+and the albedo per region jointly with the in-plane normals, over the lamp and reflector passes
+under the full model (:func:`glossscan_core.refine.fit_in_plane_model`: the coplanar form of the
+joint refinement), and takes the lobes off before the solve; it needs no sign of n_x, since
 with every light, half vector and the viewer in one plane the lobes depend on the in-plane part
 of the normal only. Pixels still brighter than ρ allows near a lamp's half vector count as that
 lamp's highlight and keep their in-plane normal.
@@ -54,6 +56,7 @@ from scipy.ndimage import (binary_dilation, binary_erosion, binary_opening, dist
 from .errors import AlbedoVariesError, TwoLampError
 from .geometry import gradients_from_normals, half_vector, normals_from_gradients, unit
 from .photometric_stereo import COPLANAR_TOLERANCE, grey, light_conditioning
+from .refine import fit_in_plane_model, refine_in_plane
 
 #: scale factors of the albedo given that two_lamp() tries, choosing by integrability (the curl)
 ALBEDO_FACTORS = tuple(float(f) for f in np.round(np.arange(0.98, 1.081, 0.01), 3))
@@ -186,7 +189,7 @@ def _resolve_signs(n_in, a, m, seeds, solved, opening_px=3, weak=0.3, min_part=2
     parts of at least ``min_part`` px, and each part is decided on its own; if it stays weak, its
     pixels take the sign of the curl evidence averaged over ``local_px`` around them.
     """
-    ambiguous = solved & ~seeds & (a > 0)
+    ambiguous = solved & ~seeds                    # a = 0 (w2 < 0 by noise) is neutral, but keeps components whole
     core = binary_opening(ambiguous, structure=np.ones((opening_px, opening_px), bool))
     labels, count = label(core)
     normal_plus = unit(n_in + a[..., None] * m)
@@ -430,6 +433,12 @@ def two_lamp(images, lights, albedo, specular=None, specular_light=None, valid=N
 
 #: loss of the σ, k fit in :func:`remove_lamp_lobes` (scipy.optimize.least_squares)
 LOBE_LOSS = "linear"
+#: most Levenberg–Marquardt iterations of the joint σ, k, albedo, in-plane normal fit per region
+JOINT_ITERATIONS = 100
+#: the joint fit keeps its own albedo scale only where k ≥ this fraction of ρ: a fainter lobe leaves ρ
+#: and |u| nearly inseparable, and a lobe shape off the model moves ρ (measured, Cycles print at
+#: 128 px: matte paper, k 0.05 ≈ 6 % of ρ, fitted 2.7 % above its histogram peak, 7.5° mean error)
+JOINT_ALBEDO_MIN_LOBE = 0.1
 
 
 @dataclass
@@ -437,8 +446,8 @@ class LobeRemoval:
     """Result of :func:`remove_lamp_lobes`."""
 
     images: np.ndarray      # (N, H, W, C) the lamp passes less their predicted lobes
-    albedo: np.ndarray      # (R, C) histogram-peak albedo per region (§3.1) of the in-plane part |g_in|
-    sigma: np.ndarray       # (R,) σ per region from the reflector pass, radians
+    albedo: np.ndarray      # (R, C) albedo per region, fitted with σ, k from the §3.1 histogram peak of |g_in|
+    sigma: np.ndarray       # (R,) σ per region from the lamp and reflector passes, radians
     k: np.ndarray           # (R,) k per region, pixel units
     report: dict = field(default_factory=dict)
 
@@ -478,8 +487,8 @@ def fit_reflector_lobe(values, diffuse_cos, alpha, cos_theta, rho_of, start=(0.2
 
 
 def remove_lamp_lobes(images, lights, specular, specular_light, labels=None, valid=None, rounds=8,
-                      newton_steps=8, max_samples=20000, seed=0):
-    """Remove the specular lobes from coplanar lamp passes before two-lamp PS; σ, k from the reflector.
+                      newton_steps=8, max_samples=20000, seed=0, specular_valid=None, max_joint_samples=4000):
+    """Remove the specular lobes from coplanar lamp passes before two-lamp PS; σ, k, ρ fitted with them.
 
     The 45° passes of a glossy sheet carry the lobe k·exp(−α_i²/2σ²)/cos θ (paper §3.3, eq. 1);
     it makes |g_in| > ρ and bends the normals toward the lamps. When the reflector's light, every
@@ -487,11 +496,25 @@ def remove_lamp_lobes(images, lights, specular, specular_light, labels=None, val
     depend on the in-plane part u of the normal only — not on the sign of n_x — so σ and k can be
     fitted before the sign is known. Per region, P = the histogram peak (§3.1) of the raw |g_in|
     is read at n = +z, where the lamps add their lobes L_i(+z): ρ(σ, k) = P − z'·L_in⁺ L(+z).
-    Each of ``rounds`` rounds: σ, k per region by robust least squares of the reflector pass
-    against ρ(σ, k)·max(0, u·s_r) + lobe_r(u) (``max_samples`` pixels, drawn with ``seed``); then
-    u per pixel by Gauss–Newton on ρ·L_in u + lobe_i(u) = x_i (``newton_steps``, vectorised).
-    Returns the passes less their lobes (white: every channel), the albedo per region, σ and k.
-    Raises TwoLampError unless the reflector and the viewer lie in the lamps' plane.
+
+    1. Start: ``rounds`` rounds of σ, k per region by least squares of the reflector pass against
+       ρ(σ, k)·max(0, u·s_r) + lobe_r(u) (``max_samples`` pixels, drawn with ``seed``), then u per
+       pixel by Gauss–Newton on ρ·L_in u + lobe_i(u) = x_i (``newton_steps``, vectorised).
+    2. Joint: per region, σ, k, a scale per channel of ρ(σ, k) and the u of up to
+       ``max_joint_samples`` pixels by one Levenberg–Marquardt over every pass (lamps and reflector,
+       ``specular_valid`` its unclipped pixels) and channel (:func:`refine.fit_in_plane_model`,
+       at most JOINT_ITERATIONS). Alternating σ, k with u (step 1 alone) stalled where a broad
+       lobe trades with the albedo; and the histogram peak misses ρ where the sheet has little flat
+       part (measured: 25 % on the 32 px several-bumps sheet, 6 % in one channel at 8 bit), which
+       two-lamp PS turns into n_x errors of tens of degrees. ρ is fitted with u free of |u| ≤ 1:
+       the bound biased it high on noisy flat pixels (0.2 %, 3.9° there). A region whose lobe is
+       faint (k < JOINT_ALBEDO_MIN_LOBE·ρ) is fitted again with ρ tied to its histogram peak
+       (``report["albedo_fitted"]`` False), since a faint lobe cannot pin ρ.
+    3. u per pixel over every pass and channel with the region's ρ, σ, k (:func:`refine.refine_in_plane`).
+
+    Returns the passes less their lobes (white: every channel), the jointly fitted albedo per
+    region (R, C), σ and k. Raises TwoLampError unless the reflector and the viewer lie in the
+    lamps' plane.
     """
     from .albedo import histogram_peak
     images = np.asarray(images, dtype=np.float32)
@@ -567,17 +590,62 @@ def remove_lamp_lobes(images, lights, specular, specular_light, labels=None, val
         if len(history):
             u = 0.5 * (u + u_before)
         history.append({"sigma": sigma.round(5).tolist(), "k": k.round(5).tolist(), "albedo_grey": rho_r.round(5).tolist()})
-    lobes = np.stack([_lobe_in_plane(u, h_in[i], z_in, sig_map, k_map)[0] for i in range(n)]) * ok
-    lobe_z = k * np.exp(-alpha_z[:, None] ** 2 / (2.0 * sigma[None, :] ** 2))          # (N, R) at n = +z
-    albedo_c = np.empty((regions, ch))
+    peak_c = np.full((regions, ch), np.nan)                        # §3.1 peak of |g_in| per channel
     for c in range(ch):
         pc = np.linalg.norm(np.einsum("kn,nhw->hwk", pinv, images[..., c].astype(np.float64)), axis=-1)
         for r in range(regions):
             sel = (labels == r) & usable
-            albedo_c[r, c] = (histogram_peak(pc[sel]) if sel.any() else np.nan) - float(lift @ lobe_z[:, r])
+            if sel.any():
+                peak_c[r, c] = histogram_peak(pc[sel])
+
+    def albedo_of(r, sg, kk, *log_scale):
+        return np.exp(np.asarray(log_scale or 0.0)) * (peak_c[r] - float(lift @ (kk * np.exp(-alpha_z**2 / (2.0 * sg * sg)))))
+
+    # joint stage: σ, k per region together with its sample's u, over every pass (lamps and
+    # reflector) and channel (refine.fit_in_plane_model), then u per pixel (refine.refine_in_plane)
+    all_x = np.concatenate([images, np.asarray(specular, np.float32)[None]], axis=0).reshape(n + 1, h * w, ch)
+    spec_ok = np.ones((h, w), bool) if specular_valid is None else np.asarray(specular_valid, bool)
+    all_ok = np.concatenate([ok, spec_ok[None]], axis=0).reshape(n + 1, h * w)
+    all_l, all_h = np.vstack([l_in, sr_in]), np.vstack([*h_in, hr_in])
+    u_flat = u.reshape(-1, 2).astype(np.float64)
+    joint = []
+    scale = np.zeros((regions, ch))
+    fitted_albedo = np.zeros(regions, bool)
+    for r in range(regions):
+        idx = np.flatnonzero(((labels == r) & usable).ravel())
+        if idx.size < 20 or not fitted[r]:
+            joint.append(None)
+            continue
+        if idx.size > max_joint_samples:
+            idx = np.sort(rng.choice(idx, max_joint_samples, replace=False))
+        samples = (all_x[:, idx], all_l, all_h, z_in, all_ok[:, idx], u_flat[idx])
+        s_j, k_j, u_j, rep = fit_in_plane_model(*samples, lambda sg, kk, *f, r=r: albedo_of(r, sg, kk, *f), sigma[r], k[r],
+                                                (0.0,) * ch, max_iterations=JOINT_ITERATIONS)
+        fitted_albedo[r] = k_j >= JOINT_ALBEDO_MIN_LOBE * float(np.mean(albedo_of(r, s_j, k_j, *rep["extra"])))
+        if not fitted_albedo[r]:      # a faint lobe cannot pin ρ: tied to the histogram peak instead
+            s_j, k_j, u_j, rep = fit_in_plane_model(*samples, lambda sg, kk, r=r: albedo_of(r, sg, kk), sigma[r], k[r],
+                                                    max_iterations=JOINT_ITERATIONS)
+            rep["extra"] = [0.0] * ch
+        sigma[r], k[r], scale[r] = s_j, k_j, rep["extra"]
+        u_flat[idx] = u_j
+        joint.append({"sigma": round(s_j, 5), "k": round(k_j, 5), "albedo_fitted": bool(fitted_albedo[r]),
+                      **{key: (round(v, 9) if isinstance(v, float) else v) for key, v in rep.items()}})
+    albedo_c = np.stack([albedo_of(r, sigma[r], k[r], *scale[r]) for r in range(regions)])
+    flat_labels = labels.ravel()
+    todo = np.flatnonzero(usable.ravel() & (k[flat_labels] > 0))
+    for first in range(0, todo.size, 1 << 15):                     # bounded memory on large scans
+        at = todo[first:first + (1 << 15)]
+        lab = flat_labels[at]
+        u_flat[at], _ = refine_in_plane(all_x[:, at], all_l, all_h, z_in, all_ok[:, at], u_flat[at],
+                                        albedo_c[lab], sigma[lab], k[lab])
+    u = u_flat.reshape(h, w, 2)
+    lobes = np.stack([_lobe_in_plane(u, h_in[i], z_in, sigma[labels], k[labels])[0] * (u @ l_in[i] > 0)
+                      for i in range(n)]) * ok
+    lobe_z = k * np.exp(-alpha_z[:, None] ** 2 / (2.0 * sigma[None, :] ** 2))          # (N, R) at n = +z
     cleaned = np.maximum(images - lobes[..., None].astype(np.float32), 0.0)
     # how much the lobes lift a flat pixel (n = +z), relative to its diffuse value, worst region
     rho_grey = np.maximum(np.nanmean(albedo_c, axis=1), 1e-6)
     lift_up = float(np.max(lobe_z.mean(axis=0) / (rho_grey * np.mean(lights[:, 2]))))
     return LobeRemoval(cleaned.astype(np.float32), albedo_c, sigma.copy(), k.copy(),
-                       {"rounds": history, "lobe_max": float(lobes.max()), "lobe_at_up": lift_up})
+                       {"rounds": history, "joint": joint, "albedo_fitted": fitted_albedo.tolist(),
+                        "lobe_max": float(lobes.max()), "lobe_at_up": lift_up})

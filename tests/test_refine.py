@@ -67,3 +67,36 @@ def test_flat_sheet_stays_flat(tmp_path):
     err = angular_error_deg(read_exr(tmp_path / "maps" / "normal.exr")[0], sheet.normal)
     assert report["joint_refinement"]["applied"]
     assert err.mean() < 0.6 and err.max() < 2.5      # measured 0.36° / 1.17° (8-bit noise)
+
+
+def _two_lamp_model_data():
+    """Noise-free 16-bit two-lamp + reflector passes (every light in the y–z plane) of a glossy sheet."""
+    from glossscan_core.geometry import half_vector
+    from glossscan_core.synthetic import gaussian_sheet
+    from glossscan_core.two_lamp import lamp_plane
+    sheet = gaussian_sheet((48, 48), 300, 1.0, 0.4, centres=((0.3, 0.3), (0.7, 0.4), (0.45, 0.75)), sigma=0.25, k=0.4)
+    lights = np.array([d for _, d, _ in geometry_lights("two-lamp")])
+    x = np.stack([i.astype(np.float32) / 65535 / 0.5
+                  for i in simulate_scan(sheet, lights, 16, read_noise=0.0, shot_noise=0.0)])
+    basis, _ = lamp_plane(lights[:2])
+    planar = (lights @ basis, np.stack([half_vector(s) @ basis for s in lights]), np.array([0.0, 0.0, 1.0]) @ basis)
+    u_true = (sheet.normal @ basis).reshape(-1, 2).astype(np.float64)
+    return sheet, x.reshape(3, -1, 3), np.ones((3, 48 * 48), bool), planar, u_true
+
+
+def test_in_plane_model_recovers_gloss_albedo_and_normals():
+    """Coplanar lights: σ, k, the albedo's scale per channel and u jointly from a perturbed start."""
+    from glossscan_core.refine import fit_in_plane_model, refine_in_plane
+    sheet, images, valid, (l_in, h_in, z_in), u_true = _two_lamp_model_data()
+    rho = sheet.albedo[0, 0].astype(np.float64)
+    u0 = u_true + np.random.default_rng(0).normal(0, 0.02, u_true.shape)
+    sigma, k, u, report = fit_in_plane_model(images, l_in, h_in, z_in, valid, u0,
+                                             lambda s, kk, *f: rho * np.exp(np.asarray(f)), 0.18, 0.3,
+                                             (0.05, -0.05, 0.03), max_iterations=100)
+    # measured: σ 0.250002, k 0.39989, albedo scale −1.9e-5, |u − u_true| ≤ 2.2e-5, 22 iterations
+    assert abs(sigma - 0.25) < 1e-3 and abs(k - 0.4) < 2e-3
+    assert np.abs(report["extra"]).max() < 1e-3 and np.abs(u - u_true).max() < 1e-3
+    assert report["cost_end"] < 1e-3 * report["cost_start"]
+    u_px, cost = refine_in_plane(images, l_in, h_in, z_in, valid, u0, rho, 0.25, 0.4)
+    assert np.abs(u_px - u_true).max() < 1e-3                          # measured 1.1e-5 (start: 0.078)
+    assert np.all(np.linalg.norm(u_px, axis=-1) <= 1.0 + 1e-9)

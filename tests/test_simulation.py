@@ -45,6 +45,11 @@ def test_study_measures_every_available_method(study):
         s = results["summary"][key]["8bit"]
         assert s["mean_deg"] < 1.0 and s["max_deg"] < 6.5
         assert results["summary"][key]["meets_normal_target"]
+    # two lamps (joint in-plane fit of σ, k, albedo and normals before the solve), quick study:
+    # measured mean 0.48° / max 3.96°; σ, k within 3.9 % over Figures 6 and 7
+    ps2 = results["summary"]["ps2"]
+    assert ps2["8bit"]["mean_deg"] < 1.0 and ps2["8bit"]["max_deg"] < 6.5 and ps2["meets_normal_target"]
+    assert ps2["gloss_worst_rel_error"] < 0.08
     gold = results["table2"]
     assert abs(gold["truth_gonio_fit"]["sigma"] / 0.57 - 1) < 0.05   # measured 0.566
     assert abs(gold["psn"]["sigma"] / gold["truth_gonio_fit"]["sigma"] - 1) < 0.1   # measured 0.571
@@ -76,3 +81,17 @@ def test_gonio_truth_recovers_the_rendered_material():
     assert abs(sigma - 0.3) < 0.01 and abs(k - 0.2) < 0.01       # measured 0.2978, 0.1963
     assert max(abs(a - b) for a, b in zip(rho, [0.6, 0.5, 0.4])) < 0.01
     assert StudyConfig.quick_config().size < StudyConfig().size
+
+
+def test_two_lamp_16_bit_several_bumps(tmp_path):
+    """The full study's 16-bit several-bumps case (case 36, seed 0): 16.7° mean / 39.1° max before the
+    joint in-plane fit (a curl-chosen albedo 8 % high put n_x off everywhere, and its sign followed)."""
+    cfg = StudyConfig()
+    sheet = gaussian_sheet((cfg.size, cfg.size), cfg.dpi, 0.6 * min(cfg.variances_mm2[-1], 2.0), cfg.amplitude_mm,
+                           centres=((0.3, 0.3), (0.7, 0.35), (0.5, 0.72), (0.22, 0.75)), sigma=cfg.sigma, k=cfg.k)
+    setup = next(s for s in SETUPS if s[0] == "ps2")
+    case = len(SETUPS) * (len(cfg.variances_mm2) + 1) + 2 * (len(cfg.variances_mm2) + 1)   # its number in run_study
+    r = run_case(sheet, setup, 16, cfg.seed + case, tmp_path / "case")
+    # measured 0.74° / 3.50°, σ 0.2010, k 0.2924
+    assert r["mean_deg"] < 1.5 and r["max_deg"] < 6.0
+    assert abs(r["sigma"] / cfg.sigma - 1) < 0.05 and abs(r["k"] / cfg.k - 1) < 0.06

@@ -91,14 +91,22 @@ def test_varying_albedo_is_detected():
     assert angular_error_deg(res.normal, sheet.normal).mean() < 2.3      # measured 1.72°
 
 
-def test_pipeline_refuses_varying_albedo(tmp_path):
-    sheet = synthetic_sheet("bump", SIZE, 300, seed=2)
-    tex = gaussian_filter(np.random.default_rng(3).standard_normal(SIZE), 3)
+def test_pipeline_refuses_varying_albedo_and_auto_falls_back(tmp_path):
+    size = (64, 64)
+    sheet = synthetic_sheet("bump", size, 300, seed=2)
+    tex = gaussian_filter(np.random.default_rng(3).standard_normal(size), 3)
     sheet.albedo = (sheet.albedo * np.clip(1 + 0.25 * tex / tex.std(), 0.4, 1.6)[..., None]).astype(np.float32)
     write_synthetic_session(sheet, tmp_path / "s", "two-lamp", 8)
-    with pytest.raises(AlbedoVariesError, match="rotate-and-rescan"):   # per-region albedo: measured 27 %
-        reconstruct(tmp_path / "s", tmp_path / "out")
+    with pytest.raises(AlbedoVariesError, match="rotate-and-rescan"):   # per-region albedo: measured 23 %
+        reconstruct(tmp_path / "s", tmp_path / "out", method="ps2")
     assert not (tmp_path / "out").exists()
+    # --method auto says so and falls back to shape from shading instead of failing
+    report = reconstruct(tmp_path / "s", tmp_path / "auto")
+    assert report["method"] == "sfs"
+    assert "two-lamp photometric stereo refused" in report["method_reason"] and "fell back" in report["method_reason"]
+    saved = json.loads((tmp_path / "auto" / "report.json").read_text())
+    assert saved["method"] == "sfs" and saved["method_reason"] == report["method_reason"]
+    assert sum(report["clipped_pixels"].values()) == 0        # the fallback does not count passes twice
 
 
 def test_lamp_lobes_come_off_before_the_solve():
@@ -117,19 +125,39 @@ def test_lamp_lobes_come_off_before_the_solve():
         remove_lamp_lobes(x[:2], lights[:2], x[2], direction_from_angles(85, 0))
 
 
-def test_albedo_scaled_by_integrability_on_a_sheet_wide_bump():
-    """No flat part (a 2 mm bump on a 5.4 mm sheet): the histogram peak misses ρ, the curl finds it."""
+def test_albedo_fitted_with_the_lobes_on_a_sheet_wide_bump():
+    """No flat part (a 2 mm bump on a 5.4 mm sheet): the histogram peak misses ρ, the joint fit finds it."""
     sheet = gaussian_sheet((64, 64), 300, 4.0, 0.4, sigma=0.2, k=0.3)
     lights = [d for _, d, _ in geometry_lights("two-lamp")]
     x = scan(sheet, lights, seed=5)
     lobes = remove_lamp_lobes(x[:2], lights[:2], x[2], lights[2])
-    fixed = two_lamp(lobes.images, lights[:2], lobes.albedo[0], specular=x[2], specular_light=lights[2],
-                     albedo_factors=())
-    scanned = two_lamp(lobes.images, lights[:2], lobes.albedo[0], specular=x[2], specular_light=lights[2])
-    assert scanned.report["albedo_factor"] != 1.0                                      # measured 0.98
-    err_fixed = angular_error_deg(fixed.normal, sheet.normal)
-    err = angular_error_deg(scanned.normal, sheet.normal)
-    assert err.mean() < 3.0 and err.max() < 7.0 and err.mean() < 0.5 * err_fixed.mean()  # measured 2.22°/4.54° vs 8.5°
+    joint = lobes.report["joint"][0]
+    assert np.abs(joint["extra"]).max() > 0.03          # the peak was off by 6 % in one channel (measured 0.062)
+    assert np.abs(lobes.albedo[0] - sheet.albedo[0, 0]).max() < 0.006                  # measured 0.0017
+    assert abs(lobes.sigma[0] / 0.2 - 1) < 0.05 and abs(lobes.k[0] / 0.3 - 1) < 0.08   # measured 0.198, 0.287
+    res = two_lamp(lobes.images, lights[:2], lobes.albedo[0], specular=x[2], specular_light=lights[2],
+                   albedo_factors=())
+    err = angular_error_deg(res.normal, sheet.normal)
+    assert err.mean() < 2.2 and err.max() < 6.0                                        # measured 1.68° / 4.38°
+
+
+@pytest.mark.parametrize("k", [0.5, 0.9])
+def test_reconstruct_two_lamp_high_gloss(tmp_path, k):
+    """k 0.5 and 0.9 (the study's Figure 7): the highlights lift |g_in| by 10 L* on 30 % of the sheet,
+    which used to split it into two "regions" and fit the lifted one at k = 10 (18° mean error)."""
+    sheet = gaussian_sheet((64, 64), 300, 1.2, 0.4, centres=((0.3, 0.3), (0.7, 0.35), (0.5, 0.72), (0.22, 0.75)),
+                           sigma=0.2, k=k)
+    write_synthetic_session(sheet, tmp_path / "s", "two-lamp", 8, seed=4)
+    report = reconstruct(tmp_path / "s", tmp_path / "out")
+    from glossscan_core.imageio import read_exr
+    err = angular_error_deg(read_exr(tmp_path / "out" / "normal.exr")[0], sheet.normal)
+    assert len(report["regions"]) == 1
+    # measured k 0.5: 0.63° / 3.35°, σ 0.2019, k 0.4895; k 0.9: 0.55° / 3.96°, σ 0.2023, k 0.8865
+    assert err.mean() < 1.0 and err.max() < 6.0
+    region = report["regions"][0]
+    assert abs(region["sigma"] / 0.2 - 1) < 0.05 and abs(region["k"] / k - 1) < 0.05
+    assert report["normals"]["lamp_lobes"]["albedo_joint_fit"]
+    assert "ps2" in report["joint_refinement"]["reason"]
 
 
 def test_bad_lamps_are_refused():
