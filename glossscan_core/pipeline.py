@@ -604,24 +604,23 @@ def _refine_jointly(session, readers, maps, fits, labels, n_regions, window, pro
 
 def _gather_region_samples(session, readers, used, maps, labels, n_regions, max_pixels=1500, seed=0):
     """A random subsample of each region's solved pixels (None below 50 pixels): (flat indices per
-    region, values (N, P_r, C) per region, valid (N, P_r) per region), read band by band."""
+    region, values (N, P_r, C) per region, valid (N, P_r) per region), read row by row (only
+    the rows that hold a sample: a few thousand of a page's rows, not its every band)."""
     rng = np.random.default_rng(seed)
     chosen = []
     for r in range(n_regions):
         idx = np.flatnonzero((labels == r).ravel() & ~maps["unsolved"].ravel())
         chosen.append(np.sort(rng.choice(idx, min(idx.size, max_pixels), replace=False)) if idx.size >= 50 else None)
     wanted = np.unique(np.concatenate([c for c in chosen if c is not None] or [np.zeros(0, int)]))
-    w = session.width
+    rows_of, cols = np.divmod(wanted, session.width)
     values = np.empty((len(used), wanted.size, session.channels), np.float32)
     valid = np.empty((len(used), wanted.size), bool)
-    for rows in _bands(session.height):
-        sel = (wanted >= rows.start * w) & (wanted < rows.stop * w)
-        if not sel.any():
-            continue
-        rr, cc = np.divmod(wanted[sel] - rows.start * w, w)
+    starts = np.flatnonzero(np.r_[True, rows_of[1:] != rows_of[:-1]]) if wanted.size else np.zeros(0, int)
+    for a, b in zip(starts, np.r_[starts[1:], wanted.size]):
+        row = slice(int(rows_of[a]), int(rows_of[a]) + 1)
         for i, p in enumerate(used):
-            v, clipped = readers[p.index].read(rows)
-            values[i, sel], valid[i, sel] = v[rr, cc], ~clipped[rr, cc]
+            v, clipped = readers[p.index].read(row)
+            values[i, a:b], valid[i, a:b] = v[0, cols[a:b]], ~clipped[0, cols[a:b]]
     out_v, out_ok = [], []
     for c in chosen:
         at = None if c is None else np.searchsorted(wanted, c)
