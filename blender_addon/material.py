@@ -139,6 +139,7 @@ def _build_nodes(material, images, displacement):
         tex = nodes.new("ShaderNodeTexImage")
         tex.name = tex.label = key
         tex.image = image
+        tex.extension = "EXTEND"    # a sheet does not tile: REPEAT blends the far edge into the border texels
         tex.location = (-500, y)
         y -= 280
         socket = TEXTURES[key][2]
@@ -146,7 +147,10 @@ def _build_nodes(material, images, displacement):
             links.new(tex.outputs["Color"], bsdf.inputs[socket])
         elif key == "normal":
             nmap = nodes.new("ShaderNodeNormalMap")
-            nmap.space = "TANGENT"
+            # displaced, the tangent frame follows the displaced surface and a tangent-space map
+            # would tilt the normals twice (measured: relit truth 20 dB against 40 dB); the maps'
+            # sheet frame is the plane's object frame (DESIGN §3), so object space is exact
+            nmap.space = "OBJECT" if displacement and "height" in images else "TANGENT"
             nmap.uv_map = "UVMap"
             nmap.location = (-150, tex.location.y)
             links.new(tex.outputs["Color"], nmap.inputs["Color"])
@@ -166,7 +170,7 @@ def _build_nodes(material, images, displacement):
     return bsdf
 
 
-def build_sheet(maps_dir, *, scene=None, name=None, pack_images=False, displacement=False):
+def build_sheet(maps_dir, *, scene=None, name=None, pack_images=False, displacement=False, subdivision_levels=6):
     """A plane of the sheet's true size carrying its GlossScan material; returns the object.
 
     ``maps_dir``: a ``glossscan reconstruct`` output folder (report.json with size_px and dpi,
@@ -175,7 +179,9 @@ def build_sheet(maps_dir, *, scene=None, name=None, pack_images=False, displacem
     (0, 0)–(1, 1) with image row 0 at the top (+Y). Calling again with the same ``name``
     rebuilds the same object, mesh, material and images in place (nothing duplicated).
     ``pack_images`` packs the EXRs into the .blend; ``displacement`` adds the height map
-    through a Displacement node (Cycles displacement and bump) and a Simple subdivision.
+    through a Displacement node (Cycles displacement and bump) and a Simple subdivision of
+    ``subdivision_levels`` (2^levels faces a side; one face per pixel needs log2 of the pixels),
+    and reads the normal map in object space (the plane's frame is the sheet frame).
     """
     maps_dir = Path(maps_dir).resolve()
     scene = scene or bpy.context.scene
@@ -211,7 +217,7 @@ def build_sheet(maps_dir, *, scene=None, name=None, pack_images=False, displacem
     if displacement and "height" in images:
         mod = obj.modifiers.new("GlossScan displacement", "SUBSURF")
         mod.subdivision_type = "SIMPLE"
-        mod.levels = mod.render_levels = 6
+        mod.levels = mod.render_levels = int(subdivision_levels)
     obj[PROP_MAPS] = material[PROP_MAPS] = str(maps_dir)
     obj["glossscan_size_mm"] = [width_m * 1000.0, height_m * 1000.0]
     obj["glossscan_dpi"] = dpi

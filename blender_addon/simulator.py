@@ -53,6 +53,9 @@ ALL_GEOMETRIES = (*GEOMETRIES, "rotate-and-rescan")
 MATERIAL_VARIANTS = ("glossy", "principled")
 #: the paper's goniometric ground truth (§6): light from −40° to 40° in 5° steps, viewer +z.
 GONIO_ANGLES_DEG = tuple(range(-40, 41, 5))
+#: light angles outside the fit where the fitted lobe is checked against Cycles: the scanner's 45°
+#: lamps (α = 22.5°) lie just beyond the fit's α ≤ 20°.
+GONIO_CHECK_DEG = (45, 50)
 #: sun strength that makes a Lambertian read ρ·cos θ (DESIGN §7; measured exact at 1-px box filter).
 SUN_STRENGTH = math.pi
 
@@ -518,13 +521,14 @@ def goniometric_fit(material, albedo=(0.5, 0.5, 0.5), variant="glossy", samples=
     ``glossscan_core.gloss.fit_region`` (α = θ_l/2, θ = 0 on a flat patch). The difference of the
     two renders divided by cos θ_l is the effective albedo (mean over the angles; its spread is
     reported). Returns a dict with σ, k (refined), the paper's line-fit σ, k, the effective
-    albedo, the angles and the measured specular values.
+    albedo, the angles and the measured specular values, and ``check``: at GONIO_CHECK_DEG,
+    outside the fit, the rendered lobe, eq. (1) with the fitted σ, k, and their ratio.
     """
     def patch_spec(rgb):
         return SheetSpec("flat", np.zeros((patch, patch), np.float32),
                          np.broadcast_to(np.asarray(rgb, np.float32), (patch, patch, 3)).copy(),
                          np.zeros((patch, patch), np.int32), [material], 300.0)
-    angles = np.radians(np.asarray(GONIO_ANGLES_DEG, dtype=np.float64))
+    angles = np.radians(np.asarray(GONIO_ANGLES_DEG + GONIO_CHECK_DEG, dtype=np.float64))
     renders = []
     for rgb in (albedo, (0.0, 0.0, 0.0)):
         values = []
@@ -535,7 +539,9 @@ def goniometric_fit(material, albedo=(0.5, 0.5, 0.5), variant="glossy", samples=
                 sc.sun((0.0, -math.sin(a), math.cos(a)))
                 values.append(sc.render().reshape(-1, 3))
         renders.append(np.stack(values).astype(np.float64))       # (angles, pixels, 3)
-    full, black = renders
+    fitted = len(GONIO_ANGLES_DEG)
+    (full, black), check = (r[:fitted] for r in renders), renders[1][fitted:].mean(axis=(1, 2))
+    angles = angles[:fitted]
     specular = black.mean(axis=2)                                   # (angles, pixels), white lobe
     alpha = np.broadcast_to((np.abs(angles) / 2.0)[:, None], specular.shape)   # flat: α = θ_l / 2
     noise = max(float(specular.std(axis=1).max()), 1e-5)
@@ -547,7 +553,11 @@ def goniometric_fit(material, albedo=(0.5, 0.5, 0.5), variant="glossy", samples=
             "albedo_set": [float(v) for v in albedo], "albedo_effective": [float(v) for v in rho.mean(axis=0)],
             "albedo_effective_spread": [float(v) for v in rho.max(axis=0) - rho.min(axis=0)],
             "angles_deg": list(GONIO_ANGLES_DEG),
-            "specular": [float(v) for v in specular.mean(axis=1)]}
+            "specular": [float(v) for v in specular.mean(axis=1)],
+            "check": [{"angle_deg": a, "rendered": float(v), "model": float(m), "ratio": float(v / m) if m > 0 else None}
+                      for a, v, m in ((a, v, 0.0 if fit.matte else
+                                       fit.k * math.exp(-math.radians(a / 2) ** 2 / (2 * fit.sigma**2)))
+                                      for a, v in zip(GONIO_CHECK_DEG, check))]}
 
 
 # --------------------------------------------------------------------------- the scanner

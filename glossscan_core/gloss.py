@@ -17,7 +17,11 @@ from scipy.optimize import least_squares
 from .parallel import map_chunks
 from .reflectance import MIN_COS_THETA
 
-#: σ reported for a region without any measurable specular lobe (matte), radians.
+#: σ reported for a region without any measurable specular lobe (matte), radians; also the
+#: broadest lobe a fit reports: the reflector pass sees α of a few tenths of a radian, so a wider
+#: lobe is flat there and indistinguishable from the albedo (measured: a misregistered crumple
+#: fitted σ 2.4, which the Principled mapping turned into Specular IOR Level 7 and a relit PSNR of
+#: 8 dB; the broadest true lobe of the suite is 0.46).
 MATTE_SIGMA = 1.0
 #: fewest above-noise samples for a region fit.
 MIN_SAMPLES = 20
@@ -108,11 +112,12 @@ def fit_region(residual, alpha, cos_theta, noise_sigma, noise_floor, max_samples
         # drawn with replacement, then deduplicated: O(max_samples), unlike a permutation of idx
         idx = idx[np.unique(np.random.default_rng(seed).integers(0, idx.size, max_samples))]
     a, c, r = (v[idx].astype(np.float64) for v in (alpha, cos_theta, residual))
-    if np.isfinite(sigma_lin) and 1e-3 < sigma_lin < 3.0 and k_lin > 0:
+    if np.isfinite(sigma_lin) and 1e-3 < sigma_lin < MATTE_SIGMA and k_lin > 0:
         start = np.log([sigma_lin, k_lin])
     else:  # the paper's line failed (noise): start from the spread of the brightest pixels
         top = r > np.percentile(r, 99)
-        start = np.log([max(float(np.sqrt(np.mean(a[top] ** 2))), 0.02), max(float(np.max(r)), 1e-4)])
+        start = np.log([min(max(float(np.sqrt(np.mean(a[top] ** 2))), 0.02), 0.9 * MATTE_SIGMA),
+                        max(float(np.max(r)), 1e-4)])
     scale = max(noise_sigma, 1e-6 * float(np.max(np.abs(r))), 1e-9)
 
     def residuals(params):
@@ -120,7 +125,7 @@ def fit_region(residual, alpha, cos_theta, noise_sigma, noise_floor, max_samples
         return (lobe(a, c, sigma, k) - r) / scale
 
     sol = least_squares(residuals, start, loss="soft_l1", f_scale=2.0, method="trf", x_scale=1.0,
-                        bounds=([np.log(1e-3), np.log(1e-6)], [np.log(3.0), np.log(1e3)]))
+                        bounds=([np.log(1e-3), np.log(1e-6)], [np.log(MATTE_SIGMA), np.log(1e3)]))
     sigma, k = np.exp(sol.x)
     dof = max(idx.size - 2, 1)
     s2 = float(np.sum(sol.fun**2) / dof)
@@ -209,7 +214,8 @@ def local_maps(specular, usable, alpha, cos_theta, labels, region_fits, noise_si
             np.sqrt(rel, out=rel)
             rel *= slope
             rel = np.divide(0.5 * noise_sigma, rel, out=rel)
-            ok = (count * window_cells**2 >= 8) & (var_x > 1e-10) & (slope > 0) & np.isfinite(rel)
+            # a local σ broader than MATTE_SIGMA is no lobe the reflector can measure (see there)
+            ok = (count * window_cells**2 >= 8) & (var_x > 1e-10) & (slope > 1.0 / MATTE_SIGMA**2) & np.isfinite(rel)
             del count, var_x, mx
             c = np.where(ok, 1.0 / (1.0 + (rel / 0.1) ** 2), 0.0)
             cell_maps[r, ..., 0] = c * np.where(ok, 1.0 / np.sqrt(np.where(ok, slope, 1.0)), fit.sigma) \

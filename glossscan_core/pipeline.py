@@ -30,7 +30,7 @@ from .regions import segment_albedo
 from .registration import register_passes, sheet_frame_session
 from .relight import to_display
 from .session import load_session, open_pass
-from .specular import estimate_noise, specular_from_residual, specular_residual
+from .specular import region_noise, specular_from_residual, specular_residual
 
 METHODS = ("auto", "psn", "ps2", "sfs")
 #: rows per band when reading passes; bounds the working memory per stage.
@@ -366,15 +366,20 @@ def estimate_gloss(session, readers, normal, albedo, labels, n_regions, usable, 
     clipped_counts[p.file.name] += sum(map_chunks(band, h, BAND_ROWS // 4))
     comp = specular_from_residual(residual, valid)
     del residual
+    # noise and floor per region from pixel differences: the negative residuals behind comp's
+    # sheet-wide value also hold the normals' model error (specular.region_noise)
+    noise, floors = region_noise(comp.residual, valid, labels, n_regions, comp.noise_sigma)
     fits = []
     for r in range(n_regions):
         m = (labels == r) & valid
-        noise = estimate_noise(comp.residual, m)
-        fits.append(fit_region(comp.residual[m], alpha[m], cos_theta[m], noise, max(3.0 * noise, comp.noise_floor)))
-    sigma_map, k_map, conf = local_maps(comp.specular, comp.above_floor, alpha, cos_theta, labels, fits,
+        fits.append(fit_region(comp.residual[m], alpha[m], cos_theta[m], noise[r], floors[r]))
+    above = valid & (comp.specular > floors.astype(np.float32)[labels])
+    sigma_map, k_map, conf = local_maps(comp.specular, above, alpha, cos_theta, labels, fits,
                                         comp.noise_sigma, window)
     report = {"pass": p.file.name, "noise_sigma": comp.noise_sigma, "noise_floor": comp.noise_floor,
-              "window_px": window, "pixels_above_floor": int(comp.above_floor.sum())}
+              "region_noise_sigma": [round(float(v), 7) for v in noise],
+              "region_noise_floor": [round(float(v), 7) for v in floors],
+              "window_px": window, "pixels_above_floor": int(above.sum())}
     return fits, sigma_map, k_map, conf, report
 
 

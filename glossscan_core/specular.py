@@ -73,3 +73,34 @@ def separate_specular(image, albedo, normal, light, valid=None, noise_floor=None
     """
     return specular_from_residual(specular_residual(image, albedo, normal, light), valid,
                                   noise_floor, floor_sigmas)
+
+
+def region_noise(residual, valid, labels, n_regions, global_sigma=0.0, floor_sigmas=3.0, max_samples=2_000_000):
+    """Per region: (noise σ (n_regions,), floor (n_regions,)), pixel units, from pixel-to-pixel differences.
+
+    ``residual`` (H, W): the signed specular residual; ``valid`` (H, W) bool; ``labels`` (H, W) int.
+    The negative residuals that :func:`estimate_noise` reads hold, besides the noise, the model
+    error of normals and albedo that are off, and that error is larger than the noise on Cycles
+    renders: on a print (three-light, 256 px) it gave 0.0197 sheet-wide (from the glossy ink) and
+    0.0082 on a forward-model paper with steep bumps, so a floor of 3σ lay above every pixel of a
+    near-matte paper (mean specular 0.011) and the paper came out matte. Model error is smooth
+    from pixel to pixel, noise is not: σ here is the median absolute difference of horizontally
+    adjacent pixels of the same region, / (0.6745·√2) (the MAD estimate, Donoho & Johnstone 1994),
+    on a regular stride of rows giving at most ``max_samples`` pairs. A region with fewer than 16
+    pairs takes ``global_sigma``. The floor is ``floor_sigmas``·σ, at least 1e-4.
+    """
+    residual = np.asarray(residual)
+    h, w = residual.shape
+    step = max(1, (h * max(w - 1, 1)) // max_samples)
+    r = residual[::step].astype(np.float32)
+    lab = np.asarray(labels)[::step]
+    ok = np.asarray(valid)[::step]
+    pair = ok[:, 1:] & ok[:, :-1] & (lab[:, 1:] == lab[:, :-1])
+    diff = np.abs(r[:, 1:] - r[:, :-1])[pair]
+    which = lab[:, 1:][pair]
+    sigma = np.full(n_regions, float(global_sigma))
+    for region in range(n_regions):
+        d = diff[which == region]
+        if d.size >= 16:
+            sigma[region] = float(np.median(d)) / (0.6745 * np.sqrt(2.0))
+    return sigma, np.maximum(floor_sigmas * sigma, 1e-4)

@@ -6,7 +6,8 @@ validation sheets a flat patch is rendered by Cycles with the light from −40°
 steps, the specular component fitted with eq. (5) (``glossscan_core.gloss``), and the measured
 σ, k printed beside the values the material was designed for (the closed-form Beckmann mapping
 of ``blender_addon.simulator.glossy_from_torrance_sparrow``, or the Principled mapping of
-``glossscan_core.microfacet``).
+``glossscan_core.microfacet``), and the rendered lobe at 45° and 50°, outside the fit, divided by
+eq. (1) with the fitted σ, k (the scanner's lamps are at 45°).
 """
 import argparse
 import sys
@@ -26,8 +27,8 @@ def main(argv=None):
     p.add_argument("--kinds", default="bumps,emboss,crumple,print,gold,fibre")
     args = p.parse_args(argv)
     print(f"| sheet | material | designed σ | designed k | measured σ | measured k | σ / designed | k / designed "
-          f"| line-fit σ | line-fit k | effective albedo ({args.variant}) |")
-    print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---|")
+          f"| line-fit σ | line-fit k | effective albedo ({args.variant}) | lobe at 45° / 50°: rendered ÷ eq. 1 |")
+    print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---|---|")
     for kind in args.kinds.split(","):
         spec = sim.make_sheet(kind, 64, 300.0, 0)
         for i, m in enumerate(spec.materials):
@@ -35,7 +36,8 @@ def main(argv=None):
             g = sim.goniometric_fit(m, rgb, args.variant)
             print(f"| {kind} | {m.name} | {m.sigma:.3f} | {m.k:.3f} | {g['sigma']:.4f} | {g['k']:.4f} | "
                   f"{g['sigma'] / m.sigma:.3f} | {g['k'] / m.k:.3f} | {g['sigma_linear']:.4f} | {g['k_linear']:.4f} | "
-                  + ", ".join(f"{v:.3f}" for v in g["albedo_effective"]) + " |")
+                  + ", ".join(f"{v:.3f}" for v in g["albedo_effective"]) + " | "
+                  + " / ".join(f"{c['ratio']:.3f}" for c in g["check"] if c["ratio"]) + " |")
     return 0
 
 

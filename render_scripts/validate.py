@@ -12,8 +12,10 @@ true maps: normal error mean/p95/max (°), albedo ΔE2000 (colour-science), σ a
 (median over the pixels), height RMSE (mm, after removing the free constant). The map set of the
 method ``auto`` picks is then built into a Blender material by ``blender_addon.material.build_sheet``
 and rendered beside the true sheet under novel directional lights in Cycles; PSNR and ΔE2000
-(mean, p95) compare the two. The report folder gets index.md, results.json, side-by-side PNGs and
-plots.
+(mean, p95) compare the two. The material is built as a normal-mapped plane and, since the true
+sheet's relief casts shadows that a plane cannot, also displaced by its height map; the true maps
+go through the same two builds as a reference for what the comparison itself allows. The report
+folder gets index.md, results.json, side-by-side PNGs and plots.
 """
 import argparse
 import json
@@ -31,7 +33,7 @@ import numpy as np  # noqa: E402
 
 from glossscan_core.errors import GlossScanError  # noqa: E402
 from glossscan_core.geometry import angular_error_deg, direction_from_angles  # noqa: E402
-from glossscan_core.imageio import atomic_write_text, read_exr, write_png16  # noqa: E402
+from glossscan_core.imageio import atomic_write_bytes, atomic_write_text, read_exr, write_png16  # noqa: E402
 from glossscan_core.relight import load_maps, to_display  # noqa: E402
 
 sys.path.insert(0, str(ROOT / "render_scripts"))
@@ -131,17 +133,22 @@ def _remove_new(before):
             getattr(bpy.data, name).remove(item)
 
 
-def relight_pair(case_spec, variant, maps_dir, lights, samples, seed=0):
-    """(true, reconstructed) Cycles renders (H, W, 3) of the sheet under each (elev°, az°) light.
+def relight_sets(case_spec, variant, builds, lights, samples, seed=0):
+    """Cycles renders (H, W, 3) of the true sheet and of each built material under each (elev°, az°) light.
 
-    The true sheet is the simulator's mesh with its true material; the reconstruction is the
-    plane of ``blender_addon.material.build_sheet`` built from ``maps_dir``. Both are seen by the
-    same orthographic camera, lit by a sun of strength π, in a temporary scene removed afterwards.
+    The true sheet is the simulator's mesh with its true material (its relief casts shadows);
+    ``builds`` is a list of (label, maps_dir, displacement): each map set becomes the plane of
+    ``blender_addon.material.build_sheet``, normal-mapped (``displacement`` False: no cast shadows)
+    or truly displaced by its height map with one subdivided face per pixel, so that it casts them
+    too. All are seen by the same orthographic camera, lit by a sun of strength π, in a temporary
+    scene removed afterwards. Returns (true images, {label: images}).
     """
+    import math
     material = addon_module("material")
     h, w = case_spec.height.shape
     pitch_m = 25.4e-3 / case_spec.dpi
-    true_images, rec_images = [], []
+    levels = int(math.ceil(math.log2(max(h, w))))
+    true_images, built = [], {}
     with simulator.temporary_scene(samples, seed) as sc:
         sheet = simulator.add_sheet(sc, case_spec, variant, pitch_m)
         sc.frame(w, h, pitch_m)
@@ -149,16 +156,47 @@ def relight_pair(case_spec, variant, maps_dir, lights, samples, seed=0):
             sc.sun(direction_from_angles(elev, az))
             true_images.append(sc.render())
         sheet.hide_render = True
-        before = _snapshot()
-        try:
-            plane = material.build_sheet(maps_dir, scene=sc.scene, name="glossscan_validate_reconstructed")
-            plane.location = (0.0, 0.0, 0.0)
-            for elev, az in lights:
-                sc.sun(direction_from_angles(elev, az))
-                rec_images.append(sc.render())
-        finally:
-            _remove_new(before)
-    return true_images, rec_images
+        for label, maps_dir, displacement in builds:
+            before = _snapshot()
+            try:
+                plane = material.build_sheet(maps_dir, scene=sc.scene, name="glossscan_validate_reconstructed",
+                                             displacement=displacement, subdivision_levels=levels)
+                plane.location = (0.0, 0.0, 0.0)
+                images = []
+                for elev, az in lights:
+                    sc.sun(direction_from_angles(elev, az))
+                    images.append(sc.render())
+                built[label] = images
+            finally:
+                sc.clear_lights()            # the suns made since the snapshot go with it
+                _remove_new(before)
+    return true_images, built
+
+
+def relight_pair(case_spec, variant, maps_dir, lights, samples, seed=0, displacement=False):
+    """(true, reconstructed) Cycles renders of one map set: :func:`relight_sets` with one build."""
+    truth, built = relight_sets(case_spec, variant, [("rec", maps_dir, displacement)], lights, samples, seed)
+    return truth, built["rec"]
+
+
+def truth_map_set(session_dir, out_dir):
+    """The session's true maps (truth/) as a map-set folder that ``build_sheet`` reads (adds report.json)."""
+    session_dir, out_dir = Path(session_dir), Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    for name in ("albedo", "normal", "height", "roughness", "specular"):
+        atomic_write_bytes(out_dir / f"{name}.exr", (session_dir / "truth" / f"{name}.exr").read_bytes())
+    h, w = read_exr(out_dir / "normal.exr")[0].shape[:2]
+    dpi = json.loads((session_dir / "session.json").read_text())["dpi"]
+    atomic_write_text(out_dir / "report.json", json.dumps({"size_px": [w, h], "dpi": dpi,
+                                                           "note": "true maps of the simulated sheet"}) + "\n")
+    return out_dir
+
+
+#: relight comparisons per relit row: key in the row → (label, use the true maps, displacement).
+RELIGHT_BUILDS = {"relight": ("reconstruction, normal-mapped plane", False, False),
+                  "relight_displaced": ("reconstruction, displaced by its height", False, True),
+                  "relight_truth_plane": ("true maps, normal-mapped plane", True, False),
+                  "relight_truth_displaced": ("true maps, displaced", True, True)}
 
 
 # --------------------------------------------------------------------------- report
@@ -220,24 +258,31 @@ def _fmt(v, digits=2, pct=False):
 def table(rows):
     """The results as one markdown table."""
     head = ("| case | geometry | method | normal mean ° | p95 ° | max ° | albedo ΔE00 | σ rel | k rel | height RMSE mm "
-            "| relit PSNR dB (min) | relit ΔE00 mean / p95 (max) |\n|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+            "| relit PSNR dB (min) plane / displaced | relit ΔE00 mean / p95 (max) plane / displaced "
+            "| true maps relit PSNR dB (min) plane / displaced |\n|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     lines = [head]
     for r in rows:
         if r["status"] == "duplicate":
-            lines.append(f"| {r['case']} | {r['geometry']} | {r['method']} | {r['reason']} | | | | | | | | |")
+            lines.append(f"| {r['case']} | {r['geometry']} | {r['method']} | {r['reason']} | | | | | | | | | |")
             continue
         if r["status"] != "ok":
             reason = r["reason"].split(";")[0][:90].replace("|", "\\|")
             lines.append(f"| {r['case']} | {r['geometry']} | {r['method']} | not available ({reason}) "
-                         "| | | | | | | | |")
+                         "| | | | | | | | | |")
             continue
-        relit = r.get("relight")
-        relit_psnr = _fmt(min(x["psnr"] for x in relit), 1) if relit else ""
-        relit_de = (f"{max(x['de_mean'] for x in relit):.2f} / {max(x['de_p95'] for x in relit):.2f}" if relit else "")
+        def worst_psnr(*keys):
+            return " / ".join(_fmt(min(x["psnr"] for x in r[k]), 1) if r.get(k) else "–" for k in keys)
+
+        def worst_de(key):
+            return f"{max(x['de_mean'] for x in r[key]):.2f} / {max(x['de_p95'] for x in r[key]):.2f}" if r.get(key) else "–"
+        relit = "relight" in r
+        relit_psnr = worst_psnr("relight", "relight_displaced") if relit else ""
+        relit_de = f"{worst_de('relight')}; {worst_de('relight_displaced')}" if relit else ""
+        reference = worst_psnr("relight_truth_plane", "relight_truth_displaced") if "relight_truth_plane" in r else ""
         lines.append(f"| {r['case']} | {r['geometry']} | {r['method']} | {_fmt(r['normal_mean'])} | "
                      f"{_fmt(r['normal_p95'])} | {_fmt(r['normal_max'], 1)} | {_fmt(r['albedo_de_mean'])} | "
                      f"{_fmt(r.get('sigma_rel'), pct=True)} | {_fmt(r.get('k_rel'), pct=True)} | "
-                     f"{_fmt(r['height_rmse_mm'], 4)} | {relit_psnr} | {relit_de} |")
+                     f"{_fmt(r['height_rmse_mm'], 4)} | {relit_psnr} | {relit_de} | {reference} |")
     return "\n".join(lines)
 
 
@@ -247,8 +292,32 @@ def methods_available():
     return [m for m in METHODS if m != "auto"]
 
 
+def relight_row(spec, variant, maps, session, truth_maps_dir, samples, seed, report_dir, tag, reference=True):
+    """The relight entries of a row: per :data:`RELIGHT_BUILDS` key, a list over NOVEL_LIGHTS of
+    {elevation, azimuth, psnr, de_mean, de_p95, png} against the true sheet (the true-map builds
+    only with ``reference``: they show what the comparison itself allows)."""
+    keys = [key for key, (_, true_maps, _) in RELIGHT_BUILDS.items() if reference or not true_maps]
+    truth_dir = truth_map_set(session, truth_maps_dir) if reference else None
+    builds = [(key, truth_dir if RELIGHT_BUILDS[key][1] else maps, RELIGHT_BUILDS[key][2]) for key in keys]
+    true_imgs, built = relight_sets(spec, variant, builds, NOVEL_LIGHTS, samples, seed)
+    on = sheet_mask(Path(session) / "truth", true_imgs[0].shape[:2])
+    out = {}
+    for key in keys:
+        out[key] = []
+        suffix = {"relight": "", "relight_displaced": "_displaced"}.get(key)
+        for (elev, az), a, b in zip(NOVEL_LIGHTS, true_imgs, built[key]):
+            de = delta_e2000(b[on], a[on])
+            entry = {"elevation": elev, "azimuth": az, "psnr": psnr(b[on], a[on]), "de_mean": float(de.mean()),
+                     "de_p95": float(np.percentile(de, 95))}
+            if suffix is not None:       # side-by-side PNGs of the reconstruction's two builds
+                entry["png"] = f"relit_{tag}{suffix}_e{elev:g}_a{az:g}.png"
+                _side_by_side(Path(report_dir) / entry["png"], a, b)
+            out[key].append(entry)
+    return out
+
+
 def run_case(case, geometry, work, size, samples, bit_depth, seed, variant, gonio, relight, report_dir, quiet,
-             margin=0, shift=0.0):
+             margin=0, shift=0.0, reference=True):
     """Rows of the table for one case and geometry (one per method), relighting the auto choice."""
     from glossscan_core.pipeline import reconstruct
     # only rotate-and-rescan needs the sheet's edges (registration); elsewhere the sheet fills the frame
@@ -286,16 +355,8 @@ def run_case(case, geometry, work, size, samples, bit_depth, seed, variant, goni
         if relight and method == auto:
             t0 = time.perf_counter()
             try:
-                true_imgs, rec_imgs = relight_pair(spec, variant, maps, NOVEL_LIGHTS, samples, seed)
-                row["relight"] = []
-                on = sheet_mask(session / "truth", true_imgs[0].shape[:2])
-                for (elev, az), a, b in zip(NOVEL_LIGHTS, true_imgs, rec_imgs):
-                    de = delta_e2000(b[on], a[on])
-                    png = f"relit_{case}_{geometry}_{method}_e{elev:g}_a{az:g}.png"
-                    _side_by_side(report_dir / png, a, b)
-                    row["relight"].append({"elevation": elev, "azimuth": az, "psnr": psnr(b[on], a[on]),
-                                           "de_mean": float(de.mean()), "de_p95": float(np.percentile(de, 95)),
-                                           "png": png})
+                row.update(relight_row(spec, variant, maps, session, work / case / geometry / "truth_maps",
+                                       samples, seed, report_dir, f"{case}_{geometry}_{method}", reference))
             except Exception as exc:
                 row["relight_error"] = f"{type(exc).__name__}: {exc}"
             row["relight_s"] = round(time.perf_counter() - t0, 2)
@@ -340,24 +401,32 @@ def write_report(report_dir, rows, gonio, args, elapsed):
           "σ and k: |median estimate over a material's pixels / truth − 1| for the worst material of the "
           "sheet (results.json also has the per-pixel median); height RMSE after removing the "
           "free constant. Relit: the true sheet (displaced mesh, true material) and the reconstruction "
-          "(plane built by `blender_addon.material.build_sheet`) rendered by Cycles under "
+          "built by `blender_addon.material.build_sheet` rendered by Cycles under "
           + ", ".join(f"elevation {e:g}° azimuth {a:g}°" for e, a in NOVEL_LIGHTS)
-          + "; the worst of the three is shown. Only the method `auto` picks is relit.", "",
+          + "; the worst of the three is shown. Only the method `auto` picks is relit. The reconstruction is "
+          "built twice: as the normal-mapped plane a user gets by default (no cast shadows, which the true "
+          "sheet's relief has) and displaced by its own height map (one face per pixel, normals in object "
+          "space), which casts them. The last column builds the *true* maps the same two ways: what the "
+          "comparison itself allows (the Principled material against the true Diffuse + Glossy, a plane "
+          "against a relief).", "",
           table(rows), "",
           "## Ground truth of the gloss (paper §6: passes from −40° to 40° in 5° steps, eq. 5)", "",
-          "| material | designed σ, k | measured σ, k (refined) | paper's line fit σ, k | effective albedo |",
-          "|---|---|---|---|---|"]
+          "| material | designed σ, k | measured σ, k (refined) | paper's line fit σ, k | effective albedo "
+          "| lobe at 45° / 50° (outside the fit): rendered ÷ eq. 1 |",
+          "|---|---|---|---|---|---|"]
     for g in gonio.values():
+        check = " / ".join(f"{c['ratio']:.3f}" for c in g.get("check", []) if c.get("ratio")) or "–"
         md.append(f"| {g['material']} | {g['sigma_design']:.3f}, {g['k_design']:.3f} | {g['sigma']:.4f}, {g['k']:.4f} | "
                   f"{g['sigma_linear']:.4f}, {g['k_linear']:.4f} | "
-                  + ", ".join(f"{v:.3f}" for v in g["albedo_effective"]) + " |")
+                  + ", ".join(f"{v:.3f}" for v in g["albedo_effective"]) + f" | {check} |")
     md += ["", "## Targets (issue 5)", ""] + check_targets(rows) + [""]
     md += ["## Plots", ""] + [f"![{p}]({p})" for p in plots] + ["", "## Relit side by side (truth | reconstruction | 4×|difference|)", ""]
     for r in rows:
-        for x in r.get("relight", []):
-            md.append(f"- {r['case']}, {r['geometry']}, {r['method']}, elevation {x['elevation']:g}° azimuth "
-                      f"{x['azimuth']:g}°: PSNR {x['psnr']:.1f} dB, ΔE00 {x['de_mean']:.2f} / {x['de_p95']:.2f} "
-                      f"![]({x['png']})")
+        for key, build in (("relight", "plane"), ("relight_displaced", "displaced")):
+            for x in r.get(key, []):
+                md.append(f"- {r['case']}, {r['geometry']}, {r['method']}, {build}, elevation {x['elevation']:g}° "
+                          f"azimuth {x['azimuth']:g}°: PSNR {x['psnr']:.1f} dB, ΔE00 {x['de_mean']:.2f} / "
+                          f"{x['de_p95']:.2f} ![]({x['png']})")
     atomic_write_text(report_dir / "index.md", "\n".join(md) + "\n")
     atomic_write_text(report_dir / "results.json", json.dumps({"rows": rows, "gonio": list(gonio.values()),
                                                                "targets": TARGETS, "elapsed_s": elapsed,
@@ -391,9 +460,14 @@ def check_targets(rows):
     for key in ("sigma_rel", "k_rel"):
         line(f"{'σ' if key == 'sigma_rel' else 'k'} relative error (worst material)",
              [(r[key], f"{r['case']} {r['geometry']} {r['method']}") for r in ok if key in r], TARGETS["gloss_rel"])
-    line("relit PSNR dB (every novel light)",
-         [(x["psnr"], f"{r['case']} {r['geometry']} e{x['elevation']:g} a{x['azimuth']:g}") for r in ok
-          for x in r.get("relight", [])], TARGETS["psnr"], higher=True)
+    for key, what in (("relight", "normal-mapped plane"), ("relight_displaced", "displaced by its height"),
+                      ("relight_truth_plane", "TRUE maps, plane: what the comparison allows"),
+                      ("relight_truth_displaced", "TRUE maps, displaced: what the comparison allows")):
+        if key.startswith("relight_truth") and not any(key in r for r in ok):
+            continue
+        line(f"relit PSNR dB (every novel light), {what}",
+             [(x["psnr"], f"{r['case']} {r['geometry']} e{x['elevation']:g} a{x['azimuth']:g}") for r in ok
+              for x in r.get(key, [])], TARGETS["psnr"], higher=True)
     return out
 
 
@@ -407,6 +481,8 @@ def parse_args(argv):
     p.add_argument("--cases", default=",".join(CASES), help="comma-separated sheet kinds")
     p.add_argument("--geometries", default=",".join(GEOMETRIES), help="comma-separated scanner geometries")
     p.add_argument("--no-relight", action="store_true", help="skip the Cycles relight comparison")
+    p.add_argument("--no-reference", action="store_true",
+                   help="relight only the reconstruction, not also the true maps through the same builder")
     p.add_argument("--margin", type=int, default=16,
                    help="rotate-and-rescan: pixels of the scanner lid's backing around the sheet, whose edges "
                         "registration needs (the other geometries: the sheet fills the frame)")
@@ -461,7 +537,8 @@ def main(argv=None):
     for case in args.cases:
         for geometry in args.geometries:
             rows += run_case(case, geometry, work, args.size, args.samples, args.bit_depth, args.seed, args.variant,
-                             gonio, not args.no_relight, report_dir, args.quiet, args.margin, args.rescan_shift)
+                             gonio, not args.no_relight, report_dir, args.quiet, args.margin, args.rescan_shift,
+                             not args.no_reference)
     elapsed = time.perf_counter() - t0
     mark_duplicates(rows)
     write_report(report_dir, rows, gonio, args, elapsed)

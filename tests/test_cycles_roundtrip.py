@@ -59,6 +59,11 @@ def test_goniometric_truth_of_the_glossy_beckmann_lobe():
     # a broad lobe departs from the closed form (tan α vs α, G): measured σ 0.357 for 0.30
     g = sim.goniometric_fit(sim.GlossMaterial("broad", 0.30, 0.05))
     assert 0.32 < g["sigma"] < 0.40
+    # and beyond the fitted range falls below eq. (1): measured 0.965 at the scanner lamps' 45°, 0.930
+    # at 50°. For a near-matte paper only ≈ 25 % of k shows beside the albedo (see validate.py's
+    # README section), so this 3.5 % lifts the estimated k by ≈ 12 %.
+    assert [c["angle_deg"] for c in g["check"]] == [45, 50]
+    assert 0.94 < g["check"][0]["ratio"] < 0.99 and g["check"][1]["ratio"] < g["check"][0]["ratio"]
 
 
 def test_round_trip_print_three_light(tmp_path):
@@ -74,15 +79,21 @@ def test_round_trip_print_three_light(tmp_path):
 
     validate = _validate()
     errors = validate.compare_maps(maps, session / "truth")
-    # measured: normal mean 0.84°, p95 1.78°; albedo ΔE2000 mean 1.00; height RMSE 0.030 mm
-    assert errors["normal_mean"] < 1.5
-    assert errors["normal_p95"] < 3.0
-    assert errors["albedo_de_mean"] < 1.6
-    assert errors["height_rmse_mm"] < 0.06
+    # measured: normal mean 0.36°, p95 0.83°; albedo ΔE2000 mean 0.40; height RMSE 0.0010 mm (with the
+    # matte paper's lobe kept out of its albedo; before: 0.84°, 1.78°, 1.00, 0.030 mm)
+    assert errors["normal_mean"] < 0.8
+    assert errors["normal_p95"] < 1.6
+    assert errors["albedo_de_mean"] < 0.8
+    assert errors["height_rmse_mm"] < 0.01
     ink = [m for m in errors["materials"] if m["sigma_true"] < 0.1][0]
-    # measured: glossy ink σ 0.0817 vs 0.0805 (1.4 %), k 0.297 vs 0.3005 (1.3 %)
+    # measured: glossy ink σ 0.0821 vs 0.0805 (2.0 %), k 0.2946 vs 0.3005 (2.0 %)
     assert ink["sigma_est_median"] == pytest.approx(ink["sigma_true"], rel=0.08)
     assert ink["k_est_median"] == pytest.approx(ink["k_true"], rel=0.08)
+    paper = [m for m in errors["materials"] if m["sigma_true"] > 0.3][0]
+    # measured: matte paper σ 0.382 vs 0.3575 (7.0 %), k 0.0531 vs 0.0502 (5.8 %); before, with a
+    # sheet-wide noise floor above the paper's whole residual, it came out matte-like: k 0.013 (−74 %)
+    assert paper["sigma_est_median"] == pytest.approx(paper["sigma_true"], rel=0.15)
+    assert paper["k_est_median"] == pytest.approx(paper["k_true"], rel=0.15)
 
     if (ROOT / "blender_addon" / "material.py").exists():
         before = _counts()
@@ -90,9 +101,32 @@ def test_round_trip_print_three_light(tmp_path):
         truth, rec = validate.relight_pair(spec, "glossy", maps, validate.NOVEL_LIGHTS, samples=8)
         assert _counts() == before
         for a, b in zip(truth, rec):
-            # measured: PSNR 33.7–35 dB, ΔE2000 mean 0.97 at worst
-            assert validate.psnr(b, a) > 31.0
-            assert validate.delta_e2000(b, a).mean() < 1.6
+            # measured: PSNR 35.0–38.8 dB, ΔE2000 mean 0.86 at worst (before: 33.7–35 dB, 0.97)
+            assert validate.psnr(b, a) > 33.0
+            assert validate.delta_e2000(b, a).mean() < 1.3
+
+
+def test_true_maps_displaced_cast_the_true_sheets_shadows(tmp_path):
+    """The relight comparison's own limit: the *true* maps of a creased sheet built by build_sheet.
+    A normal-mapped plane casts no shadows, so against the true relief it misses 30 dB; displaced by
+    the height map (one face per pixel, normals read in object space) it casts them."""
+    if not (ROOT / "blender_addon" / "material.py").exists():
+        pytest.skip("needs the add-on's material builder")
+    validate = _validate()
+    session = sim.render_session(tmp_path / "s", "crumple", "three-light", size=128, samples=8, seed=0)
+    truth_maps = validate.truth_map_set(session, tmp_path / "truth_maps")
+    spec = sim.make_sheet("crumple", 128, 300.0, seed=0)
+    before = _counts()
+    truth, built = validate.relight_sets(spec, "glossy", [("plane", truth_maps, False), ("displaced", truth_maps, True)],
+                                         validate.NOVEL_LIGHTS, samples=8)
+    assert _counts() == before
+    plane = [validate.psnr(b, a) for a, b in zip(truth, built["plane"])]
+    displaced = [validate.psnr(b, a) for a, b in zip(truth, built["displaced"])]
+    # measured: plane 28.0, 28.8, 31.3 dB; displaced 34.1, 35.9, 38.1 dB. A tangent-space normal map on
+    # the displaced surface tilts the normals twice (≈ 20 dB at 256 px); edge texels repeated from the
+    # far side (REPEAT) raise a wall at the border (≈ 21 dB).
+    assert min(displaced) > 32.5
+    assert all(d > p + 4.0 for d, p in zip(displaced, plane))
 
 
 def test_rotate_and_rescan_passes_are_turned_like_the_sheet(tmp_path):
