@@ -242,12 +242,12 @@ def build_parser():
     p.add_argument("--adaptation", help="chromatic adaptation to D65 (CAT02, Bradford, CAT16, ...); default none")
     p.set_defaults(func=cmd_relight)
 
-    from .colour_calibration import METHODS as COLOUR_METHODS
     p = sub.add_parser("characterise", help="fit a colour correction from a scan of a ColorChecker")
     p.add_argument("session", help="session folder holding the chart scan")
     p.add_argument("--corners", type=_corners, help="x1,y1,...,x4,y4: pixel centres of the corner patches (top left "
                    "'dark skin', top right, bottom right 'black', bottom left 'white'); default: found automatically")
-    p.add_argument("--method", default="root-polynomial", choices=list(COLOUR_METHODS))
+    p.add_argument("--method", default="root-polynomial",
+                   help="matrix, root-polynomial or root-polynomial-3 (colour_calibration.METHODS)")
     p.add_argument("--reference", default="BabelColor Average", help="chart reference data in colour-science")
     p.add_argument("--pass", dest="pass_index", type=int, help="index of the pass to measure (default: first diffuse)")
     p.add_argument("--out", help="correction file to write (default SESSION/colour_correction.json)")

@@ -1,16 +1,10 @@
 """Homogeneous regions of a sheet, found by segmenting the albedo's colour.
 
 The paper (§7) leaves sheets of non-uniform colour and material as future work: σ and k are
-fitted per homogeneous area. Regions here are clusters of the albedo in CIE L*a*b*
-(colour-science), so that one distance means one perceived colour difference (ΔE*ab).
+fitted per homogeneous area. Regions here are clusters of the albedo in CIE L*a*b*, so that one
+distance means one perceived colour difference (ΔE*ab).
 """
-import warnings
-
 import numpy as np
-
-with warnings.catch_warnings():   # colour-science warns that matplotlib (plotting only) is absent
-    warnings.simplefilter("ignore")
-    import colour
 from scipy.cluster.vq import kmeans2
 
 from .errors import GlossScanError
@@ -22,14 +16,22 @@ MAX_REGIONS = 255
 DEFAULT_TOLERANCE = 4.0
 
 
+#: linear sRGB / Rec. 709 (D65) to CIE XYZ (IEC 61966-2-1) and the D65 white, as colour-science's
+#: RGB_COLOURSPACES["sRGB"] has them. Written out because importing colour-science (which loads
+#: matplotlib when installed) took 1.1 s of every reconstruct; tests/test_maps.py compares with it.
+_RGB_TO_XYZ = np.array([[0.4124, 0.3576, 0.1805], [0.2126, 0.7152, 0.0722], [0.0193, 0.1192, 0.9505]])
+_WHITE_XYZ = np.array([0.9504559270516716, 1.0, 1.0890577507598784])
+
+
 def albedo_to_lab(albedo):
-    """Linear Rec.709 (D65) albedo (..., 3) or grey (..., 1) to CIE L*a*b*, float32."""
-    albedo = np.clip(np.asarray(albedo, dtype=np.float32), 0.0, None)
+    """Linear Rec.709 (D65) albedo (..., 3) or grey (..., 1) to CIE L*a*b* (CIE 15:2004), float32."""
+    albedo = np.clip(np.asarray(albedo, dtype=np.float64), 0.0, None)
     if albedo.shape[-1] == 1:
         albedo = np.repeat(albedo, 3, axis=-1)
-    with colour.utilities.suppress_warnings(colour_usage_warnings=True):
-        xyz = colour.RGB_to_XYZ(albedo, colour.RGB_COLOURSPACES["sRGB"], apply_cctf_decoding=False)
-        lab = colour.XYZ_to_Lab(xyz, colour.RGB_COLOURSPACES["sRGB"].whitepoint)
+    t = (albedo @ _RGB_TO_XYZ.T) / _WHITE_XYZ
+    eps, kappa = 216 / 24389, 24389 / 27
+    f = np.where(t > eps, np.cbrt(t), (kappa * t + 16) / 116)
+    lab = np.stack([116 * f[..., 1] - 16, 500 * (f[..., 0] - f[..., 1]), 200 * (f[..., 1] - f[..., 2])], axis=-1)
     return lab.astype(np.float32)
 
 

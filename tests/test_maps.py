@@ -71,3 +71,16 @@ def test_region_count_out_of_range_is_refused():
     for bad in (0, 256):
         with pytest.raises(GlossScanError, match="from 1 to 255"):
             segment_albedo(albedo, max_regions=bad)
+
+
+def test_albedo_to_lab_matches_colour_science():
+    """regions.albedo_to_lab writes the sRGB → L*a*b* conversion out; colour-science is the reference."""
+    import colour
+    from glossscan_core.regions import albedo_to_lab
+    rng = np.random.default_rng(0)
+    rgb = np.concatenate([rng.uniform(0, 1.2, (2000, 3)), rng.uniform(0, 0.01, (200, 3))])  # incl. the linear toe
+    cs = colour.RGB_COLOURSPACES["sRGB"]
+    expected = colour.XYZ_to_Lab(colour.RGB_to_XYZ(rgb, cs, apply_cctf_decoding=False), cs.whitepoint)
+    assert np.abs(albedo_to_lab(rgb) - expected).max() < 1e-3
+    grey = rng.uniform(0, 1, (50, 1))
+    assert np.abs(albedo_to_lab(grey) - albedo_to_lab(np.repeat(grey, 3, axis=1))).max() == 0
