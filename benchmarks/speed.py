@@ -3,14 +3,14 @@
 Default: an A4 sheet at 600 dpi (4960 × 7016 px) scanned in 4 passes (three point lights and
 the reflector, 16-bit TIFF). The session is simulated once into a cache folder, then
 reconstruct runs in a fresh process whose peak resident memory is read from the kernel.
-Prints a table of seconds and Mpx/s per stage.
+Runs it twice, without joint refinement (issue 2's stages) and with it (the default), and
+prints for each a table of seconds and Mpx/s per stage, the wall time and the peak memory.
 
     python benchmarks/speed.py [--width 4960 --height 7016] [--cache out/bench-a4]
 """
 import argparse
 import json
 import os
-import resource
 import subprocess
 import sys
 import tempfile
@@ -40,30 +40,36 @@ def main():
     if not (session / "session.json").exists():
         print(f"simulating {args.width}×{args.height} px session into {session} …", flush=True)
         print(f"  simulated in {simulate(session, args.width, args.height, args.dpi):.1f} s", flush=True)
-    with tempfile.TemporaryDirectory(dir=args.cache) as tmp:
-        out = Path(tmp) / "maps"
-        code = ("import sys; from glossscan_core.pipeline import reconstruct; "
-                f"reconstruct({str(session)!r}, {str(out)!r})")
-        t = time.perf_counter()
-        subprocess.run([sys.executable, "-W", "ignore", "-c", code], check=True, cwd=ROOT,
-                       env={**os.environ, "PYTHONPATH": str(ROOT)})
-        wall = time.perf_counter() - t
-        peak_gb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024**2
-        report = json.loads((out / "report.json").read_text())
     mpx = args.width * args.height / 1e6
-    print(f"\nreconstruct of {args.width}×{args.height} px ({mpx:.1f} Mpx), "
-          f"{len(report['clipped_pixels'])} passes, on {os.cpu_count()} cores\n")
-    print("| stage | seconds | Mpx/s |\n|---|---:|---:|")
-    for stage, seconds in report["timings_s"].items():
-        if stage != "total":
-            print(f"| {stage} | {seconds:.2f} | {mpx / max(seconds, 1e-9):.1f} |")
-    total = report["timings_s"]["total"]
-    core = total - report["timings_s"].get("joint_refinement", 0.0)
-    print(f"| **total without joint refinement** (issue 2's stages) | **{core:.2f}** | {mpx / core:.1f} |")
-    print(f"| **total (in process)** | **{total:.2f}** | {mpx / total:.1f} |")
-    print(f"| wall incl. start-up | {wall:.2f} | |")
-    print(f"\npeak resident memory: {peak_gb:.2f} GB")
+    for joint in (False, True):
+        report, wall, peak_gb = run(session, args.cache, joint)
+        title = ("issue 2's stages: albedo, normals, gloss fit, height, EXR writing (--no-joint-refinement)"
+                 if not joint else "the default, with joint refinement")
+        print(f"\nreconstruct of {args.width}×{args.height} px ({mpx:.1f} Mpx), "
+              f"{len(report['clipped_pixels'])} passes, on {os.cpu_count()} cores — {title}\n")
+        print("| stage | seconds | Mpx/s |\n|---|---:|---:|")
+        for stage, seconds in report["timings_s"].items():
+            if stage != "total" and (joint or stage != "joint_refinement"):
+                print(f"| {stage} | {seconds:.2f} | {mpx / max(seconds, 1e-9):.1f} |")
+        total = report["timings_s"]["total"]
+        print(f"| **total (in process)** | **{total:.2f}** | {mpx / total:.1f} |")
+        print(f"| **wall incl. start-up** | **{wall:.2f}** | |")
+        print(f"\npeak resident memory: {peak_gb:.2f} GB")
 
+
+def run(session, cache, joint):
+    """reconstruct in a fresh process: (report, wall seconds, peak resident GB of that process)."""
+    with tempfile.TemporaryDirectory(dir=cache) as tmp:
+        out = Path(tmp) / "maps"
+        code = ("import resource; from glossscan_core.pipeline import reconstruct; "
+                f"reconstruct({str(session)!r}, {str(out)!r}, joint_refinement={joint}); "
+                "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)")
+        t = time.perf_counter()
+        done = subprocess.run([sys.executable, "-W", "ignore", "-c", code], check=True, cwd=ROOT,
+                              env={**os.environ, "PYTHONPATH": str(ROOT)}, capture_output=True, text=True)
+        wall = time.perf_counter() - t
+        report = json.loads((out / "report.json").read_text())
+    return report, wall, int(done.stdout.split()[-1]) / 1024**2
 
 if __name__ == "__main__":
     main()

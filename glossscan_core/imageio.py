@@ -281,8 +281,8 @@ EXR_COMPRESSIONS = {"zip": OpenEXR.ZIP_COMPRESSION, "none": OpenEXR.NO_COMPRESSI
 
 
 def write_exr(path, array, channels: Sequence[str] | None = None,
-              attributes: Mapping[str, str] | None = None, compression: str = "zip") -> None:
-    """Write a float32 scan-line OpenEXR file atomically.
+              attributes: Mapping[str, str] | None = None, compression: str = "zip", half: bool = False) -> None:
+    """Write a float32 (or, with ``half``, float16) scan-line OpenEXR file atomically.
 
     Parameters
     ----------
@@ -292,8 +292,10 @@ def write_exr(path, array, channels: Sequence[str] | None = None,
     attributes : extra string attributes stored in the header (not the standard ones).
     compression : "zip" (lossless, default) or "none": measured on 6 Mpx scans, ZIP saves only
         ~7 % on noisy float32 maps (albedo, normal) at 10–20× the write time.
+    half : store 16-bit floats, for maps that need no more (labels up to 2048 exactly, values in
+        [0, 1] to 1/2048): half the bytes, and half the ZIP time.
     """
-    a = np.asarray(array, dtype=np.float32)
+    a = np.asarray(array, dtype=np.float16 if half else np.float32)
     if a.ndim == 2:
         a = a[..., None]
     if a.ndim != 3 or 0 in a.shape:

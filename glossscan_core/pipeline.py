@@ -663,19 +663,22 @@ def _write_outputs(out_dir, session, maps, height, sigma_map, k_map, gloss_conf,
     try:
         clock = time.perf_counter()
         attrs = {"glossscan:dpi": str(session.dpi), "glossscan:session": str(session.root)}
-        # (array, meaning, compression): float32 maps, noisy or smooth, shrink by only 2–7 % with
-        # ZIP at 5–10× the write time (measured on 8.7 Mpx maps), so only the labels are compressed.
-        exr = {"albedo.exr": (maps["albedo"], "linear diffuse reflectance ρ", "none"),
-               "normal.exr": (maps["normal"], "unit normal xyz in R,G,B, sheet frame = tangent space", "none"),
-               "height.exr": (height, "height above the sheet's base plane, mm", "none"),
-               "normal_confidence.exr": (maps["confidence"], "photometric-stereo confidence in [0, 1]", "none"),
-               "regions.exr": (labels.astype(np.float32), "region label by albedo colour", "zip")}
+        # (array, meaning, compression, half): float32 maps, noisy or smooth, shrink by only 2–7 %
+        # with ZIP at 5–10× the write time (measured on 8.7 Mpx maps), so only the labels are
+        # compressed; labels and confidences need no more than half floats (A4: regions.exr
+        # 1.3 s → 0.24 s to write)
+        exr = {"albedo.exr": (maps["albedo"], "linear diffuse reflectance ρ", "none", False),
+               "normal.exr": (maps["normal"], "unit normal xyz in R,G,B, sheet frame = tangent space", "none", False),
+               "height.exr": (height, "height above the sheet's base plane, mm", "none", False),
+               "normal_confidence.exr": (maps["confidence"], "photometric-stereo confidence in [0, 1]", "none", True),
+               "regions.exr": (labels, "region label by albedo colour", "zip", True)}
         if sigma_map is not None:
-            exr["roughness.exr"] = (sigma_map, "simplified Torrance–Sparrow σ, radians", "none")
-            exr["specular.exr"] = (k_map, "simplified Torrance–Sparrow k, pixel units", "none")
-            exr["gloss_confidence.exr"] = (gloss_conf, "confidence of the per-pixel σ, k in [0, 1]", "none")
-        for name, (array, meaning, compression) in exr.items():
-            write_exr(tmp / name, array, attributes={**attrs, "glossscan:meaning": meaning}, compression=compression)
+            exr["roughness.exr"] = (sigma_map, "simplified Torrance–Sparrow σ, radians", "none", False)
+            exr["specular.exr"] = (k_map, "simplified Torrance–Sparrow k, pixel units", "none", False)
+            exr["gloss_confidence.exr"] = (gloss_conf, "confidence of the per-pixel σ, k in [0, 1]", "none", True)
+        for name, (array, meaning, compression, half) in exr.items():
+            write_exr(tmp / name, array, attributes={**attrs, "glossscan:meaning": meaning}, compression=compression,
+                      half=half)
         timings["write_exr"] = time.perf_counter() - clock
         clock = time.perf_counter()
         preview = tmp / "preview"
