@@ -212,6 +212,33 @@ def fit_gloss(images, lights, valid, normal, sigma, k, max_pixels=3000, seed=0):
     return float(np.exp(fit.x[0])), float(fit.x[1]), float(2 * fit.cost / samples)
 
 
+def _normal_blocks(A, B, r):
+    """Gauss–Newton blocks of a block-arrow problem: per-pixel Jacobian A (P, m, 2), shared B (P, m, G),
+    residuals r (P, m) → (AᵀA (P, 2, 2), AᵀB (P, 2, G), BᵀB (G, G), Aᵀr (P, 2), Bᵀr (G,))."""
+    return (np.einsum("pmi,pmj->pij", A, A), np.einsum("pmi,pmj->pij", A, B), np.einsum("pmi,pmj->ij", B, B),
+            np.einsum("pmi,pm->pi", A, r), np.einsum("pmi,pm->i", B, r))
+
+
+def _schur_step(blocks, lam):
+    """Levenberg–Marquardt step (du (P, 2), dg (G,)) of :func:`_normal_blocks`, damping ``lam``
+    (Marquardt's diagonal scaling), solved exactly by the Schur complement on the shared parameters."""
+    AtA, AtB, BtB, Atr, Btr = blocks
+    damped = AtA + lam * (np.eye(2) * (np.einsum("pii->pi", AtA)[:, :, None] + 1e-12))
+    det = damped[:, 0, 0] * damped[:, 1, 1] - damped[:, 0, 1] * damped[:, 1, 0]
+    det = np.where(np.abs(det) > 1e-30, det, 1e-30)
+    inv = np.stack([np.stack([damped[:, 1, 1], -damped[:, 0, 1]], -1),
+                    np.stack([-damped[:, 1, 0], damped[:, 0, 0]], -1)], -2) / det[:, None, None]  # (P, 2, 2)
+    BtA_inv = np.einsum("pji,pjk->pik", AtB, inv)        # Bᵀ A (AᵀA + λ)⁻¹
+    S = BtB + lam * np.diag(np.diag(BtB) + 1e-12) - np.einsum("pik,pkj->ij", BtA_inv, AtB)
+    rhs = Btr - np.einsum("pik,pk->i", BtA_inv, Atr)
+    try:
+        dg = -np.linalg.solve(S, rhs)
+    except np.linalg.LinAlgError:   # a singular complement: the least-norm step
+        dg = -np.linalg.pinv(S) @ rhs
+    du = -np.einsum("pij,pj->pi", inv, Atr + np.einsum("pij,j->pi", AtB, dg))
+    return du, dg
+
+
 def fit_region_model(images, lights, valid, normal, sigma, k, max_iterations=40, tolerance=1e-5):
     """σ, k of a region and the normals of its sample pixels under the full model, jointly.
 
@@ -248,25 +275,9 @@ def fit_region_model(images, lights, valid, normal, sigma, k, max_iterations=40,
         a2 = (res(p, q + h, g) - r) / h
         b1 = (res(p, q, g + [h, 0]) - r) / h                     # ∂r/∂log σ
         b2 = (res(p, q, g + [0, h]) - r) / h                     # ∂r/∂k
-        A = np.stack([a1, a2], -1)                               # (P, m, 2)
-        B = np.stack([b1, b2], -1)
-        AtA = np.einsum("pmi,pmj->pij", A, A)
-        AtB = np.einsum("pmi,pmj->pij", A, B)
-        BtB = np.einsum("pmi,pmj->ij", B, B)
-        Atr = np.einsum("pmi,pm->pi", A, r)
-        Btr = np.einsum("pmi,pm->i", B, r)
+        blocks = _normal_blocks(np.stack([a1, a2], -1), np.stack([b1, b2], -1), r)
         while True:
-            damped = AtA + lam * (np.eye(2) * (np.einsum("pii->pi", AtA)[:, :, None] + 1e-12))
-            det = damped[:, 0, 0] * damped[:, 1, 1] - damped[:, 0, 1] * damped[:, 1, 0]
-            det = np.where(np.abs(det) > 1e-30, det, 1e-30)
-            inv = np.stack([np.stack([damped[:, 1, 1], -damped[:, 0, 1]], -1),
-                            np.stack([-damped[:, 1, 0], damped[:, 0, 0]], -1)], -2) / det[:, None, None]  # (P, 2, 2)
-            BtA_inv = np.einsum("pji,pjk->pik", AtB, inv)        # Bᵀ A (AᵀA+λ)⁻¹, (P, 2, 2)
-            S = BtB + lam * np.diag(np.diag(BtB) + 1e-12) - np.einsum("pik,pkj->ij", BtA_inv, AtB)
-            rhs = Btr - np.einsum("pik,pk->i", BtA_inv, Atr)
-            det_s = S[0, 0] * S[1, 1] - S[0, 1] * S[1, 0]
-            dg = -np.array([S[1, 1] * rhs[0] - S[0, 1] * rhs[1], S[0, 0] * rhs[1] - S[1, 0] * rhs[0]]) / (det_s or 1e-30)
-            du = -np.einsum("pij,pj->pi", inv, Atr + np.einsum("pij,j->pi", AtB, dg))
+            du, dg = _schur_step(blocks, lam)
             g_new = np.clip(g + dg, [np.log(0.01), 0.0], [np.log(3.0), 10.0])
             p_new, q_new = p + du[:, 0], q + du[:, 1]
             r_new = res(p_new, q_new, g_new)
@@ -413,21 +424,9 @@ def fit_in_plane_model(images, lights_in, half_in, z_in, valid, u, albedo_of, si
     for iterations in range(1, max_iterations + 1):
         A = np.stack([(res(u + [step, 0.0], g) - r) / step, (res(u + [0.0, step], g) - r) / step], -1)  # (P, m, 2)
         B = np.stack([(res(u, g + d) - r) / step for d in steps], -1)                                  # (P, m, G)
-        AtA = np.einsum("pmi,pmj->pij", A, A)
-        AtB = np.einsum("pmi,pmj->pij", A, B)
-        BtB = np.einsum("pmi,pmj->ij", B, B)
-        Atr = np.einsum("pmi,pm->pi", A, r)
-        Btr = np.einsum("pmi,pm->i", B, r)
+        blocks = _normal_blocks(A, B, r)
         while True:
-            damped = AtA + lam * (np.eye(2) * (np.einsum("pii->pi", AtA)[:, :, None] + 1e-12))
-            det = damped[:, 0, 0] * damped[:, 1, 1] - damped[:, 0, 1] * damped[:, 1, 0]
-            det = np.where(np.abs(det) > 1e-30, det, 1e-30)
-            inv = np.stack([np.stack([damped[:, 1, 1], -damped[:, 0, 1]], -1),
-                            np.stack([-damped[:, 1, 0], damped[:, 0, 0]], -1)], -2) / det[:, None, None]  # (P, 2, 2)
-            BtA_inv = np.einsum("pji,pjk->pik", AtB, inv)
-            S = BtB + lam * np.diag(np.diag(BtB) + 1e-12) - np.einsum("pik,pkj->ij", BtA_inv, AtB)
-            dg = -np.linalg.solve(S, Btr - np.einsum("pik,pk->i", BtA_inv, Atr))
-            du = -np.einsum("pij,pj->pi", inv, Atr + np.einsum("pij,j->pi", AtB, dg))
+            du, dg = _schur_step(blocks, lam)
             g_new = np.clip(g + dg, lo, hi)
             u_new = _project_in_plane(u + du, max_norm)
             r_new = res(u_new, g_new)
