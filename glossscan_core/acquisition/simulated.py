@@ -35,6 +35,7 @@ from typing import Callable
 
 import numpy as np
 
+from ..errors import ScanPlanError
 from ..reflectance import render
 from ..registration import Affine, rotate_direction
 from ..synthetic import SHEET_KINDS, SheetMaps, on_platen, place, quantise, simulate_scan, synthetic_sheet
@@ -67,14 +68,17 @@ class SimulatedBackend(Backend):
                  renderer: Renderer | None = None, margin_px: int = 0, placement_px: float = 0.0,
                  scale_error: float = 0.0, angle_deg: float = 0.0):
         if kind not in SHEET_KINDS:
-            raise ValueError(f"unknown sheet kind {kind!r}; choose one of {', '.join(SHEET_KINDS)}")
+            raise ScanPlanError(f"unknown sheet kind {kind!r}; choose one of {', '.join(SHEET_KINDS)}")
         self.kind, self.size_px, self.seed = kind, (int(size_px[0]), int(size_px[1])), int(seed)
         self.sigma, self.k, self.exposure = float(sigma), float(k), float(exposure)
         self.seconds_per_pass, self.renderer = float(seconds_per_pass), renderer
         self.margin_px, self.placement_px = int(margin_px), float(placement_px)
         self.scale_error, self.angle_deg = float(scale_error), float(angle_deg)
         if self.margin_px < 0 or self.placement_px < 0 or not 0 <= self.scale_error < 0.1 or abs(self.angle_deg) > 5:
-            raise ValueError("margin_px and placement_px must be ≥ 0, scale_error in [0, 0.1), |angle_deg| ≤ 5")
+            raise ScanPlanError(f"simulated scanner: margin {margin_px} px, placement error {placement_px} px, scale "
+                                f"error {scale_error}, angle {angle_deg}°: give a margin and placement error ≥ 0, "
+                                "a scale error in [0, 0.1) and an angle within ±5°")
+        self._check_margin(self.size_px)
         self._maps: dict = {}
 
     def config(self) -> dict:
@@ -99,8 +103,7 @@ class SimulatedBackend(Backend):
         key = (size, float(dpi), target)
         if key not in self._maps:
             m = self.margin_px
-            if min(size) <= 2 * m + 8:
-                raise ValueError(f"a {size[1]} × {size[0]} px scan leaves no sheet inside a {m} px platen margin")
+            self._check_margin(size)
             maps = synthetic_sheet(self.kind, (size[0] - 2 * m, size[1] - 2 * m), dpi, self.sigma, self.k, self.seed)
             maps = on_platen(maps, m) if m else maps
             if target != "sheet":  # a matte white reference, or nothing at all for a dark frame
@@ -159,6 +162,11 @@ class SimulatedBackend(Backend):
         if placement is not None:
             meta["placement"] = placement.as_dict()
         return ScanResult(out, float(settings.dpi), meta)
+
+    def _check_margin(self, size) -> None:
+        if min(size) <= 2 * self.margin_px + 8:
+            raise ScanPlanError(f"a {size[1]} × {size[0]} px scan leaves no sheet inside a {self.margin_px} px "
+                                "platen margin; scan a larger area or give a smaller margin")
 
     def _placement(self, seed: int) -> Affine | None:
         """Where this pass's sheet lies (sheet pixels → scan pixels, before any turn), or None."""
