@@ -665,8 +665,8 @@ def _write_outputs(out_dir, session, maps, height, sigma_map, k_map, gloss_conf,
         attrs = {"glossscan:dpi": str(session.dpi), "glossscan:session": str(session.root)}
         # (array, meaning, compression, half): float32 maps, noisy or smooth, shrink by only 2–7 %
         # with ZIP at 5–10× the write time (measured on 8.7 Mpx maps), so only the labels are
-        # compressed; labels and confidences need no more than half floats (A4: regions.exr
-        # 1.3 s → 0.24 s to write)
+        # compressed; labels and confidences need no more than half floats (an A4 label map of two
+        # regions writes in 0.24 s instead of 0.45 s, one that changes every pixel 0.75 s instead of 1.1 s)
         exr = {"albedo.exr": (maps["albedo"], "linear diffuse reflectance ρ", "none", False),
                "normal.exr": (maps["normal"], "unit normal xyz in R,G,B, sheet frame = tangent space", "none", False),
                "height.exr": (height, "height above the sheet's base plane, mm", "none", False),
