@@ -18,6 +18,7 @@ normal is encoded 0.5·n + 0.5 (DESIGN.md §3), written as float EXR into ``MAPS
 that Blender's own glTF exporter finds plain image → socket links.
 """
 import json
+import math
 from pathlib import Path
 
 import bpy
@@ -170,7 +171,12 @@ def _build_nodes(material, images, displacement):
     return bsdf
 
 
-def build_sheet(maps_dir, *, scene=None, name=None, pack_images=False, displacement=False, subdivision_levels=6):
+#: most Simple-subdivision levels of a displaced sheet: 4^10 ≈ 1 M faces (an A4 scan at 600 dpi
+#: would need 13 for one face per pixel; Blender then holds ~70 M faces)
+MAX_SUBDIVISION_LEVELS = 10
+
+
+def build_sheet(maps_dir, *, scene=None, name=None, pack_images=False, displacement=False, subdivision_levels=None):
     """A plane of the sheet's true size carrying its GlossScan material; returns the object.
 
     ``maps_dir``: a ``glossscan reconstruct`` output folder (report.json with size_px and dpi,
@@ -180,8 +186,9 @@ def build_sheet(maps_dir, *, scene=None, name=None, pack_images=False, displacem
     rebuilds the same object, mesh, material and images in place (nothing duplicated).
     ``pack_images`` packs the EXRs into the .blend; ``displacement`` adds the height map
     through a Displacement node (Cycles displacement and bump) and a Simple subdivision of
-    ``subdivision_levels`` (2^levels faces a side; one face per pixel needs log2 of the pixels),
-    and reads the normal map in object space (the plane's frame is the sheet frame).
+    ``subdivision_levels`` (2^levels faces a side; default: one face per pixel, ⌈log2⌉ of the
+    longer side, at most MAX_SUBDIVISION_LEVELS), and reads the normal map in object space (the
+    plane's frame is the sheet frame).
     """
     maps_dir = Path(maps_dir).resolve()
     scene = scene or bpy.context.scene
@@ -217,6 +224,8 @@ def build_sheet(maps_dir, *, scene=None, name=None, pack_images=False, displacem
     if displacement and "height" in images:
         mod = obj.modifiers.new("GlossScan displacement", "SUBSURF")
         mod.subdivision_type = "SIMPLE"
+        if subdivision_levels is None:
+            subdivision_levels = min(MAX_SUBDIVISION_LEVELS, math.ceil(math.log2(max(width_px, height_px, 2))))
         mod.levels = mod.render_levels = int(subdivision_levels)
     obj[PROP_MAPS] = material[PROP_MAPS] = str(maps_dir)
     obj["glossscan_size_mm"] = [width_m * 1000.0, height_m * 1000.0]

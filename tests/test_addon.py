@@ -8,6 +8,7 @@ build material → relight → glTF export → disable/enable through the instal
 writes what it measured to JSON; the tests below assert on that.
 """
 import json
+import math
 import os
 import shutil
 import subprocess
@@ -265,7 +266,9 @@ def blender_side(ships, zip_path, work, result_path):
     res["packed"] = {"packed": sorted(n.name for n in pm.node_tree.nodes
                                       if n.type == "TEX_IMAGE" and n.image.packed_file is not None),
                      "displacement_method": pm.displacement_method,
-                     "links": _graph(pm)["links"], "modifiers": [m.type for m in packed.modifiers]}
+                     "links": _graph(pm)["links"], "modifiers": [m.type for m in packed.modifiers],
+                     "levels": [m.levels for m in packed.modifiers],
+                     "normal_space": [n.space for n in pm.node_tree.nodes if n.type == "NORMAL_MAP"]}
     props.pack_images, props.displacement = False, False
 
     rr = res["reregister"] = {}
@@ -451,7 +454,6 @@ def test_relight_panel_rebakes_the_base_colour_for_an_illuminant(blender):
 
 
 def test_moving_the_light_turns_the_sun(blender):
-    import math
     e, a = math.radians(30.0), 0.0
     assert blender["e2e"]["sun_after_move"] == pytest.approx([math.cos(e) * math.cos(a), math.cos(e) * math.sin(a),
                                                               math.sin(e)], abs=1e-5)
@@ -461,6 +463,8 @@ def test_packed_images_and_displacement(blender):
     p = blender["packed"]
     assert p["packed"] == ["base_color", "height", "normal", "roughness", "specular"]
     assert p["displacement_method"] == "BOTH" and p["modifiers"] == ["SUBSURF"]
+    assert p["levels"] == [math.ceil(math.log2(SIZE))]   # one face per pixel
+    assert p["normal_space"] == ["OBJECT"]               # on a displaced surface the sheet frame is the object's
     links = {tuple(link) for link in p["links"]}
     assert ("height", "Color", "Displacement", "Height") in links
     assert ("Displacement", "Displacement", "Material Output", "Displacement") in links
