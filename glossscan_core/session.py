@@ -514,7 +514,11 @@ class PassReader:
     def _read(self, rows: slice) -> tuple[np.ndarray, np.ndarray]:
         clipped = self._clipped(self._raw, self._raw_level, rows)
         if self._white is None and self._dark is None:   # v = raw / intensity in one pass
-            values = self._linear(self._raw, rows, 1.0 / self.pass_.light.intensity).astype(np.float32, copy=False)
+            scale = 1.0 / self.pass_.light.intensity
+            if self._raw.max_code is None:   # a float file: always a new array, never a view of the file's
+                values = np.multiply(self._raw.array[rows], np.float32(scale), dtype=np.float32)
+            else:
+                values = self._linear(self._raw, rows, scale)
             return values, np.zeros(values.shape[:2], dtype=bool) if clipped is None else clipped
         raw = self._linear(self._raw, rows)
         if clipped is None:
