@@ -244,24 +244,47 @@ def _fsync_dir(folder: Path) -> None:
                 os.close(fd)
 
 
+def _fsync_file(path) -> None:
+    fd = os.open(path, os.O_RDWR | getattr(os, "O_BINARY", 0))
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def sync_tree(folder) -> None:
+    """fsync every file below ``folder`` (two at a time) and then the folders themselves.
+
+    For outputs written into a temporary folder with ``durable=False`` and published by renaming
+    the folder: the kernel writes the files back while the next ones are computed, and one sync
+    at the end makes them durable before the rename (measured: the A4 maps' fsyncs, one after
+    each file, took ≈ 1.6 s of waiting)."""
+    from concurrent.futures import ThreadPoolExecutor
+    folder = Path(folder)
+    files = [p for p in folder.rglob("*") if p.is_file()]
+    with ThreadPoolExecutor(2) as pool:
+        list(pool.map(_fsync_file, files))
+    for d in sorted({p.parent for p in files} | {folder}, key=lambda d: -len(d.parts)):
+        _fsync_dir(d)
+
+
 @contextlib.contextmanager
-def _atomic_target(path, suffix: str = ".tmp") -> Iterator[Path]:
-    """Yield a temporary path beside ``path``; once the body has written it, fsync and rename it."""
+def _atomic_target(path, suffix: str = ".tmp", durable: bool = True) -> Iterator[Path]:
+    """Yield a temporary path beside ``path``; once the body has written it, fsync (unless not
+    ``durable``: the caller syncs, see :func:`sync_tree`) and rename it."""
     path = Path(path)
     tmp = path.with_name(f".{path.name}.{os.getpid()}-{secrets.token_hex(4)}{suffix}")
     try:
         yield tmp
-        fd = os.open(tmp, os.O_RDWR | getattr(os, "O_BINARY", 0))
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
+        if durable:
+            _fsync_file(tmp)
         os.replace(tmp, path)
     except BaseException:
         with contextlib.suppress(OSError):
             tmp.unlink()
         raise
-    _fsync_dir(path.parent)
+    if durable:
+        _fsync_dir(path.parent)
 
 
 def atomic_write_bytes(path, data: bytes) -> None:
@@ -281,7 +304,8 @@ EXR_COMPRESSIONS = {"zip": OpenEXR.ZIP_COMPRESSION, "none": OpenEXR.NO_COMPRESSI
 
 
 def write_exr(path, array, channels: Sequence[str] | None = None,
-              attributes: Mapping[str, str] | None = None, compression: str = "zip", half: bool = False) -> None:
+              attributes: Mapping[str, str] | None = None, compression: str = "zip", half: bool = False,
+              durable: bool = True) -> None:
     """Write a float32 (or, with ``half``, float16) scan-line OpenEXR file atomically.
 
     Parameters
@@ -294,6 +318,7 @@ def write_exr(path, array, channels: Sequence[str] | None = None,
         ~7 % on noisy float32 maps (albedo, normal) at 10–20× the write time.
     half : store 16-bit floats, for maps that need no more (labels up to 2048 exactly, values in
         [0, 1] to 1/2048): half the bytes, and half the ZIP time.
+    durable : fsync before the rename; False leaves it to the caller (:func:`sync_tree`).
     """
     a = np.asarray(array, dtype=np.float16 if half else np.float32)
     if a.ndim == 2:
@@ -324,7 +349,7 @@ def write_exr(path, array, channels: Sequence[str] | None = None,
         pixels = {"".join(channels): np.ascontiguousarray(a)}
     else:
         pixels = {n: np.ascontiguousarray(a[..., i]) for i, n in enumerate(channels)}
-    with _atomic_target(path, ".tmp.exr") as tmp:
+    with _atomic_target(path, ".tmp.exr", durable) as tmp:
         OpenEXR.File(header, pixels, num_threads=_threads()).write(str(tmp))
 
 

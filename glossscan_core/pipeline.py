@@ -20,7 +20,7 @@ from .errors import AlbedoVariesError, GlossScanError, OutputExistsError, TooFew
 from .geometry import angular_error_deg
 from .gloss import fit_region, local_maps
 from .height import height_from_normals
-from .imageio import atomic_write_text, write_exr, write_png16
+from .imageio import atomic_write_text, sync_tree, write_exr, write_png16
 from .parallel import map_chunks
 from .photometric_stereo import (BAND_PIXELS as PS_BAND_PIXELS, COPLANAR_TOLERANCE, least_squares,
                                  light_conditioning, robust)
@@ -676,9 +676,9 @@ def _write_outputs(out_dir, session, maps, height, sigma_map, k_map, gloss_conf,
             exr["roughness.exr"] = (sigma_map, "simplified Torrance–Sparrow σ, radians", "none", False)
             exr["specular.exr"] = (k_map, "simplified Torrance–Sparrow k, pixel units", "none", False)
             exr["gloss_confidence.exr"] = (gloss_conf, "confidence of the per-pixel σ, k in [0, 1]", "none", True)
-        for name, (array, meaning, compression, half) in exr.items():
+        for name, (array, meaning, compression, half) in exr.items():   # synced all at once below
             write_exr(tmp / name, array, attributes={**attrs, "glossscan:meaning": meaning}, compression=compression,
-                      half=half)
+                      half=half, durable=False)
         timings["write_exr"] = time.perf_counter() - clock
         clock = time.perf_counter()
         preview = tmp / "preview"
@@ -690,6 +690,9 @@ def _write_outputs(out_dir, session, maps, height, sigma_map, k_map, gloss_conf,
             write_png16(preview / "roughness.png", np.clip(_preview(sigma_map), 0, 1))
             write_png16(preview / "specular.png", _normalised(_preview(k_map)))
         timings["write_previews"] = time.perf_counter() - clock
+        clock = time.perf_counter()
+        sync_tree(tmp)   # every map durable before the folder is published by the rename
+        timings["sync"] = time.perf_counter() - clock
         timings["total"] = time.perf_counter() - t_start
         report["timings_s"] = {key: round(v, 3) for key, v in timings.items()}
         report["files"] = sorted(str(p.relative_to(tmp)) for p in tmp.rglob("*") if p.is_file()) + ["report.json"]
