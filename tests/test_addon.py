@@ -10,7 +10,6 @@ writes what it measured to JSON; the tests below assert on that.
 import json
 import math
 import os
-import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -294,8 +293,8 @@ if __name__ == "__main__":
 
 import pytest  # noqa: E402
 
-pytestmark = pytest.mark.skipif(sys.platform != "linux" or not (SITE / "bpy").is_dir(),
-                                reason="needs the bpy module on linux-x64")
+# the extension under test is the linux-x64 zip; bpy, SANE and the rest come from `make setup`
+pytestmark = pytest.mark.skipif(sys.platform != "linux", reason="the tested extension zip is linux-x64")
 
 
 @pytest.fixture(scope="module")
@@ -397,8 +396,6 @@ def test_reconstruct_worker_cancels_and_failures_are_reported(blender):
     assert wrong["result"] == ["CANCELLED"] and "report.json" in wrong["error"], wrong
 
 
-@pytest.mark.skipif(not (ROOT / "glossscan_core" / "acquisition" / "sane-config").is_dir()
-                    or not shutil.which("scanimage"), reason="needs sane-utils and the SANE test config")
 def test_sane_backend_is_wired_and_its_refusal_reported(blender):
     sane = blender["e2e"]["sane"]
     assert sane["result"] == ["CANCELLED"]

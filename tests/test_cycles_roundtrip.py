@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-bpy = pytest.importorskip("bpy")
+import bpy  # noqa: E402,F401  (make setup installs it: a missing bpy is a failure, not a skip)
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "render_scripts"))
@@ -110,8 +110,6 @@ def test_true_maps_displaced_cast_the_true_sheets_shadows(tmp_path):
     """The relight comparison's own limit: the *true* maps of a creased sheet built by build_sheet.
     A normal-mapped plane casts no shadows, so against the true relief it misses 30 dB; displaced by
     the height map (one face per pixel, normals read in object space) it casts them."""
-    if not (ROOT / "blender_addon" / "material.py").exists():
-        pytest.skip("needs the add-on's material builder")
     validate = _validate()
     session = sim.render_session(tmp_path / "s", "crumple", "three-light", size=128, samples=8, seed=0)
     truth_maps = validate.truth_map_set(session, tmp_path / "truth_maps")

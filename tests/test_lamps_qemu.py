@@ -2,7 +2,6 @@
 dummy_hcd + libcomposite + usb_f_fs; the firmware model serves FunctionFS (lamp_ffs.py) and the
 host code talks to it through pyusb's libusb 1.0 backend (tests/qemu/). One boot ≈ 65 s here
 (measured 64 s: 17 s of it importing glossscan_core under TCG for the session part)."""
-import shutil
 import sys
 from pathlib import Path
 
@@ -11,9 +10,7 @@ import pytest
 sys.path.insert(0, str(Path(__file__).parent / "qemu"))
 import vm  # noqa: E402
 
-pytestmark = [pytest.mark.slow, pytest.mark.skipif(
-    shutil.which("qemu-system-x86_64") is None or shutil.which("busybox") is None,
-    reason="qemu-system-x86 and busybox-static are not installed: run `make setup`")]
+pytestmark = pytest.mark.slow   # qemu-system-x86 and busybox-static come from `make setup`
 
 
 def test_lamp_controller_over_a_real_linux_usb_stack():

@@ -54,8 +54,6 @@ def test_base_color_undoes_the_specular_dimming():
     assert np.allclose(mf.base_color_from_albedo(albedo, 0.0), albedo)
 
 
-@pytest.mark.skipif(not (Path(sys.prefix) / "lib" / "python3.11" / "site-packages" / "bpy").is_dir(),
-                    reason="needs the bpy module")
 def test_stored_constants_match_a_fresh_cycles_fit(tmp_path):
     """Re-fit on a small grid in Cycles (≈ 5 s): the stored constants must still describe Cycles."""
     out = tmp_path / "fit.json"

@@ -4,8 +4,6 @@ SANE_CONFIG_DIR is the repository's glossscan_core/acquisition/sane-config, whos
 only `test`, so no real scanner on the machine is touched.
 """
 
-import importlib.util
-import shutil
 import threading
 import time
 
@@ -18,11 +16,7 @@ from glossscan_core.acquisition.sane import TEST_CONFIG_DIR, SaneBackend, parse_
 from glossscan_core.errors import ScanCancelledError, ScannerError, ScanPlanError
 from glossscan_core.session import load_session
 
-pytestmark = pytest.mark.skipif(shutil.which("scanimage") is None,
-                                reason="sane-utils is not installed: run `make setup`")
-
-ENGINES = ["scanimage", pytest.param("python-sane", marks=pytest.mark.skipif(
-    importlib.util.find_spec("sane") is None, reason="python-sane is not installed: run `make setup`"))]
+ENGINES = ["scanimage", "python-sane"]   # sane-utils and python-sane come from `make setup`
 LIGHT = Light("scanner lamp", (0.0, -0.70710678, 0.70710678))
 
 
@@ -120,7 +114,6 @@ def test_cancel_mid_scan_stops_scanimage():
     assert seen and 0 < seen[-1][0] < seen[-1][1] == 196  # stopped before the last of 196 lines
 
 
-@pytest.mark.skipif(importlib.util.find_spec("sane") is None, reason="python-sane is not installed: run `make setup`")
 def test_cancel_mid_scan_stops_python_sane():
     """The same slow scan through python-sane: a watcher thread calls sane_cancel, the blocked read
     returns CANCELLED, and the scan ends long before the ≈ 0.8 s it takes whole."""

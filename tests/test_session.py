@@ -477,7 +477,7 @@ def test_srgb_transfer(tmp_path, kind, tol):
 
 
 def test_srgb_matches_colour_science():
-    colour = pytest.importorskip("colour")
+    import colour
     from glossscan_core.session import _lut
     for max_code in (255, 65535):
         codes = np.arange(max_code + 1) / max_code
