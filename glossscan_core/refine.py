@@ -149,9 +149,14 @@ def _levenberg_marquardt(images, lights, valid, normal, sigma, k, max_iterations
 
 #: σ (rad) and k (pixel units) tried by :func:`search_gloss`; k = 0 is the matte candidate.
 SEARCH_SIGMA = (0.08, 0.15, 0.3, 0.6)
-SEARCH_K = (0.1, 0.3, 0.8)
+SEARCH_K = (0.03, 0.1, 0.3, 0.8)
 #: a lobe must lower the cost by this fraction against k = 0, or the region counts as matte
 MATTE_GAIN = 0.05
+#: a sample pixel's cost counts at most this many times the matte candidate's median pixel cost:
+#: misregistered ink and sheet edges must not outvote the bulk (measured on Cycles print
+#: rotate-and-rescan: 1 % of the paper's pixels held 36 % of the plain cost and hid a true
+#: lobe that halves the median cost, so k came out 0.012 against 0.05)
+SEARCH_OUTLIER_FACTOR = 10.0
 
 
 def search_gloss(images, lights, valid, normal, candidates=(), max_pixels=600, seed=0):
@@ -162,8 +167,9 @@ def search_gloss(images, lights, valid, normal, candidates=(), max_pixels=600, s
     can come out negative or matte (measured: σ 0.2, k 0.3 on overlapping bumps fitted as matte).
     Here each (σ, k) of SEARCH_SIGMA × SEARCH_K, plus k = 0 and ``candidates``, is scored by the
     cost left after refining the normals and albedo of a random subsample of ``max_pixels`` pixels
-    (:func:`_levenberg_marquardt`, one start); the best pair starts :func:`fit_region_model`. A
-    region where no lobe lowers the cost by MATTE_GAIN is matte: (0.3, 0.0, cost).
+    (:func:`_levenberg_marquardt`, one start), each pixel's cost capped at SEARCH_OUTLIER_FACTOR
+    times the matte candidate's median; the best pair starts :func:`fit_region_model`. A region
+    where no lobe lowers the cost by MATTE_GAIN is matte: (0.3, 0.0, cost).
     images (N, P, C), valid (N, P), normal (P, 3) as in :func:`refine_pixels`.
     """
     p = normal.shape[0]
@@ -171,12 +177,14 @@ def search_gloss(images, lights, valid, normal, candidates=(), max_pixels=600, s
     im, va, no = images[:, pick], valid[:, pick], normal[pick]
     samples = max(int(va.sum()) * images.shape[2], 1)
     pairs = [(0.3, 0.0)] + [(s, kk) for s in SEARCH_SIGMA for kk in SEARCH_K] + [tuple(c) for c in candidates]
-    best, matte_cost = None, None
+    best, matte_cost, cap = None, None, None
     for s, kk in pairs:
         sig = np.full(pick.size, s, np.float32)
         kv = np.full(pick.size, kk, np.float32)
         res = _levenberg_marquardt(im, lights, va, no, sig, kv, max_iterations=8, tolerance_deg=0.01)
-        cost = float(res.pixel_cost.sum() / samples)
+        if cap is None:     # the matte candidate comes first and sets the outlier cap
+            cap = SEARCH_OUTLIER_FACTOR * float(np.median(res.pixel_cost))
+        cost = float(np.minimum(res.pixel_cost, cap).sum() / samples)
         matte_cost = cost if kk == 0 else matte_cost
         if best is None or cost < best[2]:
             best = (s, kk, cost)
@@ -250,15 +258,43 @@ def fit_region_model(images, lights, valid, normal, sigma, k, max_iterations=40,
     and from photometric-stereo normals the first σ, k step can fall into the lobe-free k = 0);
     together they converge in a few iterations. The normals start refined under (σ, k). Stops when
     the relative cost decrease falls below ``tolerance``.
-    Returns (σ, k, history: [start, result]; the result holds "iterations" and "per_iteration", the
-    σ, k, mean normal change (°) and relative cost decrease of every accepted step).
+
+    Pixels the model cannot explain (a misregistered edge, a cast shadow) would steer σ, k: a pixel
+    whose cost under the start exceeds SEARCH_OUTLIER_FACTOR × the median is left out, and since a
+    poor start misjudges that, the fit is run once more from its result with the outliers chosen
+    again (measured on Cycles gold rotate-and-rescan, gonio σ 0.238, k 0.452: one round gave 0.213,
+    0.420 at 2.6 × the trimmed cost of a fit started from the truth, which ends at 0.244, 0.495;
+    two rounds end there too).
+    Returns (σ, k, history: [start, result]; the result holds "iterations" (both rounds),
+    "inliers" and "per_iteration", the σ, k, mean normal change (°) and relative cost decrease of
+    every accepted step).
     """
     P = normal.shape[0]
     ones = np.ones(P, np.float32)
-    start = _levenberg_marquardt(images, lights, valid, normal, sigma * ones, k * ones, 20, 0.005)
-    history = [{"sigma": round(float(sigma), 5), "k": round(float(k), 5),
-                "mean_change_deg": round(float(angular_error_deg(start.normal, normal).mean()), 4)}]
-    p, q = (g.astype(np.float64) for g in gradients_from_normals(start.normal, min_nz=0.2))
+    history, trace, iterations = [], [], 0
+    for _ in range(2):
+        start = _levenberg_marquardt(images, lights, valid, normal, sigma * ones, k * ones, 20, 0.005)
+        if not history:
+            history.append({"sigma": round(float(sigma), 5), "k": round(float(k), 5),
+                            "mean_change_deg": round(float(angular_error_deg(start.normal, normal).mean()), 4)})
+        inlier = start.pixel_cost <= SEARCH_OUTLIER_FACTOR * np.median(start.pixel_cost)
+        sigma, k, p, q, steps = _fit_region_once(images[:, inlier], lights, valid[:, inlier], start.normal[inlier],
+                                                 sigma, k, max_iterations - iterations, tolerance)
+        iterations += len(steps)
+        trace += steps
+        if iterations >= max_iterations:
+            break
+    moved = angular_error_deg(normals_from_gradients(p, q), start.normal[inlier])
+    history.append({"sigma": round(sigma, 5), "k": round(k, 5), "mean_change_deg": round(float(moved.mean()), 4),
+                    "iterations": iterations, "inliers": int(inlier.sum()), "per_iteration": trace})
+    return sigma, k, history
+
+
+def _fit_region_once(images, lights, valid, normal, sigma, k, max_iterations, tolerance):
+    """One Levenberg–Marquardt of :func:`fit_region_model` from (σ, k) and the normals (P, 3):
+    (σ, k, p, q, accepted steps)."""
+    ones = np.ones(normal.shape[0], np.float32)
+    p, q = (g.astype(np.float64) for g in gradients_from_normals(normal, min_nz=0.2))
     g = np.array([np.log(max(sigma, 0.011)), max(k, 1e-4)])
 
     def res(p, q, g):
@@ -268,9 +304,8 @@ def fit_region_model(images, lights, valid, normal, sigma, k, max_iterations=40,
     cost = float((r * r).sum())
     lam = 1e-3
     h = 1e-4
-    iterations = 0
     trace = []
-    for iterations in range(1, max_iterations + 1):
+    for _ in range(max_iterations):
         a1 = (res(p + h, q, g) - r) / h                          # (P, m) ∂r/∂p
         a2 = (res(p, q + h, g) - r) / h
         b1 = (res(p, q, g + [h, 0]) - r) / h                     # ∂r/∂log σ
@@ -296,11 +331,7 @@ def fit_region_model(images, lights, valid, normal, sigma, k, max_iterations=40,
         lam = max(lam * 0.3, 1e-9)
         if decrease < tolerance:
             break
-    sigma, k = float(np.exp(g[0])), float(g[1])
-    moved = angular_error_deg(normals_from_gradients(p, q), start.normal)
-    history.append({"sigma": round(sigma, 5), "k": round(k, 5), "mean_change_deg": round(float(moved.mean()), 4),
-                    "iterations": iterations, "per_iteration": trace})
-    return sigma, k, history
+    return float(np.exp(g[0])), float(g[1]), p, q, trace
 
 
 # --------------------------------------------------------------------------- lights in one plane

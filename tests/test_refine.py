@@ -100,3 +100,29 @@ def test_in_plane_model_recovers_gloss_albedo_and_normals():
     u_px, cost = refine_in_plane(images, l_in, h_in, z_in, valid, u0, rho, 0.25, 0.4)
     assert np.abs(u_px - u_true).max() < 1e-3                          # measured 1.1e-5 (start: 0.078)
     assert np.all(np.linalg.norm(u_px, axis=-1) <= 1.0 + 1e-9)
+
+
+@pytest.mark.parametrize("factor", [np.inf, None])
+def test_region_gloss_is_not_steered_by_outlier_pixels(factor, monkeypatch):
+    """Near-matte paper (σ 0.35, k 0.05) with 2 % of its pixels off the model (a misregistered edge):
+    the region search and fit cap/trim those pixels; with the cap off (factor ∞) the lobe is lost."""
+    from glossscan_core import refine
+    if factor is not None:
+        monkeypatch.setattr(refine, "SEARCH_OUTLIER_FACTOR", factor)
+    sheet = synthetic_sheet("bumps", (48, 48), 300, sigma=0.35, k=0.05, seed=2)
+    lights = np.array([d for _, d, _ in geometry_lights("three-light")])
+    images = np.stack([i.astype(np.float32) / 65535 / 0.5 for i in simulate_scan(sheet, lights, 16, seed=2)])
+    images = images.reshape(len(lights), -1, 3)
+    rng = np.random.default_rng(2)
+    bad = rng.choice(images.shape[1], images.shape[1] // 50, replace=False)
+    images[rng.integers(0, len(lights), bad.size), bad] += 0.4
+    normal = least_squares(images[:3].reshape(3, 48, 48, 3), lights[:3]).normal.reshape(-1, 3)
+    valid = np.ones(images.shape[:2], bool)
+    sigma, k, _ = refine.search_gloss(images, lights, valid, normal, max_pixels=1500)
+    if k > 0:
+        sigma, k, _ = refine.fit_region_model(images, lights, valid, normal, sigma, k)
+    print(f"factor {factor}: σ {sigma:.3f} k {k:.4f}")
+    if factor is None:
+        assert abs(sigma / 0.35 - 1) < 0.15 and abs(k / 0.05 - 1) < 0.15
+    else:
+        assert k == 0 or abs(k / 0.05 - 1) > 0.15
