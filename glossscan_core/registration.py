@@ -21,6 +21,14 @@ correlation of these feature maps gives the start (translation, whole pixels plu
 sub-pixel peak); a robust (soft-L1) Gauss–Newton refinement of the five parameters
 (``scipy.optimize.least_squares``) on the strongest feature pixels finishes it.
 
+Where the sheet lies on a darker platen lid its outline is a strong feature, but not a fixed one: the
+cut edge facing the lamp is lit, the one facing away is shadowed and casts a shadow on the lid, so
+between lights the outline moves. (Measured on the Cycles rotate-and-rescan renders of six sheets
+placed within 0.19 px: fits on all features were 0.75–2.5 px off at the corners, at feature
+correlations 0.8–0.99.) So the features *inside* the sheet, :data:`INTERIOR_ERODE_PX` within its
+outline (print, fibres, fiducials), are tried first (``method`` "interior"); only when they do not
+register reliably are all features used ("whole"), and both correlations are reported.
+
 Coordinates are array (row, col) pixels. The map from a reference pixel p to the moving image is
 ``p' = c + A·(p − c) + t`` with c the image centre and A = R(θ)·diag(s_row, s_col).
 """
@@ -50,6 +58,19 @@ MIN_WARP_PX = 0.1
 #: sheet (measured: sheets on the platen lid 0.93–0.999, a print filling the scan 0.75–0.84, uniform
 #: bumps with no edges 0.29–0.47, a flat blank sheet ≈ 0; Cycles crumple on the lid 0.19–0.35)
 MIN_FEATURE_CORRELATION = 0.6
+#: the sheet's interior: this far (px) inside its outline on the lid (cut edges and their shadows left out)
+INTERIOR_ERODE_PX = 4
+#: an interior fit is trusted only above this correlation: inside the sheet no lid-to-sheet step dominates,
+#: and albedo features (print) are the same under every light in the log domain while shading is not
+#: (measured interior correlations: Cycles print 0.99–1.00; shading only — Cycles bumps, crumple, gold,
+#: fibre, emboss 0.04–0.89, a forward-model bump 0.80–0.89 whose fits slid 0.7–2.5 px along its shading)
+MIN_INTERIOR_CORRELATION = 0.95
+#: a sheet is taken as lying on the lid when its median is this many times the lid's (measured on the
+#: Cycles suite's first passes: sheets on the dark backing 4.1× (gold)–11.0×; sheets filling the scan
+#: split into shading classes 1.01–1.60× apart)
+MIN_LID_CONTRAST = 3.0
+#: … and the lid around it covers at least this fraction of the scan
+MIN_LID_FRACTION = 0.02
 
 
 @dataclass(frozen=True)
@@ -132,6 +153,39 @@ def features(image, valid=None, blur_px=FEATURE_BLUR_PX):
     return mag
 
 
+def _otsu_threshold(values, bins=256):
+    """The threshold between the two classes of ``values`` (1-D) that maximises their between-class variance."""
+    hist, edges = np.histogram(values, bins)
+    centres = (edges[:-1] + edges[1:]) / 2
+    w0 = np.cumsum(hist, dtype=np.float64)
+    m0 = np.cumsum(hist * centres, dtype=np.float64)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        between = (m0[-1] * w0 / w0[-1] - m0) ** 2 / (w0 * (w0[-1] - w0))
+    return float(edges[int(np.argmax(np.where(np.isfinite(between), between, 0.0))) + 1])
+
+
+def sheet_interior(image, valid=None, erode_px=INTERIOR_ERODE_PX):
+    """(H, W) bool: the sheet's pixels at least ``erode_px`` inside its outline on the darker platen lid,
+    or None where no such sheet shows (it fills the scan, or the lid is not :data:`MIN_LID_CONTRAST`
+    times darker). The sheet: the largest bright class (Otsu on grey; shadows on the lid fall in the
+    lid's class) with its holes filled, so dark print inside it stays inside."""
+    g = grey(image) if image.ndim == 3 else np.asarray(image, np.float32)
+    step = max(1, int(np.sqrt(g.size / 4e6)))
+    sample = g[::step, ::step][valid[::step, ::step]] if valid is not None else g[::step, ::step].ravel()
+    if sample.size < 16 or not np.isfinite(sample).all() or sample.max() <= sample.min():
+        return None
+    bright = g > _otsu_threshold(sample)
+    labels, n = ndimage.label(bright)
+    if n == 0:
+        return None
+    sheet = ndimage.binary_fill_holes(labels == 1 + int(np.argmax(np.bincount(labels.ravel())[1:])))
+    lid = ~sheet if valid is None else ~sheet & valid
+    if lid.mean() < MIN_LID_FRACTION or np.median(g[sheet]) < MIN_LID_CONTRAST * max(float(np.median(g[lid])), 1e-6):
+        return None
+    inside = ndimage.binary_erosion(sheet, iterations=int(erode_px), border_value=0)
+    return inside if inside.any() else None
+
+
 def phase_correlation(reference, moving, whitening=0.5):
     """Shift (row, col) with moving(p + shift) ≈ reference(p), whole pixels plus a parabolic sub-pixel
     peak, from the cross-power spectrum divided by its modulus to the power ``whitening`` (1: pure
@@ -178,11 +232,17 @@ class Registration:
     residual_shift_px: float       # |shift| left between the warped features and the reference (check by phase correlation), px
     samples: int
     feature_correlation: float = 1.0  # Pearson correlation of reference and warped features at the samples
+    #: which features registered: "interior" (inside the sheet, its outline left out) or "whole" (all)
+    method: str = "whole"
+    #: the correlation of the interior fit that was tried first and rejected (None: not tried)
+    interior_correlation: float | None = None
 
     @property
     def reliable(self):
-        """Whether the features agree after the fit (:data:`MIN_FEATURE_CORRELATION`)."""
-        return bool(self.feature_correlation >= MIN_FEATURE_CORRELATION and np.isfinite(self.displacement_se_px))
+        """Whether the features agree after the fit (:data:`MIN_FEATURE_CORRELATION`; for an interior
+        fit :data:`MIN_INTERIOR_CORRELATION`)."""
+        least = MIN_INTERIOR_CORRELATION if self.method == "interior" else MIN_FEATURE_CORRELATION
+        return bool(self.feature_correlation >= least and np.isfinite(self.displacement_se_px))
 
     def problem(self):
         """Why the registration is not to be trusted (a sentence), or None."""
@@ -190,8 +250,10 @@ class Registration:
             return None
         if not np.isfinite(self.displacement_se_px):
             return "the fit is degenerate (too few features to pin all five parameters); add printed fiducials"
+        tried = (f"; the features inside the sheet, tried first, correlate {self.interior_correlation:.2f}"
+                 if self.interior_correlation is not None else "")
         return (f"its features correlate only {self.feature_correlation:.2f} with the reference's after the fit "
-                f"(at least {MIN_FEATURE_CORRELATION} when the sheet's edges or print are what registered), so "
+                f"(at least {MIN_FEATURE_CORRELATION} when the sheet's edges or print are what registered{tried}), so "
                 "shading moved it; scan the sheet with some platen lid around it, or add printed fiducials")
 
     def as_dict(self):
@@ -200,21 +262,43 @@ class Registration:
              "rms_feature_residual_start": round(self.rms_residual_start, 6),
              "displacement_se_px": round(self.displacement_se_px, 4),
              "residual_shift_px": round(self.residual_shift_px, 4), "samples": self.samples,
-             "feature_correlation": round(self.feature_correlation, 4), "reliable": self.reliable}
+             "feature_correlation": round(self.feature_correlation, 4), "reliable": self.reliable,
+             "method": self.method}
+        if self.interior_correlation is not None:
+            d["interior_feature_correlation"] = round(self.interior_correlation, 4)
         return {k: v for k, v in d.items() if not isinstance(v, float) or np.isfinite(v)}
 
 
 def register(reference, moving, reference_valid=None, moving_valid=None, max_samples=MAX_SAMPLES,
-             reference_features=None):
+             reference_features=None, reference_interior=False):
     """Affine registration of ``moving`` onto ``reference`` (both already in the sheet's orientation).
 
     reference, moving: (H, W[, C]) calibrated images (any lights); *_valid: (H, W) bool;
-    ``reference_features``: :func:`features` of the reference, when registering several passes to it.
+    ``reference_features``: :func:`features` of the reference, and ``reference_interior``:
+    :func:`sheet_interior` of it (None: no sheet on a lid), when registering several passes to it.
+    Where both show a sheet on the lid, the features inside it are fitted first; when that fit is
+    not reliable, all features are (the returned ``method`` says which, see the module docstring).
     Returns a :class:`Registration` whose ``affine`` maps reference pixels into ``moving``.
     Raises RegistrationError when the images hold no features to register on.
     """
     fr = features(reference, reference_valid) if reference_features is None else reference_features
     fm = features(moving, moving_valid)
+    ir = sheet_interior(reference, reference_valid) if reference_interior is False else reference_interior
+    im = sheet_interior(moving, moving_valid) if ir is not None else None
+    tried = None
+    if ir is not None and im is not None:
+        fr_in, fm_in = fr * ir, fm * im
+        if fr_in.max() > 0 and fm_in.max() > 0:
+            inner = replace(_register_features(fr_in, fm_in, max_samples), method="interior")
+            if inner.reliable:
+                return inner
+            tried = inner.feature_correlation
+    return replace(_register_features(fr, fm, max_samples), method="whole", interior_correlation=tried)
+
+
+def _register_features(fr, fm, max_samples=MAX_SAMPLES):
+    """:func:`register` on the feature maps ``fr`` (reference) and ``fm`` (moving): phase-correlation
+    start, bounded robust refinement of the five parameters, residuals and standard errors."""
     if fr.shape != fm.shape:  # a turned pass of a non-square sheet: pad/crop to the reference for the start
         pad = np.zeros_like(fr)
         hh, ww = min(fr.shape[0], fm.shape[0]), min(fr.shape[1], fm.shape[1])
@@ -357,12 +441,14 @@ def register_session(session, readers):
     reference = reference_pass(session)
     ref_values, ref_clipped = _sheet_view(readers[reference.index], reference)
     ref_features = features(ref_values, ~ref_clipped)
+    ref_interior = sheet_interior(ref_values, ~ref_clipped)
     entries, problems = {}, {}
     for p in session.passes:
         if p is reference:
             continue
         values, clipped = _sheet_view(readers[p.index], p)
-        reg = register(ref_values, values, ~ref_clipped, ~clipped, reference_features=ref_features)
+        reg = register(ref_values, values, ~ref_clipped, ~clipped, reference_features=ref_features,
+                       reference_interior=ref_interior)
         if reg.reliable:
             entries[p.index] = {"reference": _relative(session, reference.file), **reg.as_dict()}
         else:
@@ -375,8 +461,9 @@ def register_passes(session, readers):
 
     session: as loaded (lights in the scanner frame); readers: {pass index: PassReader}. A pass
     whose session entry carries a ``registration`` (written at acquisition) is warped by it; a
-    rotated pass without one is registered now (:func:`register`). A stored map that moves no
-    pixel by :data:`MIN_WARP_PX` or more is not applied: resampling would only blur.
+    rotated pass without one is registered now (:func:`register`); where that fit is not reliable
+    the pass is only turned back. A stored map that moves no pixel by :data:`MIN_WARP_PX` or more
+    is not applied: resampling would only blur.
     Returns (readers with RegisteredPass objects where a pass was turned or warped, report dict
     per pass file).
     """
@@ -414,7 +501,12 @@ def register_passes(session, readers):
             entry = {"source": "computed", "rotation_deg": p.rotation, "reference": _relative(session, reference.file),
                      **reg.as_dict()}
             if not reg.reliable:
-                entry["warning"] = f"{name} may be misregistered: {reg.problem()}"
+                # as at acquisition, a fit that followed shading is not applied: the pass is only turned back
+                # (Cycles crumple: fits 1.5–2.5 px off, the sheet within 0.19 px; normals 1.88° applied, 1.27° not)
+                entry["warning"] = f"{name} is not registered, only turned back: {reg.problem()}"
+                out[p.index] = RegisteredPass(np.ascontiguousarray(values), np.ascontiguousarray(clipped))
+                report[name] = {**entry, "applied": False}
+                continue
         out[p.index] = RegisteredPass(warp(values, affine, shape), ~warp_valid(~clipped, affine, shape))
         report[name] = {**entry, "applied": True}
     return out, report

@@ -103,3 +103,99 @@ def test_non_square_sheet_turned_by_90_degrees(tmp_path):
     assert normal.shape == (80, 112, 3) and len(report["registration"]) == 3
     err = angular_error_deg(normal, sheet.normal)[sheet_mask(normal.shape[:2], 10)]
     assert err.mean() < 3.5          # measured 2.26° without joint refinement (0.16° with it)
+
+
+def test_sheet_interior_on_the_lid_and_none_when_the_sheet_fills_the_scan(platen_sheet):
+    """The sheet's pixels INTERIOR_ERODE_PX inside its outline on the darker lid; no lid, no interior."""
+    image = render(platen_sheet.albedo, platen_sheet.normal, direction_from_angles(45, -90), platen_sheet.sigma,
+                   platen_sheet.k)
+    inside = reg.sheet_interior(image)
+    m = 10 + reg.INTERIOR_ERODE_PX
+    expected = sheet_mask(image.shape[:2], m)
+    # the outline is blurred (0.7 px): the eroded mask lies within a pixel of the true one
+    assert inside[sheet_mask(image.shape[:2], m + 1)].all() and not inside[~sheet_mask(image.shape[:2], m - 1)].any()
+    assert abs(int(inside.sum()) - int(expected.sum())) < 4 * expected.shape[0]
+    filling = synthetic_sheet("bumps", (64, 64), 300, sigma=0.15, k=0.3, seed=3)
+    assert reg.sheet_interior(render(filling.albedo, filling.normal, direction_from_angles(45, -90))) is None
+
+
+def _cycles():
+    import importlib
+    import sys
+    from pathlib import Path
+    import bpy  # noqa: F401  (make setup installs it: a missing bpy is a failure, not a skip)
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "render_scripts"))
+    from _addon import addon_module
+    importlib.import_module("glossscan_core")
+    return addon_module("simulator")
+
+
+def _corner_errors(session_dir, registrations):
+    """Largest corner displacement error (px) of each turned pass's registration, against the
+    simulator's placement (metadata.simulated_shift_px: the content's (col, row) shift)."""
+    doc = json.loads((session_dir / "session.json").read_text())
+    shifts = doc["metadata"]["simulated_shift_px"]
+    session = load_session(session_dir)
+    h, w = session.height, session.width
+    centre = (np.array([h, w]) - 1) / 2
+    corners = np.array([[0, 0], [0, w - 1], [h - 1, 0], [h - 1, w - 1]], float)
+    out = {}
+    for name, affine in registrations.items():
+        col, row = shifts.get(name, (0.0, 0.0))
+        truth = reg.Affine(row, col)
+        out[name] = float(np.linalg.norm(affine.apply(corners, centre) - truth.apply(corners, centre), axis=1).max())
+    return out
+
+
+def _turned_views(session_dir):
+    from glossscan_core.session import open_pass
+    session = load_session(session_dir)
+    views = {}
+    for p in session.diffuse_passes:
+        values, clipped = open_pass(session, p).read(slice(None))
+        views[p.file.name] = (reg.unrotate(values, p.rotation), reg.unrotate(clipped, p.rotation))
+    return views
+
+
+@pytest.fixture(scope="module")
+def cycles_print_on_lid(tmp_path_factory):
+    """Cycles: a print (two materials) on the dark lid, turned four times, each turn put back up to 1.5 px off."""
+    sim = _cycles()
+    spec = sim.on_platen(sim.make_sheet("print", 128, 300.0, 0), 12)
+    return sim.render_session(tmp_path_factory.mktemp("cycles") / "s", spec, "rotate-and-rescan", size=128,
+                              samples=16, bit_depth=16, seed=0, rescan_shift_px=1.5)
+
+
+def test_cycles_print_registers_on_the_print_not_on_the_outline(cycles_print_on_lid):
+    """In Cycles the sheet's lit and shadowed cut edges move with the light: the fit on all features
+    (outline included) is about a pixel off, the fit inside the sheet (the print) is not."""
+    views = _turned_views(cycles_print_on_lid)
+    (ref, ref_clipped), *_ = views.values()
+    interior, whole = {}, {}
+    for name, (values, clipped) in list(views.items())[1:]:
+        r = reg.register(ref, values, ~ref_clipped, ~clipped)
+        assert r.method == "interior" and r.reliable and r.as_dict()["method"] == "interior"
+        interior[name] = r.affine
+        w = reg.register(ref, values, ~ref_clipped, ~clipped, reference_interior=None)
+        assert w.method == "whole" and w.reliable        # its correlation is high: the guard cannot see the bias
+        whole[name] = w.affine
+    e_in, e_whole = _corner_errors(cycles_print_on_lid, interior), _corner_errors(cycles_print_on_lid, whole)
+    print("corner error interior, whole (px):", e_in, e_whole)
+    # measured (128 px, 16 spp, placed up to 1.5 px off): interior 0.12–0.24 px, whole 0.72–1.10 px
+    assert max(e_in.values()) < 0.35
+    assert min(e_whole.values()) > max(e_in.values()) + 0.3
+
+
+def test_cycles_crumple_unreliable_registration_is_not_applied(tmp_path):
+    """Cycles crumple: inside and outside the sheet only shading and shadows move, the fits are
+    rejected, and reconstruct turns the passes back without warping them by a fit that followed shading."""
+    sim = _cycles()
+    spec = sim.on_platen(sim.make_sheet("crumple", 128, 300.0, 0), 12)
+    session_dir = sim.render_session(tmp_path / "s", spec, "rotate-and-rescan", size=128, samples=8, bit_depth=16,
+                                     seed=0, rescan_shift_px=0.4)
+    report = reconstruct(session_dir, tmp_path / "maps", method="psn", joint_refinement=False)
+    entries = report["registration"]
+    assert set(entries) == {"pass_02.png", "pass_03.png", "pass_04.png"}
+    for e in entries.values():
+        assert e["source"] == "computed" and not e["reliable"] and e["applied"] is False
+        assert e["method"] == "whole" and "interior_feature_correlation" in e and "only turned back" in e["warning"]
