@@ -231,7 +231,9 @@ def _normals_two_lamp(session, readers, clipped_counts, progress):
     if lobes is not None:
         res.report["lamp_lobes"] = {"sigma": lobes.sigma.round(5).tolist(), "k": lobes.k.round(5).tolist(),
                                     "lobe_max": round(lobes.report["lobe_max"], 5),
-                                    "lobe_at_up": round(lobes.report["lobe_at_up"], 5), "removed": True,
+                                    "lobe_at_up": round(lobes.report["lobe_at_up"], 5),
+                                    "removed": any(lobes.report["lamp_lobes_removed"]),
+                                    "removed_per_region": lobes.report["lamp_lobes_removed"],
                                     "albedo_joint_fit": joint, "joint": lobes.report["joint"]}
     if progress:
         progress(f"normals by two-lamp photometric stereo ({int(labels.max()) + 1} albedo region(s), "

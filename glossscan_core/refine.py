@@ -341,13 +341,14 @@ def _fit_region_once(images, lights, valid, normal, sigma, k, max_iterations, to
 # the unit length, its sign from the two-lamp solution. The per-pixel albedo cannot be eliminated
 # here as above: ρ|u| is all the Lambert terms see, so ρ is held per region (§3.1) and u is fitted.
 
-def in_plane_residual(u, images, lights_in, half_in, z_in, valid, albedo, sigma, k):
+def in_plane_residual(u, images, lights_in, half_in, z_in, valid, albedo, sigma, k, lobe_weight=None):
     """Residual (P, N·C), model − data, of the full model (§3.3, eq. 1) for lights in one plane.
 
     u: (P, 2) in-plane part of the unit normal; images (N, P, C); lights_in, half_in: (N, 2) the
     in-plane parts of the lights and their half vectors; z_in (2,) of the viewer; valid (N, P);
     albedo (P, C) or (C,); sigma, k: (P,) or scalars. The lobe k·exp(−α²/2σ²)/cos θ with
     cos α = u·h', cos θ = max(u·z', MIN_COS_THETA), zero where u·s' ≤ 0, as :func:`reflectance.torrance_sparrow`.
+    ``lobe_weight``: (N,) factor on each pass's lobe (None: 1; 0 takes a pass as diffuse, §4.1).
     """
     dots = u @ np.asarray(lights_in, u.dtype).T                                  # (P, N)
     shading = np.maximum(dots, 0.0)
@@ -357,6 +358,8 @@ def in_plane_residual(u, images, lights_in, half_in, z_in, valid, albedo, sigma,
     lobe = np.where(dots > 0, np.asarray(k, u.dtype)[..., None] * np.exp(-np.arccos(cos_a) ** 2
                                                                         / (2.0 * sigma[..., None] ** 2))
                     / cos_t[:, None], 0.0)                                       # (P, N)
+    if lobe_weight is not None:
+        lobe = lobe * np.asarray(lobe_weight, u.dtype)
     model = shading[..., None] * np.asarray(albedo, u.dtype)[..., None, :] + lobe[..., None]
     r = (model - np.transpose(images, (1, 0, 2))) * np.transpose(valid, (1, 0))[..., None]
     return r.reshape(r.shape[0], -1)
@@ -371,12 +374,13 @@ def _project_in_plane(u, max_norm=1.0):
 
 
 def refine_in_plane(images, lights_in, half_in, z_in, valid, u, albedo, sigma, k, max_iterations=20,
-                    tolerance=1e-5, step=1e-5):
+                    tolerance=1e-5, step=1e-5, lobe_weight=None):
     """In-plane normal parts u (P, 2) of P pixels under the full model, albedo and gloss held.
 
     Levenberg–Marquardt per pixel (vectorised, forward differences) on :func:`in_plane_residual`
     over every pass and channel, |u| ≤ 1 kept by projection. A pixel stops once a step moves u
-    by less than ``tolerance`` or its damping runs away. Returns (u, cost per pixel).
+    by less than ``tolerance`` or its damping runs away. ``lobe_weight``: (N,) or (P, N), as in
+    :func:`in_plane_residual`. Returns (u, cost per pixel).
     """
     u = _project_in_plane(np.asarray(u, np.float64))
     images = np.asarray(images, np.float64)
@@ -384,10 +388,13 @@ def refine_in_plane(images, lights_in, half_in, z_in, valid, u, albedo, sigma, k
     per_pixel_albedo = albedo.ndim == 2
     sigma = np.broadcast_to(np.asarray(sigma, np.float64), u.shape[:1])
     k = np.broadcast_to(np.asarray(k, np.float64), u.shape[:1])
+    weight = None if lobe_weight is None else np.broadcast_to(np.asarray(lobe_weight, np.float64),
+                                                              (u.shape[0], np.asarray(lights_in).shape[0]))
 
     def res(uu, idx):
         return in_plane_residual(uu, images[:, idx], lights_in, half_in, z_in, valid[:, idx],
-                                 albedo[idx] if per_pixel_albedo else albedo, sigma[idx], k[idx])
+                                 albedo[idx] if per_pixel_albedo else albedo, sigma[idx], k[idx],
+                                 None if weight is None else weight[idx])
 
     everyone = np.arange(u.shape[0])
     r = res(u, everyone)
@@ -421,7 +428,7 @@ def refine_in_plane(images, lights_in, half_in, z_in, valid, u, albedo, sigma, k
 
 
 def fit_in_plane_model(images, lights_in, half_in, z_in, valid, u, albedo_of, sigma, k, extra=(), max_iterations=40,
-                       tolerance=1e-6, step=1e-5, max_norm=None):
+                       tolerance=1e-6, step=1e-5, max_norm=None, lobe_weight=None):
     """σ, k of a region and the in-plane normal parts u of its sample pixels, jointly (lights in one plane).
 
     The coplanar counterpart of :func:`fit_region_model`: one Levenberg–Marquardt over
@@ -432,8 +439,10 @@ def fit_in_plane_model(images, lights_in, half_in, z_in, valid, u, albedo_of, si
     first rounds) stalls in the valley where a broader, weaker lobe trades with the albedo
     (measured: σ 0.20, k 0.22 for a true 0.3, 0.3); the joint step does not. ``extra``: more shared
     parameters passed on to ``albedo_of`` (unbounded; two_lamp: a log scale per channel).
-    ``max_norm``: bound on |u| (None: free; a bound biases ρ on noisy flat pixels).
-    Returns (σ, k, u (P, 2), report dict: iterations, cost per sample before and after, extra).
+    ``max_norm``: bound on |u| (None: free; a bound biases ρ on noisy flat pixels). ``lobe_weight``:
+    as in :func:`in_plane_residual` (the paper's §4.1 model: lamp passes without a lobe).
+    Returns (σ, k, u (P, 2), report dict: iterations, cost per sample before and after, extra,
+    covariance (G, G) of (log σ, k, extra…)).
     """
     images = np.asarray(images, np.float64)
     u = _project_in_plane(np.asarray(u, np.float64), max_norm)
@@ -446,7 +455,8 @@ def fit_in_plane_model(images, lights_in, half_in, z_in, valid, u, albedo_of, si
 
     def res(uu, gg):
         s, kk = float(np.exp(gg[0])), float(gg[1])
-        return in_plane_residual(uu, images, lights_in, half_in, z_in, valid, albedo_of(s, kk, *gg[2:]), s, kk)
+        return in_plane_residual(uu, images, lights_in, half_in, z_in, valid, albedo_of(s, kk, *gg[2:]), s, kk,
+                                 lobe_weight)
 
     r = res(u, g)
     cost = float((r * r).sum())
@@ -472,5 +482,15 @@ def fit_in_plane_model(images, lights_in, half_in, z_in, valid, u, albedo_of, si
         lam = max(lam * 0.3, 1e-9)
         if decrease < tolerance:
             break
+    # the Gauss–Newton covariance of the shared parameters with the u marginalised, s²·S⁻¹ (S: the
+    # undamped Schur complement at the solution, s² the cost per sample). It holds for noise only: on a
+    # misspecified sheet (an albedo mottle) it stays small where the data do not pin the parameters
+    A = np.stack([(res(u + [step, 0.0], g) - r) / step, (res(u + [0.0, step], g) - r) / step], -1)
+    B = np.stack([(res(u, g + d) - r) / step for d in steps], -1)
+    AtA, AtB, BtB, _, _ = _normal_blocks(A, B, r)
+    AtA = AtA + 1e-12 * np.eye(2)
+    schur = BtB - np.einsum("pki,pkl,plj->ij", AtB, np.linalg.inv(AtA), AtB)
+    covariance = np.linalg.pinv(schur, rcond=1e-12) * (cost / samples)
     return float(np.exp(g[0])), float(g[1]), u, {"iterations": iterations, "cost_start": cost_start / samples,
-                                                 "cost_end": cost / samples, "extra": [float(e) for e in g[2:]]}
+                                                 "cost_end": cost / samples, "extra": [float(e) for e in g[2:]],
+                                                 "covariance": covariance.tolist()}

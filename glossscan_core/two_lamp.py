@@ -38,7 +38,17 @@ under the full model (:func:`glossscan_core.refine.fit_in_plane_model`: the copl
 joint refinement), and takes the lobes off before the solve; it needs no sign of n_x, since
 with every light, half vector and the viewer in one plane the lobes depend on the in-plane part
 of the normal only. Pixels still brighter than ρ allows near a lamp's half vector count as that
-lamp's highlight and keep their in-plane normal.
+lamp's highlight and keep their in-plane normal. On a nearly flat sheet a flat pixel gives two
+numbers (lamp: ρ cos 45° + lobe at 22.5°; reflector: ρ cos 5° + lobe at 2.5°) for ρ, σ and k, and
+the lobe in the lamp passes cannot be told from ρ; there (in-plane tilt below LAMP_LOBE_MIN_TILT_DEG,
+or lamp lobes that do not lower the cost by LAMP_LOBE_MIN_GAIN) the paper's solution is taken:
+lamp passes diffuse, ρ their histogram peak (which then holds the lamps' lobe at n = +z).
+
+Nearly flat parts (step 4): w2 errs by more than the image noise where the albedo varies within
+its region; where the n_x² to expect (the local ⟨n_y²⟩, by isotropy) is below FLAT_SNR of that
+error, and below sin² FLAT_MAX_TILT_DEG, n_x is taken as 0 (a multiple root) instead of
+√(1 − |u|²), and p follows from q by integrability (step 5). Such pixels do not count as
+inconsistent below. The noise of w2 is scaled with 1/ρ per pixel (dark inks are noisier).
 
 Ill-posed input: if the albedo varies from pixel to pixel and is given as one value per sheet or
 region, |g_in| > ρ at many pixels, which no normal explains. More than ``max_inconsistent`` of
@@ -58,6 +68,14 @@ from .geometry import gradients_from_normals, half_vector, normals_from_gradient
 from .photometric_stereo import COPLANAR_TOLERANCE, grey, light_conditioning
 from .refine import fit_in_plane_model, refine_in_plane
 
+#: two_lamp(): n_x counts as unmeasurable where the n_x² expected (⟨n_y²⟩ over ``flat_px``) is below this
+#: fraction of the error of the smoothed w2. Measured, Cycles suite at 256 px, mean normal error
+#: (before: emboss 6.69°, bumps 2.93°): 0.1, 5°, 16 px → 0.86°, 2.89°; 0.05, 5°, 8 px → 2.30°, 2.94°;
+#: 0.1, 5°, 8 px → 1.43°, 3.00°; 0.1, 5°, 4 px → 1.69°, 3.11°; 0.1, 3°, 8 px → 2.37°, 3.00°
+FLAT_SNR = 0.1
+#: … and only where that expected n_x is below this tilt (a nearly flat part of the sheet; a bumpy
+#: sheet whose albedo varies stays ill-posed: AlbedoVariesError)
+FLAT_MAX_TILT_DEG = 5.0
 #: scale factors of the albedo given that two_lamp() tries, choosing by integrability (the curl)
 ALBEDO_FACTORS = tuple(float(f) for f in np.round(np.arange(0.98, 1.081, 0.01), 3))
 
@@ -150,6 +168,16 @@ def _noise_sigma(x, pinv, rho, mask):
     sigma_x = np.array([1.4826 * np.median(np.abs(s[m])) / np.sqrt(1.5) for s in second])
     spread = float(np.sqrt(np.sum((np.linalg.norm(pinv, axis=0) * sigma_x) ** 2)))
     return max(2.0 * spread / float(np.median(rho[mask])), 1e-4)
+
+
+def _mirrored_spread(w2, mask, min_pixels=50):
+    """σ of the error of w2 = 1 − |n_in|² from its negative half (true w2 ≥ 0): median(−w2 | w2 < 0)/0.6745.
+
+    A half-normal's median is 0.6745 σ; pixels with w2 > 0 hold the true n_x² as well and are left
+    out. 0 where fewer than ``min_pixels`` pixels are negative.
+    """
+    neg = -w2[mask & (w2 < 0)]
+    return float(np.median(neg) / 0.6745) if neg.size >= min_pixels else 0.0
 
 
 def _smoothed(values, mask, px):
@@ -250,13 +278,16 @@ def _resolve_signs(n_in, a, m, seeds, solved, opening_px=3, weak=0.3, min_part=2
 
 
 def _refine_columns(p, q, var_p, var_step):
-    """Per column: argmin Σ (p̂ − p)²/var_p + Σ (p̂[i+1] − p̂[i] − d[i])²/var_step (step 5)."""
+    """Per column: argmin Σ (p̂ − p)²/var_p + Σ (p̂[i+1] − p̂[i] − d[i])²/var_step (step 5).
+
+    var_p (H, W); var_step a scalar or (H − 1, W), one per link of rows i, i + 1.
+    """
     h, w = p.shape
     qp = np.pad(q, ((0, 0), (1, 1)), mode="edge")
     dq_dx = 0.5 * (qp[:, 2:] - qp[:, :-2])
     d = -0.5 * (dq_dx[1:] + dq_dx[:-1])            # (h−1, w): p[i+1] − p[i] along the rows
     wd = 1.0 / var_p                                # (h, w)
-    lam = 1.0 / var_step
+    lam = np.broadcast_to(1.0 / np.asarray(var_step, float), (h - 1, w))
     diag = wd.copy()
     diag[:-1] += lam
     diag[1:] += lam
@@ -267,8 +298,8 @@ def _refine_columns(p, q, var_p, var_step):
     n = h * w
     ab = np.zeros((3, n))
     ab[1] = diag.T.ravel()
-    off = np.full((w, h), -lam)
-    off[:, -1] = 0.0                                # last row of a column: no link to the next column
+    off = np.zeros((w, h))
+    off[:, :-1] = -lam.T                            # last row of a column: no link to the next column
     off = off.ravel()
     ab[0, 1:] = off[:-1]
     ab[2, :-1] = off[:-1]
@@ -278,7 +309,7 @@ def _refine_columns(p, q, var_p, var_step):
 
 def two_lamp(images, lights, albedo, specular=None, specular_light=None, valid=None, root_sigmas=3.0,
              inconsistent_sigmas=4.0, max_inconsistent=0.05, refine=True, root_smoothing_px=2.0, opening_px=5,
-             albedo_factors=ALBEDO_FACTORS):
+             albedo_factors=ALBEDO_FACTORS, flat_px=16.0):
     """Normals from two (or more coplanar) lamp passes with known albedo (paper §4.1).
 
     images: (N, H, W, C) float32 lamp passes in DESIGN.md §3 units; lights: (N, 3) unit vectors,
@@ -348,7 +379,11 @@ def two_lamp(images, lights, albedo, specular=None, specular_light=None, valid=N
         rho_c = rho_c * albedo_factor
     n_in = g_in / rho[..., None]
     w2 = 1.0 - np.sum(n_in * n_in, axis=-1)                      # (n·m)², eq. (1) residual
-    inconsistent = solved & (w2 < -inconsistent_sigmas * sigma)
+    # the noise of w2 scales with 1/ρ: σ is for the median albedo, sigma_px per pixel (a dark ink
+    # of a print is 2–3× noisier than its paper)
+    scale_px = float(np.median(rho[solved])) / rho if solved.any() else np.ones_like(rho)
+    sigma_px = sigma * scale_px
+    inconsistent = solved & (w2 < -inconsistent_sigmas * sigma_px)
     # A lamp's own highlight (n ≈ its half vector h_i) also makes |g_in| > ρ; there lamp i reads at
     # least ρ·(h_i·s_i) − 5 %, and every other lamp j about ρ·(h_i·s_j), at most 25 % more. Such
     # inconsistent pixels (and a one-pixel rim) are highlights, not albedo: they keep the in-plane
@@ -362,10 +397,37 @@ def two_lamp(images, lights, albedo, specular=None, specular_light=None, valid=N
                 at_peak &= x[j] <= (float(hv @ lights[j]) + 0.25) * rho
         near_peak |= at_peak
     highlight = binary_dilation(inconsistent & near_peak, iterations=1) & solved
-    frac = float((inconsistent & ~highlight).sum()) / max(int(solved.sum()), 1)
+    # multiple roots: eq. (1) within noise, judged on w2 smoothed over ``root_smoothing_px`` (a
+    # Gaussian of std s divides white noise by 2√π·s), so that gentle slopes still form components
+    smooth = _smoothed(w2, solved, root_smoothing_px)
+    gain = 2.0 * np.sqrt(np.pi) * root_smoothing_px if root_smoothing_px > 0 else 1.0
+    seeds = solved & (smooth <= root_sigmas * sigma_px / max(gain, 1.0))
+    # w2 errs by more than the image noise where the albedo varies within its region (a mottle,
+    # fibres: |g_in| ∝ ρ) or a lobe is left in the passes. The true w2 = n_x² ≥ 0, so its negative
+    # half mirrors that error (sigma_eff, for the refinement's weights). On the smoothed w2 the
+    # pixels with n_x ≈ 0 form its lower tail: its centre c and spread s from the 5 and 25 % quantiles
+    # (a spatially correlated error is not divided by the gain; an offset of ρ moves c). Where the
+    # sheet's slope across the lamps' plane, ⟨n_y²⟩ over ``flat_px`` (by isotropy the n_x² to expect),
+    # is below FLAT_SNR·s (and below sin² FLAT_MAX_TILT_DEG: a nearly flat part), n_x cannot be told
+    # from that error: if w2 ≤ c + root_sigmas·s there the pixel is taken as a multiple root (n_x = 0;
+    # p then follows from q by integrability, step 5)
+    usable = solved & ~highlight
+    sigma_eff = max(sigma, _mirrored_spread(w2 / scale_px, usable)) * scale_px      # per pixel
+    q5, q25 = np.percentile(smooth[usable], [5, 25]) if usable.any() else (0.0, 0.0)
+    spread = max(sigma / max(gain, 1.0), float(q25 - q5) / 0.97)
+    centre = float(q25) + 0.674 * spread
+    expected = _smoothed(n_in[..., 1] ** 2, solved, flat_px)
+    expected_limit = min(FLAT_SNR * spread, np.sin(np.radians(FLAT_MAX_TILT_DEG)) ** 2)
+    flat = usable & (expected <= expected_limit) & (smooth <= centre + root_sigmas * spread)
+    seeds |= flat
+    frac = float((inconsistent & ~highlight & ~flat).sum()) / max(int(solved.sum()), 1)
     report = {"noise_sigma_w2": sigma, "inconsistent_fraction": round(frac, 5), "albedo_factor": albedo_factor,
               "albedo_curl": report_energies if albedo_factors else None,
-              "highlight_pixels": int(highlight.sum()), "lamp_plane_normal": m.round(6).tolist()}
+              "highlight_pixels": int(highlight.sum()), "lamp_plane_normal": m.round(6).tolist(),
+              "noise_scale_range": [round(float(scale_px.min()), 4), round(float(scale_px.max()), 4)],
+              "w2_error_sigma": round(float(np.median(sigma_eff[solved])) if solved.any() else sigma, 6),
+              "w2_flat_centre": round(centre, 6), "w2_flat_spread": round(spread, 6), "flat_seeds": int(flat.sum())}
+    # a varying albedo matters where n_x could be measured: pixels taken as flat above do not count
     if frac > max_inconsistent:
         raise AlbedoVariesError(
             f"{100 * frac:.1f} % of the pixels are brighter than the albedo given allows (|g_in| > ρ; "
@@ -373,11 +435,6 @@ def two_lamp(images, lights, albedo, specular=None, specular_light=None, valid=N
             f"{100 * max_inconsistent:g} % may be): the albedo varies from pixel to pixel, and two lamps in one plane cannot separate it from "
             "the normal's out-of-plane component. Give a per-region or per-pixel albedo, or scan the sheet "
             "rotated by 90° as well (rotate-and-rescan) or with a third light off the lamps' plane (method psn)")
-    # multiple roots: eq. (1) within noise, judged on w2 smoothed over ``root_smoothing_px`` (a
-    # Gaussian of std s divides white noise by 2√π·s), so that gentle slopes still form components
-    smooth = _smoothed(w2, solved, root_smoothing_px)
-    gain = 2.0 * np.sqrt(np.pi) * root_smoothing_px if root_smoothing_px > 0 else 1.0
-    seeds = solved & (smooth <= root_sigmas * sigma / max(gain, 1.0))
     if specular is not None and specular_light is not None:
         s_r = np.asarray(specular_light, float)
         if abs(float(s_r @ m)) < 0.02:                           # reflector in the lamps' plane
@@ -400,10 +457,10 @@ def two_lamp(images, lights, albedo, specular=None, specular_light=None, valid=N
         p, q = gradients_from_normals(normal)
         nz = np.maximum(normal[..., 2], 0.05)
         # var(a) from var(w2) = σ²: δa ≈ σ/(2a), at most √σ where the root is (nearly) double
-        var_a = np.minimum(sigma / (4.0 * np.maximum(a, 1e-6) ** 2), 1.0) * sigma
-        var_a = np.maximum(var_a, 0.25 * sigma * sigma)
+        var_a = np.minimum(sigma_eff / (4.0 * np.maximum(a, 1e-6) ** 2), 1.0) * sigma_eff   # σ: sigma_eff
+        var_a = np.maximum(var_a, 0.25 * sigma_eff * sigma_eff)
         var_p = np.where(solved & ~highlight, var_a / nz**2, 1e6)
-        var_step = max(0.5 * sigma * sigma, 1e-8)
+        var_step = np.maximum(0.25 * (sigma_px[1:] ** 2 + sigma_px[:-1] ** 2), 1e-8)   # 0.5 σ² per link
         p, q = p.astype(np.float64), q.astype(np.float64)
         flips = []
         for _ in range(4):
@@ -439,6 +496,16 @@ JOINT_ITERATIONS = 100
 #: and |u| nearly inseparable, and a lobe shape off the model moves ρ (measured, Cycles print at
 #: 128 px: matte paper, k 0.05 ≈ 6 % of ρ, fitted 2.7 % above its histogram peak, 7.5° mean error)
 JOINT_ALBEDO_MIN_LOBE = 0.1
+#: the lamps' lobes must lower the joint fit's cost by this fraction against the paper's model (§4.1:
+#: lamp passes diffuse, ρ their histogram peak, a lobe in the reflector only), or that model is taken.
+#: Measured on the Cycles suite (256 px): emboss (tilt 0.7°) 4.2 %, the matte paper of the print
+#: −1.0 % (the joint fit walked to σ 0.38, k 0.47 on emboss, a lamp lobe as large as its diffuse
+#: part: ρ half, ΔE 13.7); bumps 92 %, gold 94 %, the print's glossy ink 33 %, crumple 21 %. A flat
+#: 128 px forward-model sheet with a ±3 % albedo mottle reached 14.6 % (ρ 0.36 for 0.72), hence also:
+LAMP_LOBE_MIN_GAIN = 0.1
+#: … the RMS in-plane tilt of the region's sample must reach this, or the lamps' lobe is not told from ρ
+#: (measured: emboss 1.12°, that flat sheet 0.11°; gold 3.52°, print ink 5.10°, crumple 7.80°, bumps 12.3°)
+LAMP_LOBE_MIN_TILT_DEG = 2.0
 
 
 @dataclass
@@ -486,6 +553,21 @@ def fit_reflector_lobe(values, diffuse_cos, alpha, cos_theta, rho_of, start=(0.2
     return float(np.exp(sol.x[0])), float(np.exp(sol.x[1]))
 
 
+def _lobe_fraction_se(albedo_of, alpha_z, s_z, g, covariance, step=1e-6):
+    """(f, standard error of f): f = the lamps' mean lobe at n = +z over their mean diffuse value there.
+
+    g = (log σ, k, extra…) as in :func:`refine.fit_in_plane_model`, ``covariance`` its (G, G)
+    covariance there; albedo_of(g) → (C,). The error is propagated to first order (forward differences).
+    """
+    def fraction(gg):
+        lobe = gg[1] * np.exp(-alpha_z**2 / (2.0 * np.exp(2.0 * gg[0])))
+        return float(np.mean(lobe) / max(float(np.mean(albedo_of(gg))) * float(np.mean(s_z)), 1e-9))
+
+    f0 = fraction(g)
+    grad = np.array([(fraction(g + step * e) - f0) / step for e in np.eye(g.size)])
+    return f0, float(np.sqrt(max(float(grad @ covariance @ grad), 0.0)))
+
+
 def remove_lamp_lobes(images, lights, specular, specular_light, labels=None, valid=None, rounds=8,
                       newton_steps=8, max_samples=20000, seed=0, specular_valid=None, max_joint_samples=4000):
     """Remove the specular lobes from coplanar lamp passes before two-lamp PS; σ, k, ρ fitted with them.
@@ -510,6 +592,15 @@ def remove_lamp_lobes(images, lights, specular, specular_light, labels=None, val
        the bound biased it high on noisy flat pixels (0.2 %, 3.9° there). A region whose lobe is
        faint (k < JOINT_ALBEDO_MIN_LOBE·ρ) is fitted again with ρ tied to its histogram peak
        (``report["albedo_fitted"]`` False), since a faint lobe cannot pin ρ.
+       A free-albedo region is checked against the paper's model (§4.1: lamp passes diffuse, ρ
+       their histogram peak, a lobe in the reflector only; ``lobe_weight``), fitted the same way:
+       unless the lamps' lobes lower the cost by LAMP_LOBE_MIN_GAIN and the sample's in-plane
+       tilt (RMS) reaches LAMP_LOBE_MIN_TILT_DEG, the lamp lobe is not supported by the data and
+       that model is taken (``joint[r]["lamp_lobe_supported"]`` False, ``"reason"``; nothing comes
+       off the lamp passes). ``joint[r]["lobe_at_up_se"]`` is the formal standard error of the
+       lobe fraction at n = +z from the Schur complement; it is reported, not used: it assumes
+       noise only and came out small (1.009 ± 0.061) on the Cycles emboss, whose albedo mottle the
+       model lacks.
     3. u per pixel over every pass and channel with the region's ρ, σ, k (:func:`refine.refine_in_plane`).
 
     Returns the passes less their lobes (white: every channel), the jointly fitted albedo per
@@ -611,6 +702,7 @@ def remove_lamp_lobes(images, lights, specular, specular_light, labels=None, val
     joint = []
     scale = np.zeros((regions, ch))
     fitted_albedo = np.zeros(regions, bool)
+    lamp_weight = np.ones(regions)                                 # 0: the paper's model, lamp passes diffuse
     for r in range(regions):
         idx = np.flatnonzero(((labels == r) & usable).ravel())
         if idx.size < 20 or not fitted[r]:
@@ -626,26 +718,56 @@ def remove_lamp_lobes(images, lights, specular, specular_light, labels=None, val
             s_j, k_j, u_j, rep = fit_in_plane_model(*samples, lambda sg, kk, r=r: albedo_of(r, sg, kk), sigma[r], k[r],
                                                     max_iterations=JOINT_ITERATIONS)
             rep["extra"] = [0.0] * ch
+        cov = np.asarray(rep.pop("covariance"))
+        rep["lobe_at_up"], rep["lobe_at_up_se"] = _lobe_fraction_se(
+            lambda gg, r=r: albedo_of(r, float(np.exp(gg[0])), gg[1], *gg[2:]), alpha_z, lights[:, 2],
+            np.array([np.log(s_j), k_j, *rep["extra"]][:len(cov)]), cov)
+        rep["lamp_lobe_supported"] = None        # a faint lobe, tied to the histogram peak above
+        if fitted_albedo[r]:
+            # the paper's model (§4.1): lamp passes diffuse, ρ their histogram peak, a lobe in the reflector
+            # only; the free-albedo fit must beat it by LAMP_LOBE_MIN_GAIN (a faint lobe is tied above)
+            s_p, k_p, u_p, rep_p = fit_in_plane_model(*samples, lambda sg, kk, r=r: peak_c[r], s_j, k_j,
+                                                      max_iterations=JOINT_ITERATIONS, lobe_weight=[0.0] * n + [1.0])
+            rep["paper_model"] = {"sigma": round(s_p, 5), "k": round(k_p, 5), "cost_end": rep_p["cost_end"]}
+            gain = 1.0 - rep["cost_end"] / max(rep_p["cost_end"], 1e-30)
+            tilt = float(np.degrees(np.sqrt(np.mean(np.arctan2(u_j @ np.array([-z_in[1], z_in[0]]), u_j @ z_in) ** 2))))
+            rep["lamp_lobe_gain"], rep["in_plane_tilt_rms_deg"] = round(float(gain), 5), round(tilt, 3)
+            if gain < LAMP_LOBE_MIN_GAIN or tilt < LAMP_LOBE_MIN_TILT_DEG:   # the lamps' lobe is not supported
+                rep["lamp_lobe_supported"] = False
+                rep["reason"] = (f"the lamps' lobes lower the cost by {100 * gain:.1f} % against the paper's model "
+                                 f"(lamp passes diffuse, ρ their histogram peak; {100 * LAMP_LOBE_MIN_GAIN:g} % needed) "
+                                 f"on an in-plane tilt of {tilt:.2f}° RMS ({LAMP_LOBE_MIN_TILT_DEG:g}° needed): the "
+                                 "lobe in the lamp passes cannot be told from ρ here, so the paper's solution is taken")
+                rep["free_fit"] = {"sigma": round(s_j, 5), "k": round(k_j, 5), "extra": rep["extra"]}
+                s_j, k_j, u_j = s_p, k_p, u_p
+                lamp_weight[r] = 0.0
+                fitted_albedo[r] = False
+                rep["extra"] = [0.0] * ch
+            else:
+                rep["lamp_lobe_supported"] = True
         sigma[r], k[r], scale[r] = s_j, k_j, rep["extra"]
         u_flat[idx] = u_j
         joint.append({"sigma": round(s_j, 5), "k": round(k_j, 5), "albedo_fitted": bool(fitted_albedo[r]),
                       **{key: (round(v, 9) if isinstance(v, float) else v) for key, v in rep.items()}})
-    albedo_c = np.stack([albedo_of(r, sigma[r], k[r], *scale[r]) for r in range(regions)])
+    albedo_c = np.stack([albedo_of(r, sigma[r], k[r], *scale[r]) if lamp_weight[r] else peak_c[r]
+                         for r in range(regions)])
     flat_labels = labels.ravel()
     todo = np.flatnonzero(usable.ravel() & (k[flat_labels] > 0))
     for first in range(0, todo.size, 1 << 15):                     # bounded memory on large scans
         at = todo[first:first + (1 << 15)]
         lab = flat_labels[at]
+        weight = np.concatenate([np.repeat(lamp_weight[lab][:, None], n, axis=1), np.ones((at.size, 1))], axis=1)
         u_flat[at], _ = refine_in_plane(all_x[:, at], all_l, all_h, z_in, all_ok[:, at], u_flat[at],
-                                        albedo_c[lab], sigma[lab], k[lab])
+                                        albedo_c[lab], sigma[lab], k[lab], lobe_weight=weight)
     u = u_flat.reshape(h, w, 2)
     lobes = np.stack([_lobe_in_plane(u, h_in[i], z_in, sigma[labels], k[labels])[0] * (u @ l_in[i] > 0)
-                      for i in range(n)]) * ok
-    lobe_z = k * np.exp(-alpha_z[:, None] ** 2 / (2.0 * sigma[None, :] ** 2))          # (N, R) at n = +z
+                      for i in range(n)]) * ok * lamp_weight[labels]
+    lobe_z = lamp_weight * k * np.exp(-alpha_z[:, None] ** 2 / (2.0 * sigma[None, :] ** 2))   # (N, R) at n = +z
     cleaned = np.maximum(images - lobes[..., None].astype(np.float32), 0.0)
     # how much the lobes lift a flat pixel (n = +z), relative to its diffuse value, worst region
     rho_grey = np.maximum(np.nanmean(albedo_c, axis=1), 1e-6)
     lift_up = float(np.max(lobe_z.mean(axis=0) / (rho_grey * np.mean(lights[:, 2]))))
     return LobeRemoval(cleaned.astype(np.float32), albedo_c, sigma.copy(), k.copy(),
                        {"rounds": history, "joint": joint, "albedo_fitted": fitted_albedo.tolist(),
-                        "lobe_max": float(lobes.max()), "lobe_at_up": lift_up})
+                        "lobe_max": float(lobes.max()), "lobe_at_up": lift_up,
+                        "lamp_lobes_removed": (lamp_weight > 0).tolist()})

@@ -200,3 +200,45 @@ def test_choose_method(tmp_path):
         choose_method(sessions["one-lamp"], "ps2")
     with pytest.raises(GlossScanError, match="unknown method"):
         choose_method(sessions["one-lamp"], "magic")
+
+
+def test_nearly_flat_mottled_sheet_takes_the_papers_model():
+    """A flat glossy sheet (σ 0.2, k 0.1) whose albedo has a ±3 % mottle (the Cycles emboss case):
+    two lamps and the reflector give two numbers per flat pixel for ρ, σ, k, and the free-albedo joint
+    fit walked to a lamp lobe 1.7× the diffuse value (ρ 0.36 for 0.72). The lobe is not supported (in-plane
+    tilt below LAMP_LOBE_MIN_TILT_DEG), so the paper's solution is taken (§4.1: lamp passes diffuse, ρ their
+    histogram peak), and n_x, which the mottle hides, is taken as 0 (flat seeds) instead of √(1 − |u|²)."""
+    sheet = synthetic_sheet("flat", SIZE, 300, sigma=0.2, k=0.1, seed=1)
+    tex = gaussian_filter(np.random.default_rng(6).standard_normal(SIZE), 6)
+    sheet.albedo = (sheet.albedo * (1 + 0.03 * tex / tex.std())[..., None]).astype(np.float32)
+    lights = [d for _, d, _ in geometry_lights("two-lamp")]
+    x = scan(sheet, lights, bits=16, seed=1)
+    lobes = remove_lamp_lobes(x[:2], lights[:2], x[2], lights[2])
+    joint = lobes.report["joint"][0]
+    assert joint["lamp_lobe_supported"] is False and "paper" in joint["reason"]
+    assert joint["in_plane_tilt_rms_deg"] < 2.0 and lobes.report["lamp_lobes_removed"] == [False]   # measured 0.11°
+    assert np.array_equal(lobes.images, np.maximum(x[:2], 0.0))        # nothing taken off the lamp passes
+    # ρ holds the lamps' lobe at n = +z: 0.1·exp(−(22.5°)²/2σ²)/cos 45° = 0.021 (measured: worst channel 0.025)
+    assert np.abs(lobes.albedo[0] - sheet.albedo.mean(axis=(0, 1))).max() < 0.035
+    res = two_lamp(lobes.images, lights[:2], lobes.albedo[0], x[2], lights[2])
+    err = angular_error_deg(res.normal, sheet.normal)
+    assert err.mean() < 0.8 and err.max() < 4.0                          # measured 0.42° / 1.88°
+    assert res.report["flat_seeds"] > 0.5 * err.size                      # n_x taken as 0: measured on all pixels
+    assert np.abs(res.albedo - sheet.albedo).mean() < 0.03               # per pixel, the mottle kept: measured 0.021
+
+
+def test_lamp_lobes_can_be_switched_off_in_the_in_plane_model():
+    """refine.in_plane_residual's lobe_weight 0 takes a pass as diffuse (the paper's §4.1 model)."""
+    from glossscan_core.refine import in_plane_residual
+    rng = np.random.default_rng(0)
+    u = np.stack([rng.uniform(-0.3, 0.3, 50), np.full(50, 0.95)], -1)
+    lights_in = np.array([[-0.7071, 0.7071], [0.7071, 0.7071], [-0.0872, 0.9962]])
+    half_in = np.array([[-0.3827, 0.9239], [0.3827, 0.9239], [-0.0436, 0.9990]])
+    images = rng.uniform(0.2, 0.8, (3, 50, 1))
+    valid = np.ones((3, 50), bool)
+    full = in_plane_residual(u, images, lights_in, half_in, [0.0, 1.0], valid, [0.6], 0.2, 0.3).reshape(50, 3)
+    lamps_off = in_plane_residual(u, images, lights_in, half_in, [0.0, 1.0], valid, [0.6], 0.2, 0.3,
+                                  [0.0, 0.0, 1.0]).reshape(50, 3)
+    matte = in_plane_residual(u, images, lights_in, half_in, [0.0, 1.0], valid, [0.6], 0.2, 0.0).reshape(50, 3)
+    assert np.allclose(lamps_off[:, :2], matte[:, :2]) and np.allclose(lamps_off[:, 2], full[:, 2])
+    assert np.abs(full[:, :2] - matte[:, :2]).max() > 0.01
