@@ -159,6 +159,12 @@ MATTE_GAIN = 0.05
 SEARCH_OUTLIER_FACTOR = 10.0
 
 
+def _outlier_cap(pixel_cost):
+    """SEARCH_OUTLIER_FACTOR × the median pixel cost; ∞ where that median is 0 (noise-free data)."""
+    median = float(np.median(pixel_cost))
+    return SEARCH_OUTLIER_FACTOR * median if median > 0 else np.inf
+
+
 def search_gloss(images, lights, valid, normal, candidates=(), max_pixels=600, seed=0):
     """The region σ, k under which the full model explains the samples best: (σ, k, cost per sample).
 
@@ -183,7 +189,7 @@ def search_gloss(images, lights, valid, normal, candidates=(), max_pixels=600, s
         kv = np.full(pick.size, kk, np.float32)
         res = _levenberg_marquardt(im, lights, va, no, sig, kv, max_iterations=8, tolerance_deg=0.01)
         if cap is None:     # the matte candidate comes first and sets the outlier cap
-            cap = SEARCH_OUTLIER_FACTOR * float(np.median(res.pixel_cost))
+            cap = _outlier_cap(res.pixel_cost)
         cost = float(np.minimum(res.pixel_cost, cap).sum() / samples)
         matte_cost = cost if kk == 0 else matte_cost
         if best is None or cost < best[2]:
@@ -277,7 +283,7 @@ def fit_region_model(images, lights, valid, normal, sigma, k, max_iterations=40,
         if not history:
             history.append({"sigma": round(float(sigma), 5), "k": round(float(k), 5),
                             "mean_change_deg": round(float(angular_error_deg(start.normal, normal).mean()), 4)})
-        inlier = start.pixel_cost <= SEARCH_OUTLIER_FACTOR * np.median(start.pixel_cost)
+        inlier = start.pixel_cost <= _outlier_cap(start.pixel_cost)
         sigma, k, p, q, steps = _fit_region_once(images[:, inlier], lights, valid[:, inlier], start.normal[inlier],
                                                  sigma, k, max_iterations - iterations, tolerance)
         iterations += len(steps)

@@ -126,3 +126,10 @@ def test_region_gloss_is_not_steered_by_outlier_pixels(factor, monkeypatch):
         assert abs(sigma / 0.35 - 1) < 0.15 and abs(k / 0.05 - 1) < 0.15
     else:
         assert k == 0 or abs(k / 0.05 - 1) > 0.15
+
+
+def test_region_gloss_on_noise_free_data_keeps_every_pixel():
+    """With no noise most pixel costs are 0 at the truth: the outlier cap must not drop them all."""
+    from glossscan_core import refine
+    assert refine._outlier_cap(np.zeros(10)) == np.inf
+    assert refine._outlier_cap(np.array([0.0, 1.0, 1.0])) == refine.SEARCH_OUTLIER_FACTOR
