@@ -581,7 +581,8 @@ def describe_session(session: Session) -> str:
         if p.registration:
             r = p.registration
             lines.append(f"      registered to {r['reference']}: shift ({r['shift_row_px']:+.3f}, {r['shift_col_px']:+.3f}) px "
-                         f"(row, col), {r['angle_deg']:+.4f}°, scale {r['scale_row']:.5f} × {r['scale_col']:.5f}")
+                         f"(row, col), {r['angle_deg']:+.4f}°, scale {r['scale_row']:.5f} × {r['scale_col']:.5f}"
+                         + (f", on {r['method']} features" if "method" in r else ""))
     unregistered = (doc.get("metadata") or {}).get("registration", {}).get("unregistered", {})
     lines.extend(f"  {name}: {why}" for name, why in unregistered.items())
     return "\n".join(lines)

@@ -301,7 +301,7 @@ def _placed_truth(backend, shape, dpi, placement):
     return unit(place(backend._sheet(shape, dpi, "sheet").normal, placement))
 
 
-def test_passes_are_registered_at_acquisition_and_reconstruct_uses_it(tmp_path):
+def test_passes_are_registered_at_acquisition_and_reconstruct_uses_it(tmp_path, capsys):
     """Every pass lies a little elsewhere (placement up to 1.5 px, 0.5 % carriage scale, 0.1°):
     session.json carries each pass's map onto the first, the raw scans stay as scanned, and
     reconstruct warps the passes by the stored maps."""
@@ -326,6 +326,14 @@ def test_passes_are_registered_at_acquisition_and_reconstruct_uses_it(tmp_path):
         # the stored map takes reference pixel P_0(q) to P_i(q): measured ≤ 0.15 px at the corners
         found = Affine.from_dict(reg).apply(placed[first].apply(corners, centre), centre)
         assert np.abs(found - placed[p["file"]].apply(corners, centre)).max() < 0.25
+    # what `glossscan scan run` prints: each pass's map and which features registered it
+    from glossscan_core.acquisition.cli_scan import _print_registration
+    _print_registration(folder)
+    printed = capsys.readouterr().out
+    for p in doc["passes"][1:]:
+        assert f"{p['file']}: registered to {first}" in printed and f"({p['registration']['method']} features)" in printed
+    from glossscan_core.session import describe_session, load_session
+    assert describe_session(load_session(folder)).count(" features") == len(doc["passes"]) - 1   # glossscan info
     # the repeat of the first pass is registered to it too (drift in placement, not only brightness)
     drift = doc["metadata"]["drift"]["registration"]
     assert drift["reliable"] and max(abs(drift["shift_row_px"]), abs(drift["shift_col_px"])) < 3

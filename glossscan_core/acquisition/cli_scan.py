@@ -118,7 +118,8 @@ def _print_registration(folder):
         if r:
             print(f"  {p.file.name}: registered to {r['reference']}, shift ({r['shift_row_px']:+.3f}, "
                   f"{r['shift_col_px']:+.3f}) px, scale {r['scale_row']:.5f} × {r['scale_col']:.5f}, "
-                  f"feature correlation {r.get('feature_correlation', float('nan')):.3f}")
+                  f"feature correlation {r.get('feature_correlation', float('nan')):.3f}"
+                  + (f" ({r['method']} features)" if "method" in r else ""))
     for name, why in session.document.get("metadata", {}).get("registration", {}).get("unregistered", {}).items():
         print(f"  {name}: {why}")
 
