@@ -253,6 +253,17 @@ def _schur_step(blocks, lam):
     return du, dg
 
 
+def _accepted_step(blocks, lam, cost, trial):
+    """Levenberg–Marquardt's inner loop: :func:`_schur_step` with the damping raised tenfold until
+    ``trial(du, dg) → (parameters, residual, cost)`` lowers ``cost`` (or λ passes 1e8).
+    Returns (parameters, residual, cost, λ); the cost is ≥ ``cost`` when no step helped."""
+    while True:
+        params, r_new, cost_new = trial(*_schur_step(blocks, lam))
+        if cost_new < cost or lam > 1e8:
+            return params, r_new, cost_new, lam
+        lam *= 10.0
+
+
 def fit_region_model(images, lights, valid, normal, sigma, k, max_iterations=40, tolerance=1e-5):
     """σ, k of a region and the normals of its sample pixels under the full model, jointly.
 
@@ -306,6 +317,11 @@ def _fit_region_once(images, lights, valid, normal, sigma, k, max_iterations, to
     def res(p, q, g):
         return _residual(p, q, images, lights, valid, np.float32(np.exp(g[0])) * ones, np.float32(g[1]) * ones)[0]
 
+    def trial(du, dg):          # a step from the current p, q, g
+        pq_g = (p + du[:, 0], q + du[:, 1], np.clip(g + dg, [np.log(0.01), 0.0], [np.log(3.0), 10.0]))
+        r_try = res(*pq_g)
+        return pq_g, r_try, float((r_try * r_try).sum())
+
     r = res(p, q, g)
     cost = float((r * r).sum())
     lam = 1e-3
@@ -317,15 +333,7 @@ def _fit_region_once(images, lights, valid, normal, sigma, k, max_iterations, to
         b1 = (res(p, q, g + [h, 0]) - r) / h                     # ∂r/∂log σ
         b2 = (res(p, q, g + [0, h]) - r) / h                     # ∂r/∂k
         blocks = _normal_blocks(np.stack([a1, a2], -1), np.stack([b1, b2], -1), r)
-        while True:
-            du, dg = _schur_step(blocks, lam)
-            g_new = np.clip(g + dg, [np.log(0.01), 0.0], [np.log(3.0), 10.0])
-            p_new, q_new = p + du[:, 0], q + du[:, 1]
-            r_new = res(p_new, q_new, g_new)
-            cost_new = float((r_new * r_new).sum())
-            if cost_new < cost or lam > 1e8:
-                break
-            lam *= 10.0
+        (p_new, q_new, g_new), r_new, cost_new, lam = _accepted_step(blocks, lam, cost, trial)
         if cost_new >= cost:
             break
         decrease = (cost - cost_new) / max(cost, 1e-30)
@@ -468,19 +476,18 @@ def fit_in_plane_model(images, lights_in, half_in, z_in, valid, u, albedo_of, si
     cost = float((r * r).sum())
     cost_start = cost
     lam, iterations = 1e-3, 0
+    def blocks_at(u, g, r):      # forward-difference Jacobians: A (P, m, 2) in u, B (P, m, G) in g
+        A = np.stack([(res(u + [step, 0.0], g) - r) / step, (res(u + [0.0, step], g) - r) / step], -1)
+        B = np.stack([(res(u, g + d) - r) / step for d in steps], -1)
+        return _normal_blocks(A, B, r)
+
+    def trial(du, dg):          # a step from the current u, g
+        u_g = (_project_in_plane(u + du, max_norm), np.clip(g + dg, lo, hi))
+        r_try = res(*u_g)
+        return u_g, r_try, float((r_try * r_try).sum())
+
     for iterations in range(1, max_iterations + 1):
-        A = np.stack([(res(u + [step, 0.0], g) - r) / step, (res(u + [0.0, step], g) - r) / step], -1)  # (P, m, 2)
-        B = np.stack([(res(u, g + d) - r) / step for d in steps], -1)                                  # (P, m, G)
-        blocks = _normal_blocks(A, B, r)
-        while True:
-            du, dg = _schur_step(blocks, lam)
-            g_new = np.clip(g + dg, lo, hi)
-            u_new = _project_in_plane(u + du, max_norm)
-            r_new = res(u_new, g_new)
-            cost_new = float((r_new * r_new).sum())
-            if cost_new < cost or lam > 1e8:
-                break
-            lam *= 10.0
+        (u_new, g_new), r_new, cost_new, lam = _accepted_step(blocks_at(u, g, r), lam, cost, trial)
         if cost_new >= cost:
             break
         decrease = (cost - cost_new) / max(cost, 1e-30)
@@ -491,9 +498,7 @@ def fit_in_plane_model(images, lights_in, half_in, z_in, valid, u, albedo_of, si
     # the Gauss–Newton covariance of the shared parameters with the u marginalised, s²·S⁻¹ (S: the
     # undamped Schur complement at the solution, s² the cost per sample). It holds for noise only: on a
     # misspecified sheet (an albedo mottle) it stays small where the data do not pin the parameters
-    A = np.stack([(res(u + [step, 0.0], g) - r) / step, (res(u + [0.0, step], g) - r) / step], -1)
-    B = np.stack([(res(u, g + d) - r) / step for d in steps], -1)
-    AtA, AtB, BtB, _, _ = _normal_blocks(A, B, r)
+    AtA, AtB, BtB, _, _ = blocks_at(u, g, r)
     AtA = AtA + 1e-12 * np.eye(2)
     schur = BtB - np.einsum("pki,pkl,plj->ij", AtB, np.linalg.inv(AtA), AtB)
     covariance = np.linalg.pinv(schur, rcond=1e-12) * (cost / samples)
