@@ -6,9 +6,13 @@ each divided by its light's RGB intensity; saturated samples are invalid. The "8
 decode the PNGs at 8 bits (value >> 8, as cv2/PIL do by default), which is how the widely
 quoted plain least-squares figures (ball 4.61°, bear 9.14° measured here) arise.
 
-    python benchmarks/diligent.py [--root ../shared/data/diligent]
+    python benchmarks/diligent.py --root DILIGENT_DIR     (or GLOSSSCAN_DILIGENT=DILIGENT_DIR)
+
+DILIGENT_DIR holds the objects' folders (``ballPNG``, ``bearPNG``) as the DiLiGenT release lays
+them out; the data is not part of the repository.
 """
 import argparse
+import os
 import sys
 import time
 from pathlib import Path
@@ -23,9 +27,17 @@ sys.path.insert(0, str(ROOT))
 from glossscan_core.geometry import angular_error_deg  # noqa: E402
 from glossscan_core.photometric_stereo import least_squares, robust  # noqa: E402
 
-DEFAULT_DATA = ROOT.parent / "shared" / "data" / "diligent"
+#: environment variable naming the DiLiGenT folder (the folder holding ballPNG/, bearPNG/)
+DATA_VARIABLE = "GLOSSSCAN_DILIGENT"
+OBJECTS = ("ball", "bear")
 REFERENCE = {"ball": 4.61, "bear": 9.14}      # plain least squares, measured here (README of the data)
 TARGET_ROBUST = {"ball": 2.5, "bear": 7.3}
+
+
+def data_root():
+    """The DiLiGenT folder named by $GLOSSSCAN_DILIGENT, or None when it is unset."""
+    value = os.environ.get(DATA_VARIABLE, "").strip()
+    return Path(value) if value else None
 
 
 def load(folder):
@@ -49,11 +61,18 @@ def as_images(raw, intensities, bits):
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--root", type=Path, default=DEFAULT_DATA)
+    parser.add_argument("--root", type=Path, default=data_root(),
+                        help=f"the DiLiGenT folder (holding ballPNG/, bearPNG/); default ${DATA_VARIABLE}")
     args = parser.parse_args()
+    if args.root is None:
+        parser.error(f"say where the DiLiGenT data is: --root DIR or {DATA_VARIABLE}=DIR")
+    missing = [name for name in OBJECTS if not (args.root / f"{name}PNG").is_dir()]
+    if missing:
+        parser.error(f"{args.root} has no {', '.join(n + 'PNG' for n in missing)} folder: point --root at "
+                     "the folder that holds the DiLiGenT objects")
     print("| object | method | decode | mean ° | median ° | p95 ° | seconds | reference |")
     print("|---|---|---|---:|---:|---:|---:|---|")
-    for name in ("ball", "bear"):
+    for name in OBJECTS:
         raw, lights, intensities, truth = load(args.root / f"{name}PNG")
         for method, solve in (("least squares", least_squares), ("robust", robust)):
             for bits in (16, 8):

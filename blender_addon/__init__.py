@@ -1,7 +1,7 @@
 """GlossScan for Blender: scan a flat sheet, reconstruct its maps, build a relightable material.
 
 This module only registers; preferences, scene properties, operators and the interface live
-in their own modules (DESIGN.md §6).
+in their own modules (the layout of Blender's core add-ons).
 """
 from . import operators, preferences, properties, ui
 

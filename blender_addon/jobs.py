@@ -4,7 +4,7 @@
 the job records the message and the fraction done, and raises out of the callback when the
 user cancelled, so the pipeline stops before it moves its temporary output into place (it
 never leaves a partial map set). Pure Python: no bpy, usable from the modal operator, or
-synchronously in ``bpy.app.background`` where timers never fire (DESIGN.md §7).
+synchronously in ``bpy.app.background`` where timers never fire (docs/conventions.md, Blender facts).
 """
 import threading
 import traceback

@@ -1,9 +1,9 @@
 """Relight preview rig: a sun at a chosen elevation and azimuth, an environment, a top camera.
 
-Directions follow DESIGN.md §3 with the sheet built by :func:`material.build_sheet` lying in
+Directions follow docs/conventions.md with the sheet built by :func:`material.build_sheet` lying in
 the world XY plane (+X right, +Y up the image, +Z toward the viewer), so a light direction s
 of the sheet frame is the same vector in world space. A sun of strength π gives a Lambertian of
-albedo ρ the value ρ·cos θ (DESIGN.md §7): renders are then in the core's pixel units.
+albedo ρ the value ρ·cos θ (docs/conventions.md, Blender facts): renders are then in the core's pixel units.
 """
 import math
 
@@ -13,7 +13,7 @@ from mathutils import Vector
 SUN = "GlossScan Sun"
 CAMERA = "GlossScan Camera"
 WORLD = "GlossScan World"
-#: sun strength that makes renders read in the pixel units of DESIGN.md §3.
+#: sun strength that makes renders read in the pixel units of docs/conventions.md.
 CALIBRATED_SUN = math.pi
 
 

@@ -14,7 +14,7 @@ Node graph (rebuilt from scratch on every call)::
 
 The images are derived from the map set by :mod:`glossscan_core.microfacet` (σ, k → roughness,
 Specular IOR Level; albedo → Base Color that undoes the specular layer's dimming) and the
-normal is encoded 0.5·n + 0.5 (DESIGN.md §3), written as float EXR into ``MAPS/principled/`` so
+normal is encoded 0.5·n + 0.5 (docs/conventions.md), written as float EXR into ``MAPS/principled/`` so
 that Blender's own glTF exporter finds plain image → socket links.
 """
 import json
@@ -68,7 +68,7 @@ def read_report(maps_dir):
 
 
 def sheet_size_m(width_px, height_px, dpi):
-    """Physical size (width, height) in metres: pixels / dpi · 25.4 mm (DESIGN.md §3)."""
+    """Physical size (width, height) in metres: pixels / dpi · 25.4 mm (docs/conventions.md)."""
     return width_px / dpi * 0.0254, height_px / dpi * 0.0254
 
 
@@ -150,7 +150,7 @@ def _build_nodes(material, images, displacement):
             nmap = nodes.new("ShaderNodeNormalMap")
             # displaced, the tangent frame follows the displaced surface and a tangent-space map
             # would tilt the normals twice (measured: relit truth 20 dB against 40 dB); the maps'
-            # sheet frame is the plane's object frame (DESIGN §3), so object space is exact
+            # sheet frame is the plane's object frame (docs/conventions.md), so object space is exact
             nmap.space = "OBJECT" if displacement and "height" in images else "TANGENT"
             nmap.uv_map = "UVMap"
             nmap.location = (-150, tex.location.y)

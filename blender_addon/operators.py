@@ -226,7 +226,7 @@ class GLOSSSCAN_OT_reconstruct(bpy.types.Operator):
         job = ReconstructJob(session, out, props.method, props.force)
         props.running, props.task, props.progress, props.status = True, "reconstruct", 0.0, "reconstructing…"
         if bpy.app.background or context.window is None:
-            # timers never fire headless (DESIGN.md §7): run synchronously
+            # timers never fire headless (docs/conventions.md, Blender facts): run synchronously
             return self._finish(context, job.run())
         self._job = job.start()
         wm = context.window_manager

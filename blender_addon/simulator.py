@@ -14,15 +14,15 @@ truth (§6): a flat patch of each material lit from −40° to 40° in 5° steps
 specular component fitted with eq. (5) by ``glossscan_core.gloss`` (:func:`goniometric_fit`).
 
 The scanner (paper Figure 1): the geometries of ``glossscan_core.synthetic.GEOMETRIES`` and
-rotate-and-rescan, with the lamps as directional suns of strength π (DESIGN §7: a Lambertian of
-albedo ρ then reads ρ·cos θ, the pixel units of DESIGN §3) or, as an option, as a linear lamp of
+rotate-and-rescan, with the lamps as directional suns of strength π (docs/conventions.md, Blender facts: a Lambertian of
+albedo ρ then reads ρ·cos θ, the pixel units of docs/conventions.md) or, as an option, as a linear lamp of
 finite length and distance moved like a carriage (rendered in bands, calibrated by a white
 reference rendered the same way). Shot and read noise and 8/16-bit quantisation follow
 ``glossscan_core.synthetic.simulate_scan``'s model. The output is a session folder (format v1)
 plus the true maps in ``truth/`` (``glossscan_core.synthetic.write_truth``).
 
 Everything is rendered in a temporary scene that is removed afterwards with every datablock it
-created, because inside Blender this runs in the user's file. The world is black (DESIGN §7).
+created, because inside Blender this runs in the user's file. The world is black (docs/conventions.md, Blender facts).
 """
 import json
 import math
@@ -56,7 +56,7 @@ GONIO_ANGLES_DEG = tuple(range(-40, 41, 5))
 #: light angles outside the fit where the fitted lobe is checked against Cycles: the scanner's 45°
 #: lamps (α = 22.5°) lie just beyond the fit's α ≤ 20°.
 GONIO_CHECK_DEG = (45, 50)
-#: sun strength that makes a Lambertian read ρ·cos θ (DESIGN §7; measured exact at 1-px box filter).
+#: sun strength that makes a Lambertian read ρ·cos θ (docs/conventions.md, Blender facts; measured exact at 1-px box filter).
 SUN_STRENGTH = math.pi
 
 
@@ -286,7 +286,7 @@ class _Scene:
         s.view_settings.gamma = 1.0
         world = self._own(bpy.data.worlds.new("glossscan_sim_black"))
         background = world.node_tree.nodes.get("Background")
-        background.inputs["Strength"].default_value = 0.0    # a new world is not black (DESIGN §7)
+        background.inputs["Strength"].default_value = 0.0    # a new world is not black (docs/conventions.md, Blender facts)
         background.inputs["Color"].default_value = (0, 0, 0, 1)
         s.world = world
         cam = self._own(bpy.data.cameras.new("glossscan_sim_camera"))
@@ -361,7 +361,7 @@ class _Scene:
             array = array[..., None]
         h, w, c = array.shape
         img = self._own(bpy.data.images.new(name, w, h, alpha=False, float_buffer=True))
-        img.colorspace_settings.name = "Non-Color"      # before the pixels (DESIGN §7)
+        img.colorspace_settings.name = "Non-Color"      # before the pixels (docs/conventions.md, Blender facts)
         rgba = np.ones((h, w, 4), np.float32)
         rgba[..., :c] = array[::-1]
         if c == 1:

@@ -1,7 +1,7 @@
 """Albedo from the histogram peak of a homogeneous area (paper §3.1).
 
 On a sheet of one material most pixels face the viewer, so the peak of the histogram of a
-lamp pass is the value of a pixel with n = +z, which reads ρ·s_z (DESIGN.md §3): the
+lamp pass is the value of a pixel with n = +z, which reads ρ·s_z (docs/conventions.md): the
 albedo is the peak value divided by the lamp's cosine factor s_z.
 """
 import numpy as np
@@ -38,7 +38,7 @@ def histogram_peak(values, bins=512, smoothing_bins=2.0):
 def histogram_peak_albedo(image, light, mask=None, labels=None, bins=512):
     """Albedo per colour channel from a lamp pass by the histogram peak (paper §3.1).
 
-    image: (H, W, C) float32 in DESIGN.md §3 units, taken under ``light`` (3,) unit vector.
+    image: (H, W, C) float32 in docs/conventions.md units, taken under ``light`` (3,) unit vector.
     mask: (H, W) bool of pixels to use (e.g. not clipped). labels: optional (H, W) int region
     map; then one albedo per region is returned, shape (R, C) for R = labels.max() + 1,
     else shape (C,). Divides the peak by the lamp's cosine factor s_z.

@@ -1,4 +1,4 @@
-"""Vectors and angles in the sheet frame of DESIGN.md §3.
+"""Vectors and angles in the sheet frame of docs/conventions.md.
 
 Sheet frame: x to the right of the image, y up the image (toward row 0), z out of the
 sheet toward the sensor; the viewer is +z (orthographic).
@@ -20,7 +20,7 @@ def direction_from_angles(elevation_deg, azimuth_deg):
 
     Azimuth is measured in the sheet plane from +x toward +y, in degrees: a linear
     lamp parallel to x on the −y side at elevation e is azimuth −90°, giving
-    ``(0, −cos e, sin e)`` as in DESIGN.md §3.
+    ``(0, −cos e, sin e)`` as in docs/conventions.md.
     """
     e, a = np.radians(elevation_deg), np.radians(azimuth_deg)
     return np.array([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)])

@@ -1,7 +1,7 @@
 """Height from a normal map by least-squares integration (a DCT Poisson solver).
 
 The gradient field of the normals, p = ∂z/∂x = −n_x/n_z and q = ∂z/∂y = −n_y/n_z (sheet frame
-of DESIGN.md §3, y up the image), is integrated by solving the Poisson equation ∇²z = ∂p/∂x +
+of docs/conventions.md, y up the image), is integrated by solving the Poisson equation ∇²z = ∂p/∂x +
 ∂q/∂y with Neumann boundaries by the discrete cosine transform (Simchony, Chellappa & Shao,
 IEEE PAMI 12(5), 1990), which, unlike Frankot–Chellappa's FFT, does not assume the sheet is
 periodic.

@@ -2,7 +2,7 @@
 
 Supported inputs are 8/16-bit PNG, 8/16-bit integer or float TIFF and float (half or
 full) OpenEXR. Arrays are always (height, width, channels), row 0 at the top of the image
-(the sheet frame's +y end, DESIGN §3). Integer files keep their native dtype so that a
+(the sheet frame's +y end, docs/conventions.md). Integer files keep their native dtype so that a
 pass costs its file size in memory; callers divide by :attr:`RawImage.max_code`.
 
 Every writer is atomic: the data go to a hidden temporary file in the target's folder,

@@ -1,12 +1,12 @@
 """From the simplified Torrance–Sparrow lobe (σ, k) to Blender's Principled BSDF, and back.
 
-The core reports gloss as the paper's lobe (§3.3, eq. 1; DESIGN.md §3)::
+The core reports gloss as the paper's lobe (§3.3, eq. 1; docs/conventions.md)::
 
     I_s = k · exp(−α²/(2σ²)) / cos θ        (pixel units: a Lambertian of albedo ρ reads ρ·cos θ)
 
 Blender's Principled BSDF (GGX distribution, Cycles) has a roughness r, a microfacet width
 a = r², and a normal-incidence reflectance F0 = ((IOR−1)/(IOR+1))² · 2 · level, which for the
-default IOR 1.5 is F0 = 0.08 · level (DESIGN.md §7). Lit by a sun of strength π (irradiance π,
+default IOR 1.5 is F0 = 0.08 · level (docs/conventions.md, Blender facts). Lit by a sun of strength π (irradiance π,
 the scale of §3) and seen from +z, its specular radiance is
 
     L_s = π · F·G·D(α) / (4 · cos θ),   D(α) = a² / (π cos⁴α (a² + tan²α)²),

@@ -104,7 +104,7 @@ def _solve_by_pattern(intensity, lights, valid):
 def least_squares(images, lights, valid=None):
     """Least-squares photometric stereo (paper §4.2 eq. 4, N ≥ 3 lights), vectorised.
 
-    images: (N, H, W, C) float32 in the pixel units of DESIGN.md §3; lights: (N, 3) unit
+    images: (N, H, W, C) float32 in the pixel units of docs/conventions.md; lights: (N, 3) unit
     vectors toward the lights; valid: (N, H, W) bool, False for samples to leave out
     (clipped, shadowed). Raises CoplanarLightsError / TooFewPassesError for an unusable
     light set. Pixels with fewer than three non-coplanar valid samples are ``unsolved``.

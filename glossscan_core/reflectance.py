@@ -1,7 +1,7 @@
 """The reflection model shared by the estimators and the forward renderer.
 
 A pixel is the sum of a Lambertian term and the simplified Torrance–Sparrow lobe of
-the paper (§3.3, eq. 1), in the pixel units of DESIGN.md §3::
+the paper (§3.3, eq. 1), in the pixel units of docs/conventions.md::
 
     I = ρ·max(0, n·s) + k·exp(−α²/(2σ²)) / cos θ        (lobe only where n·s > 0)
 

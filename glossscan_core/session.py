@@ -4,7 +4,7 @@ A session folder holds ``session.json`` and the image files it names: one file p
 pass, each under one light, optionally with a white reference and a dark frame. The JSON
 schema is ``glossscan_core/schemas/session-v1.schema.json``.
 
-Calibrated values follow DESIGN §3: a Lambertian surface of albedo ρ and normal n under the
+Calibrated values follow docs/conventions.md: a Lambertian surface of albedo ρ and normal n under the
 light direction s reads ``ρ·max(0, n·s)``. An integer file's code c becomes ``c / max_code``
 and is decoded by the session's transfer ("linear" or "srgb"); float files are linear. Per
 pass, with a white reference W (reflectance ρ_w) and a dark frame D (default 0)::
@@ -491,7 +491,7 @@ class PassReader:
 
         Returns
         -------
-        values : (h, W, C) float32, in the pixel units of DESIGN §3 (ρ·n·s). Not clamped:
+        values : (h, W, C) float32, in the pixel units of docs/conventions.md (ρ·n·s). Not clamped:
             noise can make them slightly negative. At clipped pixels they are finite (0 where the
             white reference is not above the dark) but meaningless.
         clipped : (h, W) bool, True where the pixel must not be used.

@@ -38,7 +38,7 @@ each level starts from the bilinear upsampling of
 the coarser solution (gradients kept, Z doubled), so that the slow, low-frequency part of the
 shape is found where a sweep reaches across the whole sheet.
 
-Conventions: arrays are rows × columns; the sheet frame of DESIGN.md §3 has y up the image,
+Conventions: arrays are rows × columns; the sheet frame of docs/conventions.md has y up the image,
 so the solver works with q_r = ∂Z/∂row = −q and converts at the end. The borders are Neumann
 (edge values repeated), which suits a sheet lying flat on the platen.
 """
@@ -252,7 +252,7 @@ def shape_from_shading(image, light, albedo, specular_mask=None, specular_light=
                        z_step="poisson", valid=None, highlight_margin=0.03, highlight_dilation=3, gloss=None):
     """Normals of a sheet from one lamp pass by Zheng–Chellappa SFS (paper §3.2, eqs. 1–2).
 
-    image: (H, W) or (H, W, C) float32 pass in DESIGN.md §3 units (a Lambertian ρ·max(0, n·s)),
+    image: (H, W) or (H, W, C) float32 pass in docs/conventions.md units (a Lambertian ρ·max(0, n·s)),
     light: (3,) unit vector toward the lamp, albedo: ρ as a scalar, (C,), (H, W) or (H, W, C)
     (e.g. the histogram-peak albedo of §3.1 per region). specular_mask: optional (H, W) weight
     S ∈ [0, 1] (bool allowed) of pixels at the specular peak of the reflector pass, whose light

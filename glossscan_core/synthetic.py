@@ -86,7 +86,7 @@ def synthetic_sheet(kind="bumps", size=(256, 256), dpi=300.0, sigma=0.1, k=0.2, 
 
 
 #: Scanner geometries of the paper's Figure 1, as (role, elevation°, azimuth°, name).
-#: Azimuth −90° is the −y side (DESIGN.md §3). The reflector sits 0−δ° with δ = 5°.
+#: Azimuth −90° is the −y side (docs/conventions.md). The reflector sits 0−δ° with δ = 5°.
 REFLECTOR_DELTA_DEG = 5.0
 GEOMETRIES = {
     "one-lamp": [("diffuse", 45.0, -90.0, "lamp 45°"),
@@ -110,7 +110,7 @@ def simulate_scan(maps, lights, bit_depth=16, exposure=0.5, read_noise=3e-4, sho
     """Render, add noise and quantise the passes: list of uint8/uint16 images (H, W, 3).
 
     A stored code is round(clip(exposure·v + noise) · (2^bits − 1)) for a true value v in
-    DESIGN.md §3 units; the noise variance is read_noise² + shot_noise·(exposure·v).
+    docs/conventions.md units; the noise variance is read_noise² + shot_noise·(exposure·v).
     ``exposure`` < 1 leaves headroom for highlights, and is the pass's light intensity.
     """
     rng = np.random.default_rng(seed)

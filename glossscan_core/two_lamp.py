@@ -1,6 +1,6 @@
 """Photometric stereo with two lamps whose directions span a plane (paper §4.1), known albedo.
 
-On a flat-bed scanner both lamps are parallel to the scan axis (DESIGN.md §3): the light vectors
+On a flat-bed scanner both lamps are parallel to the scan axis (docs/conventions.md): the light vectors
 s1, s2 lie in the y–z plane and g = ρn is seen only in that plane. With the albedo ρ known:
 
 1. In-plane part (closed form): g_in = a s1 + b s2 with [x1, x2] = [[1, c], [c, 1]] [a, b],
@@ -312,7 +312,7 @@ def two_lamp(images, lights, albedo, specular=None, specular_light=None, valid=N
              albedo_factors=ALBEDO_FACTORS, flat_px=16.0):
     """Normals from two (or more coplanar) lamp passes with known albedo (paper §4.1).
 
-    images: (N, H, W, C) float32 lamp passes in DESIGN.md §3 units; lights: (N, 3) unit vectors,
+    images: (N, H, W, C) float32 lamp passes in docs/conventions.md units; lights: (N, 3) unit vectors,
     coplanar; albedo: ρ as a scalar, (C,), (H, W) or (H, W, C) (e.g. the §3.1 histogram-peak
     albedo per region); specular: optional reflector pass (H, W, C) with ``specular_light``;
     valid: (N, H, W) bool, False for clipped samples. See the module text for the method, its

@@ -4,7 +4,7 @@ Run as ``python render_scripts/fit_principled_mapping.py [--size 64] [--json out
 module) or ``blender -b -P render_scripts/fit_principled_mapping.py -- [ARGS]``.
 
 Each measurement renders, with Cycles on the CPU, a black (base colour 0) Principled BSDF plane
-seen orthographically from +z under one sun of strength π (DESIGN.md §7: then a Lambertian of
+seen orthographically from +z under one sun of strength π (docs/conventions.md, Blender facts: then a Lambertian of
 albedo ρ reads ρ·cos θ, the pixel units of §3) placed like the scanner's reflector (0−δ°). A
 float normal map of a 2-D grid of tilts (one texel per pixel, closest interpolation, 1-px box
 filter) gives every pixel a known normal, hence a known lobe angle α and cos θ. The simplified
@@ -51,7 +51,7 @@ def _float_image(name, array):
     """A packed float Non-Color image from (H, W, 3) top-down data (Blender rows are bottom-up)."""
     h, w = array.shape[:2]
     image = bpy.data.images.new(name, w, h, alpha=False, float_buffer=True)
-    image.colorspace_settings.name = "Non-Color"       # before the pixels (DESIGN.md §7)
+    image.colorspace_settings.name = "Non-Color"       # before the pixels (docs/conventions.md, Blender facts)
     rgba = np.ones((h, w, 4), np.float32)
     rgba[..., :3] = array[::-1]
     image.pixels.foreach_set(rgba.ravel())

@@ -29,7 +29,7 @@ def _counts():
 
 
 def test_cycles_lambert_matches_the_forward_model_and_leaves_nothing_behind():
-    """Without interreflections a matte sheet in Cycles reads ρ·max(0, n·s) (DESIGN §3) in the
+    """Without interreflections a matte sheet in Cycles reads ρ·max(0, n·s) (docs/conventions.md) in the
     sheet frame: this pins the orientation, the sun's strength and the black world."""
     spec = sim.make_sheet("bumps", 64, 300.0, seed=1)
     spec.materials[0].k = 0.0

@@ -1,21 +1,35 @@
-"""Photometric stereo on real photographs with ground truth: DiLiGenT ball and bear (../shared/data)."""
+"""Photometric stereo on real photographs with ground truth: DiLiGenT ball and bear.
+
+The data is not part of the repository: set GLOSSSCAN_DILIGENT to the folder that holds
+``ballPNG/`` and ``bearPNG/``. Without it these tests are left out (pytest says so); with
+GLOSSSCAN_REQUIRE_DATA=1, as CI sets, a missing data set fails them instead.
+"""
+import os
 import sys
 from pathlib import Path
 
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-from diligent import DEFAULT_DATA, as_images, load  # noqa: E402
+from diligent import DATA_VARIABLE, as_images, data_root, load  # noqa: E402
 
 from glossscan_core.geometry import angular_error_deg  # noqa: E402
 from glossscan_core.photometric_stereo import least_squares, robust  # noqa: E402
 
 
+REQUIRED = os.environ.get("GLOSSSCAN_REQUIRE_DATA") == "1"
+pytestmark = pytest.mark.skipif(data_root() is None and not REQUIRED,
+                                reason=f"DiLiGenT data not given: set {DATA_VARIABLE}=DIR to run these tests")
+
+
 @pytest.fixture(scope="module", params=["ball", "bear"])
 def diligent(request):
-    folder = DEFAULT_DATA / f"{request.param}PNG"
+    root = data_root()
+    if root is None:
+        pytest.fail(f"GLOSSSCAN_REQUIRE_DATA=1 but {DATA_VARIABLE} is not set: say where the DiLiGenT data is")
+    folder = root / f"{request.param}PNG"
     if not folder.is_dir():
-        pytest.fail(f"DiLiGenT data missing at {folder}: the tests expect ../shared beside the repository")
+        pytest.fail(f"{DATA_VARIABLE}={root} has no {folder.name}/ folder: point it at the DiLiGenT objects")
     return request.param, load(folder)
 
 

@@ -32,7 +32,7 @@ def sheet(h=H, w=W, seed=1):
 
 
 def shade(albedo, normals, s):
-    """ρ·max(0, n·s), the calibrated value of DESIGN §3."""
+    """ρ·max(0, n·s), the calibrated value of docs/conventions.md."""
     return albedo * np.clip(normals @ np.asarray(s), 0, None)[..., None]
 
 

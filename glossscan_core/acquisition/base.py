@@ -2,7 +2,7 @@
 
 A :class:`Backend` lists its devices, tells a device's :class:`Capabilities` and scans with
 :class:`ScanSettings` into a :class:`ScanResult`: an (H, W, C) uint16 (or uint8) image, row 0 at
-the top of the image (the sheet frame's +y end, DESIGN §3), with its dpi and metadata.
+the top of the image (the sheet frame's +y end, docs/conventions.md), with its dpi and metadata.
 
 Lights are not a backend's business, except for the simulator, which must know what to render:
 every scan gets the :class:`Light` of its plan step and the ``target`` on the platen ("sheet",
@@ -107,7 +107,7 @@ class Light:
     """The light of one plan step.
 
     direction : unit vector from the sheet toward the light (z > 0), in the scanner frame (the
-        sheet frame of DESIGN §3 for an unturned sheet).
+        sheet frame of docs/conventions.md for an unturned sheet).
     role : "diffuse" (a lamp) or "specular" (the near-coaxial reflector).
     scanner_lamp : the scanner's own lamp lights this pass (else it is switched off and an
         external lamp, a lamp controller channel or a manual lamp, lights the sheet).

@@ -5,7 +5,7 @@ The passes are described either by a **sidecar** JSON file — the session.json 
 folder, ``format``/``version`` optional — or by a **name pattern** such as
 ``"scan_e{elevation}_a{azimuth}_{kind}.tif"`` with the fields
 
-- ``{elevation}``, ``{azimuth}``: the light, degrees (DESIGN §3: azimuth from +x toward +y;
+- ``{elevation}``, ``{azimuth}``: the light, degrees (docs/conventions.md: azimuth from +x toward +y;
   the −y side is −90); both needed unless given once for all files;
 - ``{role}``: ``diffuse`` or ``specular`` (default diffuse);
 - ``{kind}``: ``sheet`` (default), ``white`` or ``dark``; a white/dark file belongs to the

@@ -70,7 +70,7 @@ class FirmwareModel:
     # ------------------------------------------------------------ ep0 setup handler
     def check_header(self, bmRequestType: int, bRequest: int, wValue: int, wIndex: int, wLength: int) -> None:
         """Raise Stall unless the setup packet alone is acceptable (all FunctionFS lets an OUT
-        request be refused on, DESIGN §7)."""
+        request be refused on, docs/conventions.md, Blender facts)."""
         if wIndex != 0:
             raise Stall("no such interface")
         n = self.channels

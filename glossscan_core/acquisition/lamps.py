@@ -27,7 +27,7 @@ carries nothing else)::
 The device STALLs every request whose header it cannot accept: an unknown bRequest, a wrong
 direction, wLength ≠ the table's (so SET_LEVELS for another channel count), or a watchdog timeout outside [min, max] (0 is outside: the watchdog cannot be switched off). Only
 the header is checked, because a FunctionFS device acknowledges OUT data as soon as it is read
-(DESIGN §7). **Watchdog**: when no request has arrived for the watchdog time, the device sets
+(docs/conventions.md, Blender facts). **Watchdog**: when no request has arrived for the watchdog time, the device sets
 every level to 0 and raises flag bit 0 until the next SET_LEVELS. Any request counts as the
 host being alive; during a scan the host PINGs every ``watchdog/4``.
 

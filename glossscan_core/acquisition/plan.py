@@ -73,7 +73,7 @@ class ScanPlan:
             s = np.asarray(light.direction, float)
             if s.shape != (3,) or not np.isfinite(s).all() or abs(np.linalg.norm(s) - 1) > 1e-3 or s[2] <= 0:
                 raise ScanPlanError(f"light {light.name!r}: direction {list(light.direction)} must be a unit "
-                                    "vector toward the light with z > 0 (DESIGN §3)")
+                                    "vector toward the light with z > 0 (docs/conventions.md)")
             if light.role not in ("diffuse", "specular"):
                 raise ScanPlanError(f"light {light.name!r}: role {light.role!r} is not 'diffuse' or 'specular'")
             if light.rotation not in (0, 90, 180, 270):

@@ -7,7 +7,7 @@ quantisation). Inside Blender the add-on passes its Cycles simulator
 
     renderer(target, light, size_px, dpi) -> (H, W, 3) float32
 
-returning linear values in DESIGN §3 units (a Lambertian of albedo ρ reads ρ·max(0, n·s)) for
+returning linear values in docs/conventions.md units (a Lambertian of albedo ρ reads ρ·max(0, n·s)) for
 ``target`` "sheet", "white" (a Lambertian white of reflectance 1) or "dark" (every lamp off).
 The backend then exposes, adds noise and quantises (``synthetic.quantise``, the noise of
 ``simulate_scan``'s defaults) as the forward model does, so both
