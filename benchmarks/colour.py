@@ -1,4 +1,4 @@
-"""Colour and spectral accuracy on simulated scans (issue 7): prints three Markdown tables.
+"""Colour and spectral accuracy on simulated scans: prints three Markdown tables.
 
 1. Scanner characterisation on a simulated ColorChecker scan (white-LED lamp, Nikon 5100
    sensitivities, 16-bit, noise): ΔE2000 before/after, leave-one-out, and on held-out spectra.
@@ -28,15 +28,16 @@ with warnings.catch_warnings():
     warnings.simplefilter("ignore")
     import colour
 
-from glossscan_core import spectral as sp  # noqa: E402
-from glossscan_core.colour_calibration import (METHODS, ChartLayout, characterise, delta_e_2000,  # noqa: E402
-                                               measure_patches, patch_centres)
+from glossscan_core import colorimetry as sp  # noqa: E402
+from glossscan_core.colorimetry.correction import METHODS, characterise
+from glossscan_core.colorimetry.chart import ChartLayout, measure_patches, patch_centres
+from glossscan_core.colorimetry.spaces import delta_e_2000
 from glossscan_core.session import load_session, open_pass  # noqa: E402
 from glossscan_core.synthetic import CHART_LAMPS, CHART_SENSOR, write_chart_session  # noqa: E402
 
 
 def _de(a_lab, b_lab):
-    with sp._quiet():
+    with sp.quiet():
         return colour.delta_E(a_lab, b_lab, method="CIE 2000")
 
 
@@ -150,7 +151,7 @@ def run(args, tmp):
 
 
 def _working_xyz(rgb):
-    from glossscan_core.colour_calibration import working_to_xyz
+    from glossscan_core.colorimetry.spaces import working_to_xyz
     return working_to_xyz(rgb)
 
 

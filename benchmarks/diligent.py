@@ -25,7 +25,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from glossscan_core.geometry import angular_error_deg  # noqa: E402
-from glossscan_core.photometric_stereo import least_squares, robust  # noqa: E402
+from glossscan_core.normals.photometric_stereo import least_squares, robust  # noqa: E402
 
 #: environment variable naming the DiLiGenT folder (the folder holding ballPNG/, bearPNG/)
 DATA_VARIABLE = "GLOSSSCAN_DILIGENT"

@@ -3,7 +3,7 @@
 Default: an A4 sheet at 600 dpi (4960 × 7016 px) scanned in 4 passes (three point lights and
 the reflector, 16-bit TIFF). The session is simulated once into a cache folder, then
 reconstruct runs in a fresh process whose peak resident memory is read from the kernel.
-Runs it twice, without joint refinement (issue 2's stages) and with it (the default), and
+Runs it twice, without joint refinement (the stages before joint refinement) and with it (the default), and
 prints for each a table of seconds and Mpx/s per stage, the wall time and the peak memory.
 
     python benchmarks/speed.py [--width 4960 --height 7016] [--cache out/bench-a4]
@@ -43,7 +43,7 @@ def main():
     mpx = args.width * args.height / 1e6
     for joint in (False, True):
         report, wall, peak_gb = run(session, args.cache, joint)
-        title = ("issue 2's stages: albedo, normals, gloss fit, height, EXR writing (--no-joint-refinement)"
+        title = ("the stages before joint refinement: albedo, normals, gloss fit, height, EXR writing (--no-joint-refinement)"
                  if not joint else "the default, with joint refinement")
         print(f"\nreconstruct of {args.width}×{args.height} px ({mpx:.1f} Mpx), "
               f"{len(report['clipped_pixels'])} passes, on {os.cpu_count()} cores — {title}\n")

@@ -1,6 +1,6 @@
 """Reconstruct off the UI thread: a worker thread with progress and cooperative cancel.
 
-``glossscan_core.pipeline.reconstruct`` reports each stage through its ``progress`` callback;
+``glossscan_core.reconstruct.reconstruct`` reports each stage through its ``progress`` callback;
 the job records the message and the fraction done, and raises out of the callback when the
 user cancelled, so the pipeline stops before it moves its temporary output into place (it
 never leaves a partial map set). Pure Python: no bpy, usable from the modal operator, or
@@ -40,7 +40,7 @@ class ReconstructJob:
 
     def run(self):
         try:
-            from glossscan_core.pipeline import reconstruct
+            from glossscan_core.reconstruct import reconstruct
             self._progress("starting")
             self.report = reconstruct(self.session_dir, self.out_dir, method=self.method, force=self.force,
                                       progress=self._progress)

@@ -240,7 +240,7 @@ def rebake_base_color(obj, illuminant="", adaptation=None):
     ``glossscan illuminants`` lists (A, D50, D65, FL11, LED-B3, …) or the path of a CSV spectral
     power distribution; ``adaptation`` a chromatic adaptation transform (e.g. "CAT02") or None.
     The albedo under the illuminant comes from
-    :func:`glossscan_core.spectral.albedo_under_illuminant` (the spectral map when the folder has
+    :func:`glossscan_core.colorimetry.relight.albedo_under_illuminant` (the spectral map when the folder has
     one, else the characterised RGB albedo), goes through the same Base Color correction as
     :func:`derive_images`, and replaces the image of the material's ``base_color`` node.
     """
@@ -253,7 +253,7 @@ def rebake_base_color(obj, illuminant="", adaptation=None):
     path = maps_dir / DERIVED_DIR / TEXTURES["base_color"][0]
     light = (1.0, 1.0, 1.0)
     if illuminant:
-        from glossscan_core.spectral import albedo_under_illuminant
+        from glossscan_core.colorimetry.relight import albedo_under_illuminant
         try:
             albedo, light_rgb = albedo_under_illuminant(maps_dir, illuminant, adaptation or None)
             level = imageio.read_exr(maps_dir / DERIVED_DIR / TEXTURES["specular"][0])[0][..., 0]

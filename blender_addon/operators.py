@@ -313,7 +313,7 @@ class GLOSSSCAN_OT_relight_preview(bpy.types.Operator):
             return {"CANCELLED"}
         scene = context.scene
         from .material import SheetError, rebake_base_color
-        try:  # issue 7: the base colour and the light colour for the chosen illuminant
+        try:  # the base colour and the light colour for the chosen illuminant
             light = rebake_base_color(obj, props.illuminant.strip(),
                                       None if props.adaptation == "NONE" else props.adaptation)
         except SheetError as exc:

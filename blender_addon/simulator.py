@@ -41,10 +41,10 @@ from scipy.ndimage import gaussian_filter
 
 from glossscan_core.errors import GlossScanError
 from glossscan_core.geometry import direction_from_angles
-from glossscan_core.gloss import MATTE_SIGMA, fit_region
+from glossscan_core.gloss.fit import MATTE_SIGMA, fit_region
 from glossscan_core.imageio import atomic_write_bytes, atomic_write_text, read_exr, write_exr
-from glossscan_core.synthetic import (GEOMETRIES, REFLECTOR_DELTA_DEG, SheetMaps, gaussian_bumps,
-                                      normals_from_height, write_truth)
+from glossscan_core.scanner import GEOMETRIES, REFLECTOR_DELTA_DEG
+from glossscan_core.synthetic import SheetMaps, gaussian_bumps, normals_from_height, write_truth
 
 #: rotate-and-rescan: the scanner lamp (45°, −y side) with the sheet turned by these angles
 #: (counter-clockwise seen from the sensor), plus the reflector pass unturned.

@@ -19,7 +19,7 @@ def _progress(quiet):
 
 
 def cmd_reconstruct(args):
-    from .pipeline import reconstruct
+    from .reconstruct import reconstruct
     report = reconstruct(args.session, args.out, method=args.method, force=args.force, window=args.window,
                          max_regions=args.max_regions, progress=_progress(args.quiet),
                          joint_refinement=not args.no_joint_refinement)
@@ -28,7 +28,7 @@ def cmd_reconstruct(args):
 
 
 def cmd_simulate(args):
-    from .simulation import SETUPS, simulate
+    from .study import SETUPS, simulate
     results = simulate(args.out, seed=args.seed, quick=args.quick, force=args.force, progress=_progress(args.quiet))
     for key, _, _, label, _ in SETUPS:
         eight = results["summary"][key].get("8bit")
@@ -43,7 +43,7 @@ def cmd_info(args):
     problems = check_session(args.session)
     if not problems:
         print(describe_session(load_session(args.session)))
-        from .pipeline import choose_method
+        from .normals import choose_method
         try:
             method, reason = choose_method(load_session(args.session))
             print(f"method auto: {method} ({reason})")
@@ -73,8 +73,8 @@ def cmd_relight(args):
         raise OutputExistsError(f"{out} exists; choose another --out or pass --force")
     albedo, normal, sigma, k = load_maps(args.maps)
     light = None
-    if args.illuminant:  # issue 7: albedo texture and light colour for the chosen illuminant
-        from .spectral import albedo_under_illuminant
+    if args.illuminant:  # albedo texture and light colour for the chosen illuminant
+        from .colorimetry.relight import albedo_under_illuminant
         albedo, light = albedo_under_illuminant(args.maps, args.illuminant, args.adaptation)
     image = relight(albedo, normal, sigma, k, args.elevation, args.azimuth)
     if light is not None:
@@ -85,7 +85,7 @@ def cmd_relight(args):
     return 0
 
 
-# --------------------------------------------------------------------------- colour (issue 7)
+# --------------------------------------------------------------------------- colour
 def _corners(text):
     try:
         values = [float(v) for v in text.replace(";", ",").split(",")]
@@ -98,7 +98,7 @@ def _corners(text):
 
 
 def cmd_characterise(args):
-    from .colour_calibration import CORRECTION_FILE, characterise, write_correction
+    from .colorimetry.correction import CORRECTION_FILE, characterise, write_correction
     result = characterise(args.session, corners=args.corners, method=args.method, reference=args.reference,
                           pass_index=args.pass_index)
     print(f"chart located from {result.located}; correction {args.method} to CIE XYZ (D65); ΔE2000 per patch:")
@@ -113,7 +113,7 @@ def cmd_characterise(args):
 
 
 def cmd_spectral(args):
-    from .spectral import spectral_maps
+    from .colorimetry.wiener import spectral_maps
     report = spectral_maps(args.session, args.out, normal=args.normals, space=args.space, force=args.force)
     print(f"{len(report['bands'])} bands → spectral reflectance {report['wavelengths_nm'][0]:g}–"
           f"{report['wavelengths_nm'][-1]:g} nm: {', '.join(report['files'])} in {args.out}")
@@ -132,7 +132,7 @@ def cmd_synth_chart(args):
 
 
 def cmd_illuminants(args):
-    from .spectral import illuminant_names
+    from .colorimetry.spectra import illuminant_names
     print("\n".join(illuminant_names()))
     return 0
 
@@ -141,7 +141,7 @@ def cmd_demo(args):
     """The main job on the built-in default: simulate a scan, reconstruct, relight, compare."""
     from .geometry import angular_error_deg
     from .imageio import write_png16
-    from .pipeline import reconstruct
+    from .reconstruct import reconstruct
     from .relight import load_maps, relight, to_display
     from .synthetic import synthetic_sheet, write_synthetic_session
     out = Path(args.out)
@@ -199,8 +199,9 @@ def summarise_report(report):
 
 
 def build_parser():
-    from .pipeline import METHODS
-    from .synthetic import GEOMETRIES, SHEET_KINDS
+    from .normals import METHODS
+    from .scanner import GEOMETRIES
+    from .synthetic import SHEET_KINDS
     parser = argparse.ArgumentParser(prog="glossscan", description="Flat-bed gloss scanning: passes in, maps out.")
     sub = parser.add_subparsers(dest="command", required=True)
 

@@ -38,7 +38,7 @@ import numpy as np
 from scipy import fft, ndimage, optimize
 
 from .errors import RegistrationError
-from .photometric_stereo import grey
+from .normals.photometric_stereo import grey
 from .session import Light
 
 #: Gaussian blur (px) of the log image before its gradient: sets the capture range of the refinement.
@@ -431,7 +431,7 @@ def _relative(session, path):
 
 
 def register_session(session, readers):
-    """Register every pass of ``session`` to :func:`reference_pass`, as acquisition does (issue 6).
+    """Register every pass of ``session`` to :func:`reference_pass`, as acquisition does.
 
     session: as loaded (scanner frame); readers: {pass index: PassReader}. Returns
     {pass file (relative): session.json ``registration`` entry} — the reference's file, the pass's

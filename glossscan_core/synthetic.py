@@ -16,6 +16,13 @@ import tifffile
 from .geometry import direction_from_angles, normals_from_gradients
 from .imageio import atomic_write_bytes, atomic_write_text, write_exr
 from .reflectance import render
+from .scanner import (
+    GEOMETRIES,
+    LID_ALBEDO,
+    ROTATE_AND_RESCAN,
+    ROTATIONS,
+    geometry_lights,
+)
 
 
 @dataclass
@@ -83,27 +90,6 @@ def synthetic_sheet(kind="bumps", size=(256, 256), dpi=300.0, sigma=0.1, k=0.2, 
         sig[ink] = 0.6 * sigma
         kk[ink] = 0.5 * k
     return SheetMaps(albedo, normals_from_height(height, dpi), height.astype(np.float32), sig, kk, float(dpi))
-
-
-#: Scanner geometries of the paper's Figure 1, as (role, elevation°, azimuth°, name).
-#: Azimuth −90° is the −y side (docs/conventions.md). The reflector sits 0−δ° with δ = 5°.
-REFLECTOR_DELTA_DEG = 5.0
-GEOMETRIES = {
-    "one-lamp": [("diffuse", 45.0, -90.0, "lamp 45°"),
-                 ("specular", 90.0 - REFLECTOR_DELTA_DEG, -90.0, "reflector 0−δ°")],
-    "two-lamp": [("diffuse", 45.0, -90.0, "lamp +45°"), ("diffuse", 45.0, 90.0, "lamp −45°"),
-                 ("specular", 90.0 - REFLECTOR_DELTA_DEG, -90.0, "reflector 0−δ°")],
-    "three-light": [("diffuse", 45.0, -90.0, "point light 1"), ("diffuse", 45.0, 30.0, "point light 2"),
-                    ("diffuse", 45.0, 150.0, "point light 3"),
-                    ("specular", 90.0 - REFLECTOR_DELTA_DEG, -90.0, "reflector 0−δ°")],
-}
-
-
-def geometry_lights(name):
-    """[(role, direction (3,), name)] of a scanner geometry in GEOMETRIES."""
-    if name not in GEOMETRIES:
-        raise ValueError(f"unknown scanner geometry {name!r}; choose one of {', '.join(GEOMETRIES)}")
-    return [(role, direction_from_angles(e, a), label) for role, e, a, label in GEOMETRIES[name]]
 
 
 def simulate_scan(maps, lights, bit_depth=16, exposure=0.5, read_noise=3e-4, shot_noise=2e-5, seed=0):
@@ -179,15 +165,6 @@ def _write_scan(path, image, file_format):
         atomic_write_bytes(path, buf.getvalue())
     else:
         atomic_write_bytes(path, imagecodecs.png_encode(image, level=3))
-
-
-# --------------------------------------------------------------------------- rotate-and-rescan
-#: Rotate-and-rescan on the one-lamp scanner of Figure 1 (a): the lamp pass with the sheet turned
-#: by 0, 90, 180 and 270° on the platen, then the reflector pass unturned.
-ROTATE_AND_RESCAN = "rotate-and-rescan"
-ROTATIONS = (0, 90, 180, 270)
-#: albedo of the platen lid around the sheet (matte, flat): the sheet's edges register the passes.
-LID_ALBEDO = 0.05
 
 
 def on_platen(maps, margin_px, lid_albedo=LID_ALBEDO, edge_blur_px=0.7):
@@ -343,11 +320,12 @@ def simulate_chart(chart="BabelColor Average", dpi=30.0, lamps=CHART_LAMPS[:1], 
     The card is turned by ``angle_deg`` and moved by ``offset_mm`` from the image centre.
 
     Returns (images, corners): corners (4, 2) are the true (x, y) pixel centres of the corner
-    patches in :func:`glossscan_core.colour_calibration.patch_centres` order.
+    patches in :func:`glossscan_core.colorimetry.chart.patch_centres` order.
     """
     from scipy import ndimage
-    from .colour_calibration import COLORCHECKER_CLASSIC
-    from .spectral import FINE_SHAPE, band_response, reflectance_set
+
+    from .colorimetry.chart import COLORCHECKER_CLASSIC
+    from .colorimetry.spectra import FINE_SHAPE, band_response, reflectance_set
     layout = layout or COLORCHECKER_CLASSIC
     patches = reflectance_set(chart, FINE_SHAPE)[1] if isinstance(chart, str) else np.asarray(chart, np.float64)
     if patches.shape != (layout.patches, len(FINE_SHAPE.wavelengths)):

@@ -32,7 +32,7 @@ import bpy  # noqa: E402
 from glossscan_core.geometry import direction_from_angles, unit  # noqa: E402
 from glossscan_core.imageio import read_exr  # noqa: E402
 from glossscan_core.reflectance import lobe_angles  # noqa: E402
-from glossscan_core.synthetic import REFLECTOR_DELTA_DEG  # noqa: E402
+from glossscan_core.scanner import REFLECTOR_DELTA_DEG  # noqa: E402
 
 #: light of the fit: the reflector pass of GEOMETRIES (elevation 85°, azimuth −90°).
 LIGHT = direction_from_angles(90.0 - REFLECTOR_DELTA_DEG, -90.0)

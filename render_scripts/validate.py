@@ -45,7 +45,7 @@ CASES = ("bumps", "emboss", "crumple", "print", "gold", "fibre")
 GEOMETRIES = ("one-lamp", "two-lamp", "three-light", "rotate-and-rescan")
 #: novel lightings of the relight comparison: (elevation°, azimuth°), none of them a scanner light.
 NOVEL_LIGHTS = ((60.0, 30.0), (45.0, 135.0), (35.0, -45.0))
-#: targets of issue 5 at 256 px.
+#: the suite's targets at 256 px.
 TARGETS = {"normal_mean_two_three": 3.0, "normal_mean_rotate": 1.5, "albedo_de": 2.0, "gloss_rel": 0.15,
            "psnr": 30.0}
 
@@ -288,7 +288,7 @@ def table(rows):
 
 def methods_available():
     """Normal methods the core offers now (METHODS without "auto")."""
-    from glossscan_core.pipeline import METHODS
+    from glossscan_core.normals import METHODS
     return [m for m in METHODS if m != "auto"]
 
 
@@ -319,7 +319,7 @@ def relight_row(spec, variant, maps, session, truth_maps_dir, samples, seed, rep
 def run_case(case, geometry, work, size, samples, bit_depth, seed, variant, gonio, relight, report_dir, quiet,
              margin=0, shift=0.0, reference=True):
     """Rows of the table for one case and geometry (one per method), relighting the auto choice."""
-    from glossscan_core.pipeline import reconstruct
+    from glossscan_core.reconstruct import reconstruct
     # only rotate-and-rescan needs the sheet's edges (registration); elsewhere the sheet fills the frame
     spec = simulator.on_platen(simulator.make_sheet(case, size, 300.0, seed),
                                margin if geometry == "rotate-and-rescan" else 0)
@@ -346,7 +346,7 @@ def run_case(case, geometry, work, size, samples, bit_depth, seed, variant, goni
         t0 = time.perf_counter()
         try:
             report = reconstruct(session, maps, method=method, force=True)
-        except Exception as exc:       # a method that raises is reported, never fatal (issue 5)
+        except Exception as exc:       # a method that raises is reported, never fatal
             row.update(status="not available", reason=f"{type(exc).__name__}: {str(exc).splitlines()[0]}")
             rows.append(row)
             continue
@@ -419,7 +419,7 @@ def write_report(report_dir, rows, gonio, args, elapsed):
         md.append(f"| {g['material']} | {g['sigma_design']:.3f}, {g['k_design']:.3f} | {g['sigma']:.4f}, {g['k']:.4f} | "
                   f"{g['sigma_linear']:.4f}, {g['k_linear']:.4f} | "
                   + ", ".join(f"{v:.3f}" for v in g["albedo_effective"]) + f" | {check} |")
-    md += ["", "## Targets (issue 5)", ""] + check_targets(rows) + [""]
+    md += ["", "## Targets", ""] + check_targets(rows) + [""]
     md += ["## Plots", ""] + [f"![{p}]({p})" for p in plots] + ["", "## Relit side by side (truth | reconstruction | 4×|difference|)", ""]
     for r in rows:
         for key, build in (("relight", "plane"), ("relight_displaced", "displaced")):
@@ -434,7 +434,7 @@ def write_report(report_dir, rows, gonio, args, elapsed):
 
 
 def check_targets(rows):
-    """Lines saying, per target of issue 5, the measured worst case and whether it is met."""
+    """Lines saying, per target, the measured worst case and whether it is met."""
     # the targets hold for what a user gets (the method auto picks) on the scanners with two or more
     # lamp directions; one-lamp shape from shading is reported without a target (the paper's worst)
     ok = [r for r in rows if r["status"] == "ok" and r.get("auto", "relight" in r) and r["geometry"] != "one-lamp"]

@@ -306,7 +306,7 @@ def test_passes_are_registered_at_acquisition_and_reconstruct_uses_it(tmp_path, 
     session.json carries each pass's map onto the first, the raw scans stay as scanned, and
     reconstruct warps the passes by the stored maps."""
     from glossscan_core.geometry import angular_error_deg
-    from glossscan_core.pipeline import reconstruct
+    from glossscan_core.reconstruct import reconstruct
     from glossscan_core.registration import Affine
     size, margin = 112, 12
     backend = SimulatedBackend(kind="bumps", size_px=(size, size), sigma=0.3, k=0.1, margin_px=margin,

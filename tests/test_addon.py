@@ -201,11 +201,11 @@ def blender_side(ships, zip_path, work, result_path):
     e2e["relight_render"] = sorted(bpy.ops.glossscan.relight_preview(render=True, resolution=32, samples=2))
     e2e["relight_png"] = (work / "relit.png").is_file() and (work / "relit.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
-    # issue 7: the Relight panel's illuminant re-bakes the base colour and colours the sun
+    # the Relight panel's illuminant re-bakes the base colour and colours the sun
     import numpy as np
     from glossscan_core import microfacet
     from glossscan_core.imageio import read_exr
-    from glossscan_core.spectral import albedo_under_illuminant
+    from glossscan_core.colorimetry.relight import albedo_under_illuminant
     node = obj.active_material.node_tree.nodes["base_color"]
     as_built = read_exr(bpy.path.abspath(node.image.filepath))[0]
     props.illuminant = "A"

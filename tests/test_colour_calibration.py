@@ -1,4 +1,4 @@
-"""Scanner characterisation with a simulated ColorChecker (issue 7, part 1)."""
+"""Scanner characterisation with a simulated ColorChecker."""
 import json
 import subprocess
 import sys
@@ -11,12 +11,12 @@ with warnings.catch_warnings():
     warnings.simplefilter("ignore")
     import colour
 
-from glossscan_core.colour_calibration import (CORRECTION_FILE, ColourCorrection, characterise, fit_correction,
-                                               load_correction, locate_chart, measure_patches, patch_centres,
-                                               session_correction, working_to_xyz, write_correction, xyz_to_working)
+from glossscan_core.colorimetry.correction import CORRECTION_FILE, ColourCorrection, characterise, fit_correction, load_correction, session_correction, write_correction
+from glossscan_core.colorimetry.chart import locate_chart, measure_patches, patch_centres
+from glossscan_core.colorimetry.spaces import working_to_xyz, xyz_to_working
 from glossscan_core.errors import ChartError, ColourCorrectionError, OutputExistsError, SessionError
 from glossscan_core.session import load_session, open_pass
-from glossscan_core.spectral import white_xy
+from glossscan_core.colorimetry.spectra import white_xy
 from glossscan_core.synthetic import write_chart_session
 
 
@@ -191,7 +191,8 @@ def test_cli_characterise(chart, tmp_path):
 
 
 def test_colorimetric_chart_reference_agrees_with_spectral():
-    from glossscan_core.colour_calibration import delta_e_2000, reference_xyz
+    from glossscan_core.colorimetry.spaces import delta_e_2000
+    from glossscan_core.colorimetry.chart import reference_xyz
     names, spectral = reference_xyz("BabelColor Average")
     names2, xyy = reference_xyz("ColorChecker24 - After November 2014")   # xyY under D50, adapted to D65
     assert names2[0] == "dark skin" and len(names2) == 24

@@ -68,7 +68,7 @@ def test_goniometric_truth_of_the_glossy_beckmann_lobe():
 
 def test_round_trip_print_three_light(tmp_path):
     """render (128 px, 8 samples) → reconstruct (psn) → build_sheet → relight in Cycles."""
-    from glossscan_core.pipeline import reconstruct
+    from glossscan_core.reconstruct import reconstruct
     session = sim.render_session(tmp_path / "session", "print", "three-light", size=128, samples=8, seed=0)
     s = load_session(session)
     assert [p.role for p in s.passes] == ["diffuse", "diffuse", "diffuse", "specular"]
@@ -154,7 +154,7 @@ def _validate():
 def test_rotate_and_rescan_on_the_platen_reconstructs(tmp_path):
     """Turned passes placed back off by up to 0.4 px, the sheet on the lid's backing (its edges are
     what registration needs): the core registers and solves them."""
-    from glossscan_core.pipeline import reconstruct
+    from glossscan_core.reconstruct import reconstruct
     session = sim.render_session(tmp_path / "s", "bumps", "rotate-and-rescan", size=128, samples=8, seed=0,
                                  margin_px=12, rescan_shift_px=0.4)
     report = reconstruct(session, tmp_path / "m")

@@ -14,7 +14,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 from diligent import DATA_VARIABLE, as_images, data_root, load  # noqa: E402
 
 from glossscan_core.geometry import angular_error_deg  # noqa: E402
-from glossscan_core.photometric_stereo import least_squares, robust  # noqa: E402
+from glossscan_core.normals.photometric_stereo import least_squares, robust  # noqa: E402
 
 
 REQUIRED = os.environ.get("GLOSSSCAN_REQUIRE_DATA") == "1"

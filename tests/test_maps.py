@@ -3,10 +3,10 @@ import numpy as np
 
 from glossscan_core.albedo import histogram_peak_albedo
 from glossscan_core.geometry import direction_from_angles
-from glossscan_core.height import height_from_normals
+from glossscan_core.normals.height import height_from_normals
 from glossscan_core.reflectance import lobe_angles, render
 from glossscan_core.regions import segment_albedo
-from glossscan_core.specular import separate_specular
+from glossscan_core.gloss.separation import separate_specular
 from glossscan_core.synthetic import gaussian_bumps, normals_from_height, synthetic_sheet
 
 LAMP = direction_from_angles(45, -90)

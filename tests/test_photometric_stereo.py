@@ -5,7 +5,7 @@ from hypothesis import given, settings, strategies as st
 
 from glossscan_core.errors import CoplanarLightsError, TooFewPassesError
 from glossscan_core.geometry import angular_error_deg, direction_from_angles, unit
-from glossscan_core.photometric_stereo import least_squares
+from glossscan_core.normals.photometric_stereo import least_squares
 from glossscan_core.reflectance import render
 
 
@@ -83,7 +83,7 @@ def test_two_lights_are_too_few():
 
 def test_robust_rejects_shadows_and_highlights():
     """Eight lights, a glossy lobe and attached shadows: least squares is off, robust is not."""
-    from glossscan_core.photometric_stereo import robust
+    from glossscan_core.normals.photometric_stereo import robust
     rng = np.random.default_rng(5)
     lights = np.array([direction_from_angles(40, a) for a in np.arange(0, 360, 45)])
     tilt = np.radians(rng.uniform(0, 45, 400))

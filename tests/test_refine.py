@@ -4,10 +4,11 @@ import pytest
 
 from glossscan_core.geometry import angular_error_deg
 from glossscan_core.imageio import read_exr
-from glossscan_core.photometric_stereo import least_squares
-from glossscan_core.pipeline import reconstruct
-from glossscan_core.refine import lobe_visible, refine_pixels
-from glossscan_core.synthetic import geometry_lights, simulate_scan, synthetic_sheet, write_synthetic_session
+from glossscan_core.normals.photometric_stereo import least_squares
+from glossscan_core.reconstruct import reconstruct
+from glossscan_core.gloss.refine import lobe_visible, refine_pixels
+from glossscan_core.scanner import geometry_lights
+from glossscan_core.synthetic import simulate_scan, synthetic_sheet, write_synthetic_session
 
 
 def test_refinement_recovers_normals_from_noise_free_model_data():
@@ -73,7 +74,7 @@ def _two_lamp_model_data():
     """Noise-free 16-bit two-lamp + reflector passes (every light in the y–z plane) of a glossy sheet."""
     from glossscan_core.geometry import half_vector
     from glossscan_core.synthetic import gaussian_sheet
-    from glossscan_core.two_lamp import lamp_plane
+    from glossscan_core.normals.two_lamp import lamp_plane
     sheet = gaussian_sheet((48, 48), 300, 1.0, 0.4, centres=((0.3, 0.3), (0.7, 0.4), (0.45, 0.75)), sigma=0.25, k=0.4)
     lights = np.array([d for _, d, _ in geometry_lights("two-lamp")])
     x = np.stack([i.astype(np.float32) / 65535 / 0.5
@@ -86,7 +87,7 @@ def _two_lamp_model_data():
 
 def test_in_plane_model_recovers_gloss_albedo_and_normals():
     """Coplanar lights: σ, k, the albedo's scale per channel and u jointly from a perturbed start."""
-    from glossscan_core.refine import fit_in_plane_model, refine_in_plane
+    from glossscan_core.gloss.refine import fit_in_plane_model, refine_in_plane
     sheet, images, valid, (l_in, h_in, z_in), u_true = _two_lamp_model_data()
     rho = sheet.albedo[0, 0].astype(np.float64)
     u0 = u_true + np.random.default_rng(0).normal(0, 0.02, u_true.shape)
@@ -106,7 +107,7 @@ def test_in_plane_model_recovers_gloss_albedo_and_normals():
 def test_region_gloss_is_not_steered_by_outlier_pixels(factor, monkeypatch):
     """Near-matte paper (σ 0.35, k 0.05) with 2 % of its pixels off the model (a misregistered edge):
     the region search and fit cap/trim those pixels; with the cap off (factor ∞) the lobe is lost."""
-    from glossscan_core import refine
+    from glossscan_core.gloss import fit as refine
     if factor is not None:
         monkeypatch.setattr(refine, "SEARCH_OUTLIER_FACTOR", factor)
     sheet = synthetic_sheet("bumps", (48, 48), 300, sigma=0.35, k=0.05, seed=2)
@@ -130,6 +131,6 @@ def test_region_gloss_is_not_steered_by_outlier_pixels(factor, monkeypatch):
 
 def test_region_gloss_on_noise_free_data_keeps_every_pixel():
     """With no noise most pixel costs are 0 at the truth: the outlier cap must not drop them all."""
-    from glossscan_core import refine
+    from glossscan_core.gloss import fit as refine
     assert refine._outlier_cap(np.zeros(10)) == np.inf
     assert refine._outlier_cap(np.array([0.0, 1.0, 1.0])) == refine.SEARCH_OUTLIER_FACTOR

@@ -8,11 +8,10 @@ from glossscan_core import registration as reg
 from glossscan_core.errors import RegistrationError
 from glossscan_core.geometry import angular_error_deg, direction_from_angles
 from glossscan_core.imageio import read_exr
-from glossscan_core.pipeline import reconstruct
+from glossscan_core.reconstruct import reconstruct
 from glossscan_core.reflectance import render
 from glossscan_core.session import load_session
-from glossscan_core.synthetic import (on_platen, place, sheet_mask, synthetic_sheet, write_rotated_session,
-                                      write_synthetic_session)
+from glossscan_core.synthetic import on_platen, place, sheet_mask, synthetic_sheet, write_rotated_session, write_synthetic_session
 
 
 @pytest.fixture(scope="module")

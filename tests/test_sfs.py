@@ -6,11 +6,12 @@ import pytest
 
 from glossscan_core.geometry import angular_error_deg
 from glossscan_core.imageio import read_exr
-from glossscan_core.pipeline import reconstruct
+from glossscan_core.reconstruct import reconstruct
 from glossscan_core.reflectance import lambert
-from glossscan_core.sfs import SFSInputError, integrate_forward, shape_from_shading, specular_peak_weight
-from glossscan_core.synthetic import (gaussian_sheet, geometry_lights, simulate_scan, synthetic_sheet,
-                                      write_synthetic_session)
+from glossscan_core.errors import SFSInputError
+from glossscan_core.normals.sfs import integrate_forward, shape_from_shading, specular_peak_weight
+from glossscan_core.synthetic import gaussian_sheet, simulate_scan, synthetic_sheet, write_synthetic_session
+from glossscan_core.scanner import geometry_lights
 
 SIZE = (128, 128)
 LIGHTS = [d for _, d, _ in geometry_lights("one-lamp")]     # lamp 45°, reflector 0−δ°

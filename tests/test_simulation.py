@@ -3,11 +3,10 @@ import json
 
 import pytest
 
-from glossscan_core import pipeline
+from glossscan_core.normals import METHODS
 from glossscan_core.cli import main
 from glossscan_core.errors import OutputExistsError
-from glossscan_core.simulation import (SETUPS, StudyConfig, gonio_truth, render_figures, render_report, run_case,
-                                       simulate)
+from glossscan_core.study import SETUPS, StudyConfig, gonio_truth, render_figures, render_report, run_case, simulate
 from glossscan_core.synthetic import gaussian_sheet
 
 
@@ -31,12 +30,12 @@ def test_study_writes_report_results_and_figures(study):
 
 def test_study_measures_every_available_method(study):
     results = json.loads((study / "results.json").read_text())
-    available = {key for key, method, *_ in SETUPS if method in pipeline.METHODS}
+    available = {key for key, method, *_ in SETUPS if method in METHODS}
     assert set(results["methods_available"]) == available
     for key, method, *_ in SETUPS:
         rows = results["table1"]["8"][key]
         assert len(rows) == 2                          # one bump and several bumps in the quick study
-        if method not in pipeline.METHODS:
+        if method not in METHODS:
             assert all(r["available"] is False for r in rows)
             assert "not available" in (study / "report.md").read_text()
     # three lights and rotate-and-rescan with joint refinement, quick study (32 px, 8 bit):

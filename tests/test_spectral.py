@@ -1,4 +1,4 @@
-"""Multi-band spectral estimation and relighting under illuminants (issue 7, parts 2–4)."""
+"""Multi-band spectral estimation and relighting under illuminants."""
 import json
 import subprocess
 import sys
@@ -11,9 +11,10 @@ with warnings.catch_warnings():
     warnings.simplefilter("ignore")
     import colour
 
-from glossscan_core import spectral as sp
-from glossscan_core.colour_calibration import (ChartLayout, characterise, measure_patches, patch_centres,
-                                               working_to_xyz, write_correction)
+from glossscan_core import colorimetry as sp
+from glossscan_core.colorimetry.chart import ChartLayout, measure_patches, patch_centres
+from glossscan_core.colorimetry.correction import characterise, write_correction
+from glossscan_core.colorimetry.spaces import working_to_xyz
 from glossscan_core.errors import IlluminantError, OutputExistsError, SessionError, SpectralError
 from glossscan_core.imageio import read_exr, write_exr
 from glossscan_core.session import load_session, open_pass

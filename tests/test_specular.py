@@ -1,9 +1,9 @@
 """Specular separation's noise floor (paper §3.3) and the near-matte paper it must not lose."""
 import numpy as np
 
-from glossscan_core.pipeline import reconstruct
+from glossscan_core.reconstruct import reconstruct
 from glossscan_core.relight import load_maps
-from glossscan_core.specular import estimate_noise, region_noise
+from glossscan_core.gloss.separation import estimate_noise, region_noise
 from glossscan_core.synthetic import SheetMaps, synthetic_sheet, write_synthetic_session
 
 

@@ -7,12 +7,14 @@ from scipy.ndimage import gaussian_filter
 
 from glossscan_core.errors import GlossScanError, TooFewPassesError
 from glossscan_core.geometry import angular_error_deg, direction_from_angles, unit
-from glossscan_core.pipeline import choose_method, reconstruct
+from glossscan_core.normals import choose_method
+from glossscan_core.reconstruct import reconstruct
 from glossscan_core.session import load_session
-from glossscan_core.synthetic import (gaussian_sheet, geometry_lights, simulate_scan, synthetic_sheet,
-                                      write_synthetic_session)
-from glossscan_core.two_lamp import (AlbedoVariesError, TwoLampError, multiple_root_normal, multiple_root_residual,
-                                     remove_lamp_lobes, two_lamp)
+from glossscan_core.synthetic import gaussian_sheet, simulate_scan, synthetic_sheet, write_synthetic_session
+from glossscan_core.scanner import geometry_lights
+from glossscan_core.errors import AlbedoVariesError, TwoLampError
+from glossscan_core.normals.two_lamp import multiple_root_normal, multiple_root_residual, two_lamp
+from glossscan_core.normals.lamp_lobes import remove_lamp_lobes
 
 SIZE = (128, 128)
 
@@ -228,8 +230,8 @@ def test_nearly_flat_mottled_sheet_takes_the_papers_model():
 
 
 def test_lamp_lobes_can_be_switched_off_in_the_in_plane_model():
-    """refine.in_plane_residual's lobe_weight 0 takes a pass as diffuse (the paper's §4.1 model)."""
-    from glossscan_core.refine import in_plane_residual
+    """gloss.refine.in_plane_residual's lobe_weight 0 takes a pass as diffuse (the paper's §4.1 model)."""
+    from glossscan_core.gloss.refine import in_plane_residual
     rng = np.random.default_rng(0)
     u = np.stack([rng.uniform(-0.3, 0.3, 50), np.full(50, 0.95)], -1)
     lights_in = np.array([[-0.7071, 0.7071], [0.7071, 0.7071], [-0.0872, 0.9962]])

@@ -176,7 +176,8 @@ def cmd_scan_import(args):
 
 def add_scan_parser(sub) -> None:
     """Add ``scan`` (with run, resume, status, devices, import) to the glossscan subparsers."""
-    from ..synthetic import GEOMETRIES, SHEET_KINDS
+    from ..scanner import GEOMETRIES
+    from ..synthetic import SHEET_KINDS
     from . import BACKENDS
     scan = sub.add_parser("scan", help="acquire a session: scanner, lamp controller, folder import, simulator")
     ssub = scan.add_subparsers(dest="scan_command", required=True)

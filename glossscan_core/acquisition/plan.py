@@ -22,7 +22,7 @@ import numpy as np
 
 from ..errors import ScanPlanError
 from ..geometry import direction_from_angles
-from ..synthetic import GEOMETRIES
+from ..scanner import GEOMETRIES
 from .base import Light, ScanSettings
 
 __all__ = ["ScanPlan", "Step", "plan_from_geometry", "load_plan", "KINDS"]

@@ -304,7 +304,7 @@ def _drift(folder: Path, first: str, again: str) -> dict:
 
 
 def write_registered_session(folder: Path, doc: dict, journal: Journal) -> Path:
-    """Write session.json ``doc``, register every pass to the first (issue 6) and write it again with
+    """Write session.json ``doc``, register every pass to the first and write it again with
     the transforms and residuals (``passes[i].registration``).
 
     The raw scans are never resampled: reconstruct warps them as it reads. Registration uses the

@@ -5,7 +5,7 @@ with uniform albedo and gloss. Each is scanned by the forward model (:mod:`gloss
 under the scanner geometries of Figure 1 — one lamp + reflector, two lamps + reflector, three point
 lights + reflector — and by rotate-and-rescan (the one-lamp scanner, the sheet turned 0/90/180/270°),
 with shot and read noise and 8- or 16-bit quantisation, and reconstructed by
-``pipeline.reconstruct(session, out, method=...)``, so the study measures what users get.
+``reconstruct(session, out, method=...)``, so the study measures what users get.
 
 Outputs: ``report.md`` (Table 1 beside the paper's numbers, Figure 6 and 7 data, Table 2 for a
 synthetic gold sticker), ``results.json`` (every number), ``figure6.png``, ``figure7.png``.
@@ -20,12 +20,20 @@ from pathlib import Path
 import numpy as np
 from scipy import optimize
 
-from . import pipeline
+from .normals import METHODS
+from .reconstruct import reconstruct
 from .errors import GlossScanError, OutputExistsError
 from .geometry import angular_error_deg
 from .imageio import atomic_write_bytes, atomic_write_text, read_exr
-from .synthetic import (gaussian_sheet, gonio_lights, on_platen, sheet_mask, simulate_scan, synthetic_sheet,
-                        write_synthetic_session)
+from .synthetic import (
+    gaussian_sheet,
+    gonio_lights,
+    on_platen,
+    sheet_mask,
+    simulate_scan,
+    synthetic_sheet,
+    write_synthetic_session,
+)
 
 #: (key, pipeline method, geometry, label, images used for the normals) — Table 1's rows, plus ours.
 SETUPS = (
@@ -36,7 +44,7 @@ SETUPS = (
 )
 #: Table 1 of the paper: mean and max normal error, degrees.
 PAPER_TABLE1 = {"sfs": (11.4, 33.3), "ps2": (5.7, 15.3), "psn": (4.5, 13.0)}
-#: issue 3's targets at 8 bit with noise: mean ≤ half the paper's (SFS: ≤ the paper's two-lamp), max ≤ half.
+#: the targets at 8 bit with noise: mean ≤ half the paper's (SFS: ≤ the paper's two-lamp), max ≤ half.
 TARGET_MEAN = {"sfs": 5.7, "ps2": 2.9, "psn": 2.3, "rotate": 2.3}
 TARGET_MAX = {"sfs": 33.3 / 2, "ps2": 15.3 / 2, "psn": 13.0 / 2, "rotate": 13.0 / 2}
 #: Table 2 of the paper (gold sticker): σ, k per method and the ground truth.
@@ -73,18 +81,18 @@ def _sheet_error_mask(shape, rotate):
 def run_case(maps, setup, bit_depth, seed, work):
     """Scan ``maps`` with one setup of SETUPS, reconstruct, and measure: a dict of results.
 
-    ``available`` is False while the method is not in ``pipeline.METHODS``; a GlossScanError of
+    ``available`` is False while the method is not in ``METHODS``; a GlossScanError of
     the pipeline is reported as ``error``.
     """
     key, method, geometry, _, _ = setup
-    if method not in pipeline.METHODS:
+    if method not in METHODS:
         return {"available": False}
     rotate = geometry == "rotate-and-rescan"
     sheet = on_platen(maps, MARGIN_PX) if rotate else maps
     work.mkdir(parents=True, exist_ok=True)
     session = write_synthetic_session(sheet, work / "session", geometry, bit_depth, seed=seed, truth=False)
     try:
-        report = pipeline.reconstruct(session, work / "maps", method=method, force=True)
+        report = reconstruct(session, work / "maps", method=method, force=True)
     except GlossScanError as exc:
         return {"available": True, "error": str(exc)}
     normal = read_exr(work / "maps" / "normal.exr")[0]
@@ -136,7 +144,7 @@ def run_study(config, work, progress=print):
     several = gaussian_sheet(size, cfg.dpi, 0.6 * min(cfg.variances_mm2[-1], 2.0), cfg.amplitude_mm,
                              centres=((0.3, 0.3), (0.7, 0.35), (0.5, 0.72), (0.22, 0.75)), sigma=cfg.sigma, k=cfg.k)
     shapes.append(("several bumps", several))
-    results = {"config": asdict(cfg), "methods_available": [s[0] for s in SETUPS if s[1] in pipeline.METHODS],
+    results = {"config": asdict(cfg), "methods_available": [s[0] for s in SETUPS if s[1] in METHODS],
                "table1": {}, "figure6": {}, "figure7": {"sigma": {}, "k": {}}, "table2": {}}
     case = 0
     for bits in cfg.bit_depths:
@@ -244,7 +252,7 @@ def render_report(results):
              f"(variances {', '.join(f'{v:g}' for v in cfg['variances_mm2'])} mm², and several bumps), uniform albedo, "
              f"σ = {cfg['sigma']}, k = {cfg['k']}; lamps at 45°, reflector at 0−5°; read and shot noise, "
              f"{' and '.join(str(b) for b in cfg['bit_depths'])}-bit quantisation. Every method runs through "
-             "`pipeline.reconstruct`. Errors are angles between estimated and true normals over the sheet.", "",
+             "`reconstruct`. Errors are angles between estimated and true normals over the sheet.", "",
              "## Table 1 — error of normal vector estimation (°)", "",
              "| method | images | paper mean | paper max | " + " | ".join(f"{b} mean | {b} max" for b in bits)
              + " | target mean / max (8 bit) | met |",

@@ -9,7 +9,7 @@ periodic.
 import numpy as np
 from scipy import fft
 
-from .geometry import gradients_from_normals
+from ..geometry import gradients_from_normals
 
 
 def integrate_gradients(p, q, pixel_pitch):

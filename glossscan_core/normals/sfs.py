@@ -48,8 +48,8 @@ import numpy as np
 from scipy import fft
 from scipy.ndimage import binary_dilation, gaussian_filter, zoom
 
-from .errors import SFSInputError
-from .geometry import half_vector, normals_from_gradients
+from ..errors import SFSInputError
+from ..geometry import half_vector, normals_from_gradients
 from .photometric_stereo import grey
 
 #: Default weights (μ1 brightness, μ2 intensity gradient, μ3 integrability, μ4 specular), chosen
@@ -143,7 +143,7 @@ def integrate_forward(p, qr):
     """Z minimising Σ (p − Z_x)² + (q_r − Z_y)² for forward differences, Neumann borders (DCT).
 
     The exact Z-step of the integrability term μ3 as Zheng–Chellappa discretise it (Z_x =
-    Z[i, j+1] − Z[i, j], zero across the last column); cf. height.integrate_gradients, which
+    Z[i, j+1] − Z[i, j], zero across the last column); cf. normals.height.integrate_gradients, which
     integrates the central-difference gradients of a normal map.
     """
     h, w = p.shape

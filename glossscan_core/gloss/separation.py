@@ -9,7 +9,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .reflectance import lambert
+from ..reflectance import lambert
 
 
 @dataclass

@@ -1,12 +1,14 @@
-"""Fit of the simplified Torrance–Sparrow lobe, σ and k (paper §3.3, eqs. 1–5).
+"""σ and k of the simplified Torrance–Sparrow lobe (paper §3.3, eqs. 1–5): every fit in one place.
 
-Model (eq. 1): I_s = k·exp(−α²/(2σ²)) / cos θ, σ in radians, k in pixel units.
-Taking logarithms with X = −α²/2 (eq. 3) and Y = ln I_s + ln cos θ (eq. 4) gives the
-straight line Y = X/σ² + ln k. (The paper prints eq. 5 as Y = −X/σ² + ln k; with its own
-eq. 3 the slope is +1/σ², as the model requires.) The paper fits that line by least
-squares over the pixels of a homogeneous area; :func:`fit_region` does exactly that, then
-refines σ and k by a robust nonlinear fit in the intensity domain, which is unbiased by the
-logarithm of noisy small values and also uses the pixels where the lobe is below the noise.
+* :func:`fit_region` — the paper's least-squares line of eq. (5) per region, then a robust
+  nonlinear fit of eq. (1) in the intensity domain; :func:`local_maps` — per-pixel maps from
+  windowed line fits blended with the region's fit.
+* :func:`search_gloss`, :func:`fit_region_model` — σ, k under the full model (Lambert + lobe) over
+  every lamp pass and the reflector pass, jointly with the normals of a sample of pixels.
+* :func:`fit_reflector_lobe` — σ, k from the reflector pass alone with the albedo tied to them.
+
+The paper prints eq. (5) as ``Y = −X/σ² + ln k``; with its own ``X = −α²/2`` the slope is
+``+1/σ²``, which is what is fitted.
 """
 from dataclasses import asdict, dataclass
 
@@ -14,8 +16,11 @@ import numpy as np
 from scipy.ndimage import uniform_filter
 from scipy.optimize import least_squares
 
-from .parallel import map_chunks
-from .reflectance import MIN_COS_THETA
+from ..geometry import angular_error_deg, gradients_from_normals, normals_from_gradients
+from ..optim import accepted_step, normal_blocks
+from ..parallel import map_chunks
+from ..reflectance import MIN_COS_THETA
+from .refine import fit_pixels, model_residual
 
 #: σ reported for a region without any measurable specular lobe (matte), radians; also the
 #: broadest lobe a fit reports: the reflector pass sees α of a few tenths of a radian, so a wider
@@ -255,3 +260,165 @@ def _taps(n, size, f):
     i0 = np.clip(np.floor(pos).astype(np.int64), 0, size - 1)
     i1 = np.minimum(i0 + 1, size - 1)
     return i0, i1, np.clip(pos - i0, 0.0, 1.0).astype(np.float32)
+
+
+#: σ (rad) and k (pixel units) tried by :func:`search_gloss`; k = 0 is the matte candidate.
+SEARCH_SIGMA = (0.08, 0.15, 0.3, 0.6)
+SEARCH_K = (0.03, 0.1, 0.3, 0.8)
+#: a lobe must lower the cost by this fraction against k = 0, or the region counts as matte
+MATTE_GAIN = 0.05
+#: a sample pixel's cost counts at most this many times the matte candidate's median pixel cost:
+#: misregistered ink and sheet edges must not outvote the bulk (measured on Cycles print
+#: rotate-and-rescan: 1 % of the paper's pixels held 36 % of the plain cost and hid a true
+#: lobe that halves the median cost, so k came out 0.012 against 0.05)
+SEARCH_OUTLIER_FACTOR = 10.0
+
+
+def _outlier_cap(pixel_cost):
+    """SEARCH_OUTLIER_FACTOR × the median pixel cost; ∞ where that median is 0 (noise-free data)."""
+    median = float(np.median(pixel_cost))
+    return SEARCH_OUTLIER_FACTOR * median if median > 0 else np.inf
+
+
+def search_gloss(images, lights, valid, normal, candidates=(), max_pixels=600, seed=0):
+    """The region σ, k under which the full model explains the samples best: (σ, k, cost per sample).
+
+    Photometric stereo on glossy sheets overestimates the albedo where the lamp passes carry
+    highlights, so the reflector pass's specular residual — and the paper's σ, k fit built on it —
+    can come out negative or matte (measured: σ 0.2, k 0.3 on overlapping bumps fitted as matte).
+    Here each (σ, k) of SEARCH_SIGMA × SEARCH_K, plus k = 0 and ``candidates``, is scored by the
+    cost left after refining the normals and albedo of a random subsample of ``max_pixels`` pixels
+    (:func:`fit_pixels`, one start), each pixel's cost capped at SEARCH_OUTLIER_FACTOR
+    times the matte candidate's median; the best pair starts :func:`fit_region_model`. A region
+    where no lobe lowers the cost by MATTE_GAIN is matte: (0.3, 0.0, cost).
+    images (N, P, C), valid (N, P), normal (P, 3) as in :func:`refine_pixels`.
+    """
+    p = normal.shape[0]
+    pick = np.sort(np.random.default_rng(seed).choice(p, min(p, max_pixels), replace=False))
+    im, va, no = images[:, pick], valid[:, pick], normal[pick]
+    samples = max(int(va.sum()) * images.shape[2], 1)
+    pairs = [(0.3, 0.0)] + [(s, kk) for s in SEARCH_SIGMA for kk in SEARCH_K] + [tuple(c) for c in candidates]
+    best, matte_cost, cap = None, None, None
+    for s, kk in pairs:
+        sig = np.full(pick.size, s, np.float32)
+        kv = np.full(pick.size, kk, np.float32)
+        res = fit_pixels(im, lights, va, no, sig, kv, max_iterations=8, tolerance_deg=0.01)
+        if cap is None:     # the matte candidate comes first and sets the outlier cap
+            cap = _outlier_cap(res.pixel_cost)
+        cost = float(np.minimum(res.pixel_cost, cap).sum() / samples)
+        matte_cost = cost if kk == 0 else matte_cost
+        if best is None or cost < best[2]:
+            best = (s, kk, cost)
+    if best[2] > (1.0 - MATTE_GAIN) * matte_cost:  # a lobe that barely helps is not there
+        return 0.3, 0.0, matte_cost
+    return best
+
+
+def fit_region_model(images, lights, valid, normal, sigma, k, max_iterations=40, tolerance=1e-5):
+    """σ, k of a region and the normals of its sample pixels under the full model, jointly.
+
+    One Levenberg–Marquardt over x = (log σ, k, p_1, q_1, …, p_P, q_P), the albedo of each pixel
+    eliminated in closed form. The normal equations are block-arrow shaped (a 2 × 2 block per pixel,
+    coupled only through σ, k), so each step is solved exactly by the Schur complement on (σ, k).
+    σ, k and the normals are coupled (a lower k with normals tilted toward the highlight explains
+    much the same data): alternating them descends a narrow valley slowly (measured: 35–60 rounds,
+    and from photometric-stereo normals the first σ, k step can fall into the lobe-free k = 0);
+    together they converge in a few iterations. The normals start refined under (σ, k). Stops when
+    the relative cost decrease falls below ``tolerance``.
+
+    Pixels the model cannot explain (a misregistered edge, a cast shadow) would steer σ, k: a pixel
+    whose cost under the start exceeds SEARCH_OUTLIER_FACTOR × the median is left out, and since a
+    poor start misjudges that, the fit is run once more from its result with the outliers chosen
+    again (measured on Cycles gold rotate-and-rescan, gonio σ 0.238, k 0.452: one round gave 0.213,
+    0.420 at 2.6 × the trimmed cost of a fit started from the truth, which ends at 0.244, 0.495;
+    two rounds end there too).
+    Returns (σ, k, history: [start, result]; the result holds "iterations" (both rounds),
+    "inliers" and "per_iteration", the σ, k, mean normal change (°) and relative cost decrease of
+    every accepted step).
+    """
+    P = normal.shape[0]
+    ones = np.ones(P, np.float32)
+    history, trace, iterations = [], [], 0
+    for _ in range(2):
+        start = fit_pixels(images, lights, valid, normal, sigma * ones, k * ones, 20, 0.005)
+        if not history:
+            history.append({"sigma": round(float(sigma), 5), "k": round(float(k), 5),
+                            "mean_change_deg": round(float(angular_error_deg(start.normal, normal).mean()), 4)})
+        inlier = start.pixel_cost <= _outlier_cap(start.pixel_cost)
+        sigma, k, p, q, steps = _fit_region_once(images[:, inlier], lights, valid[:, inlier], start.normal[inlier],
+                                                 sigma, k, max_iterations - iterations, tolerance)
+        iterations += len(steps)
+        trace += steps
+        if iterations >= max_iterations:
+            break
+    moved = angular_error_deg(normals_from_gradients(p, q), start.normal[inlier])
+    history.append({"sigma": round(sigma, 5), "k": round(k, 5), "mean_change_deg": round(float(moved.mean()), 4),
+                    "iterations": iterations, "inliers": int(inlier.sum()), "per_iteration": trace})
+    return sigma, k, history
+
+
+def _fit_region_once(images, lights, valid, normal, sigma, k, max_iterations, tolerance):
+    """One Levenberg–Marquardt of :func:`fit_region_model` from (σ, k) and the normals (P, 3):
+    (σ, k, p, q, accepted steps)."""
+    ones = np.ones(normal.shape[0], np.float32)
+    p, q = (g.astype(np.float64) for g in gradients_from_normals(normal, min_nz=0.2))
+    g = np.array([np.log(max(sigma, 0.011)), max(k, 1e-4)])
+
+    def res(p, q, g):
+        return model_residual(p, q, images, lights, valid, np.float32(np.exp(g[0])) * ones, np.float32(g[1]) * ones)[0]
+
+    def trial(du, dg):          # a step from the current p, q, g
+        pq_g = (p + du[:, 0], q + du[:, 1], np.clip(g + dg, [np.log(0.01), 0.0], [np.log(3.0), 10.0]))
+        r_try = res(*pq_g)
+        return pq_g, r_try, float((r_try * r_try).sum())
+
+    r = res(p, q, g)
+    cost = float((r * r).sum())
+    lam = 1e-3
+    h = 1e-4
+    trace = []
+    for _ in range(max_iterations):
+        a1 = (res(p + h, q, g) - r) / h                          # (P, m) ∂r/∂p
+        a2 = (res(p, q + h, g) - r) / h
+        b1 = (res(p, q, g + [h, 0]) - r) / h                     # ∂r/∂log σ
+        b2 = (res(p, q, g + [0, h]) - r) / h                     # ∂r/∂k
+        blocks = normal_blocks(np.stack([a1, a2], -1), np.stack([b1, b2], -1), r)
+        (p_new, q_new, g_new), r_new, cost_new, lam = accepted_step(blocks, lam, cost, trial)
+        if cost_new >= cost:
+            break
+        decrease = (cost - cost_new) / max(cost, 1e-30)
+        trace.append({"sigma": round(float(np.exp(g_new[0])), 5), "k": round(float(g_new[1]), 5),
+                      "mean_change_deg": round(float(angular_error_deg(normals_from_gradients(p_new, q_new),
+                                                                       normals_from_gradients(p, q)).mean()), 4),
+                      "cost_decrease": round(decrease, 6)})
+        p, q, g, r, cost = p_new, q_new, g_new, r_new, cost_new
+        lam = max(lam * 0.3, 1e-9)
+        if decrease < tolerance:
+            break
+    return float(np.exp(g[0])), float(g[1]), p, q, trace
+
+
+#: loss of the σ, k fit in :func:`remove_lamp_lobes` (scipy.optimize.least_squares)
+LOBE_LOSS = "linear"
+
+
+def fit_reflector_lobe(values, diffuse_cos, alpha, cos_theta, rho_of, start=(0.2, 0.05), loss=None):
+    """σ, k of one region from reflector samples, the albedo tied to them: ρ = rho_of(σ, k).
+
+    Model (paper §3.3, eq. 1): value = ρ(σ, k)·diffuse_cos + k·exp(−α²/(2σ²))/cos θ, fitted by
+    least squares in (log σ, log k). Near the viewer ρ and k trade off (a flat sheet reads ρ + k);
+    tying ρ to the lamp pass's histogram peak (§3.1) less that pass's own lobe at n = +z breaks it.
+    """
+    from scipy.optimize import least_squares as nonlinear_lsq
+    values, diffuse_cos, alpha = (np.asarray(v, float) for v in (values, diffuse_cos, alpha))
+    cos_theta = np.maximum(np.asarray(cos_theta, float), 0.05)
+    scale = max(float(np.std(values)) * 0.05, 1e-4)
+
+    def residual(params):
+        sg, kk = np.exp(params)
+        return (rho_of(sg, kk) * diffuse_cos + kk * np.exp(-alpha**2 / (2 * sg * sg)) / cos_theta - values) / scale
+
+    x0 = np.log([max(start[0], 0.02), max(start[1], 0.05)])
+    sol = nonlinear_lsq(residual, x0, loss=loss or LOBE_LOSS, f_scale=3.0,
+                        bounds=([np.log(0.01), np.log(1e-6)], [np.log(1.5), np.log(10.0)]))
+    return float(np.exp(sol.x[0])), float(np.exp(sol.x[1]))

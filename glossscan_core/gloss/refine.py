@@ -1,4 +1,4 @@
-"""Joint refinement of normals and albedo with the specular lobe in the model (issue 3, method 4).
+"""Joint refinement of normals and albedo with the specular lobe in the model.
 
 Photometric stereo (paper §4.2) takes the lamp passes as purely diffuse; on glossy, bumpy sheets
 the 45° lamp passes carry highlights and bias the normals toward the lamps (measured: σ = 0.15
@@ -9,18 +9,26 @@ predicted lobe is visible in some pass is fitted directly to the full model of
 
     I_ic = ρ_c·max(0, n·s_i) + k·exp(−α_i²/(2σ²)) / cos θ
 
-over all its passes i and channels c, with σ, k held at the gloss fit's maps. The unknowns are the
-normal (two degrees of freedom: the height gradients p, q with n ∝ (−p, −q, 1)) and the albedo ρ_c,
-which for a given normal is linear and is eliminated in closed form (variable projection). The
-two remaining parameters are found per pixel by Levenberg–Marquardt, vectorised over pixels, with
-forward-difference Jacobians. Samples that are clipped are left out.
+over all its passes i and channels c, with σ, k held. The unknowns are the normal (two degrees of
+freedom: the height gradients p, q with n ∝ (−p, −q, 1)) and the albedo ρ_c, which for a given
+normal is linear and is eliminated in closed form (variable projection). The two remaining
+parameters are found per pixel by Levenberg–Marquardt (:mod:`glossscan_core.optim`), vectorised
+over pixels, with forward-difference Jacobians. Samples that are clipped are left out. The
+coplanar form (every light in one plane, two-lamp scanner) fits the in-plane normal part instead.
 """
 from dataclasses import dataclass
 
 import numpy as np
 
-from .geometry import angular_error_deg, gradients_from_normals, half_vector, normals_from_gradients, unit
-from .reflectance import MIN_COS_THETA, torrance_sparrow
+from ..geometry import (
+    angular_error_deg,
+    gradients_from_normals,
+    half_vector,
+    normals_from_gradients,
+    unit,
+)
+from ..optim import accepted_step, normal_blocks
+from ..reflectance import MIN_COS_THETA, torrance_sparrow
 
 #: a pixel is refined where the predicted lobe in some pass exceeds this (pixel units)
 LOBE_THRESHOLD = 2e-3
@@ -47,7 +55,7 @@ def lobe_visible(normal, lights, sigma, k, threshold=LOBE_THRESHOLD):
     return visible
 
 
-def _residual(p, q, images, lights, valid, sigma, k):
+def model_residual(p, q, images, lights, valid, sigma, k):
     """(residual (P, N·C), albedo (P, C), normal (P, 3)) of the full model at gradients p, q (P,)."""
     normal = normals_from_gradients(p, q)
     shading = np.maximum(np.einsum("pi,ni->np", normal, lights.astype(np.float32)), 0.0)  # (N, P), no BLAS threads
@@ -78,7 +86,7 @@ def refine_pixels(images, lights, valid, normal, sigma, k, max_iterations=30, to
     images = np.asarray(images, np.float32)
     sigma = np.asarray(sigma, np.float32)
     k = np.asarray(k, np.float32)
-    first = _levenberg_marquardt(images, lights, valid, normal, sigma, k, max_iterations, tolerance_deg)
+    first = fit_pixels(images, lights, valid, normal, sigma, k, max_iterations, tolerance_deg)
     normal_out, albedo_out, cost = first.normal, first.albedo, first.pixel_cost
     samples = np.maximum(valid.sum(axis=0), 1)
     per_sample = cost / samples
@@ -91,7 +99,7 @@ def refine_pixels(images, lights, valid, normal, sigma, k, max_iterations=30, to
         mirror[:, 2] = np.maximum(mirror[:, 2], 0.2)
         mirror = unit(mirror)
         for start in (mirror, unit(n0 + mirror)):
-            res = _levenberg_marquardt(images[:, redo], lights, valid[:, redo], start, sigma[redo], k[redo],
+            res = fit_pixels(images[:, redo], lights, valid[:, redo], start, sigma[redo], k[redo],
                                        max_iterations, tolerance_deg)
             take = res.pixel_cost < cost[redo]
             normal_out[redo[take]] = res.normal[take]
@@ -102,14 +110,14 @@ def refine_pixels(images, lights, valid, normal, sigma, k, max_iterations=30, to
                       float(cost.sum() / total), cost)
 
 
-def _levenberg_marquardt(images, lights, valid, normal, sigma, k, max_iterations=30, tolerance_deg=1e-3, step=1e-4):
+def fit_pixels(images, lights, valid, normal, sigma, k, max_iterations=30, tolerance_deg=1e-3, step=1e-4):
     """Levenberg–Marquardt per pixel of the gradients (p, q) from the start ``normal``, vectorised.
 
     Pixels leave the active set once a step moves them less than ``tolerance_deg`` or their
     damping runs away, so the cost falls with the pixels still moving.
     """
     p, q = (g.astype(np.float64) for g in gradients_from_normals(normal, min_nz=0.2))
-    r, albedo, current = _residual(p, q, images, lights, valid, sigma, k)
+    r, albedo, current = model_residual(p, q, images, lights, valid, sigma, k)
     cost = np.einsum("pj,pj->p", r, r)
     cost_start = float(cost.sum() / max(valid.sum() * images.shape[2], 1))
     lam = np.full(p.shape, 1e-3)
@@ -122,8 +130,8 @@ def _levenberg_marquardt(images, lights, valid, normal, sigma, k, max_iterations
         a = active
         args = (images[:, a], lights, valid[:, a], sigma[a], k[a])
         ra = r[a]
-        rp, _, _ = _residual(p[a] + step, q[a], *args)
-        rq, _, _ = _residual(p[a], q[a] + step, *args)
+        rp, _, _ = model_residual(p[a] + step, q[a], *args)
+        rq, _, _ = model_residual(p[a], q[a] + step, *args)
         jp, jq = (rp - ra) / step, (rq - ra) / step
         a11, a12, a22 = (jp * jp).sum(1), (jp * jq).sum(1), (jq * jq).sum(1)
         b1, b2 = (jp * ra).sum(1), (jq * ra).sum(1)
@@ -132,7 +140,7 @@ def _levenberg_marquardt(images, lights, valid, normal, sigma, k, max_iterations
         det = np.where(np.abs(det) > 1e-30, det, 1e-30)
         dp = -(d22 * b1 - a12 * b2) / det
         dq = -(d11 * b2 - a12 * b1) / det
-        r_new, albedo_new, n_new = _residual(p[a] + dp, q[a] + dq, *args)
+        r_new, albedo_new, n_new = model_residual(p[a] + dp, q[a] + dq, *args)
         cost_new = np.einsum("pj,pj->p", r_new, r_new)
         better = cost_new < cost[a]
         moved = np.where(better, angular_error_deg(n_new, current[a]), 0.0)
@@ -147,211 +155,10 @@ def _levenberg_marquardt(images, lights, valid, normal, sigma, k, max_iterations
                       float(cost.sum() / max(valid.sum() * images.shape[2], 1)), cost)
 
 
-#: σ (rad) and k (pixel units) tried by :func:`search_gloss`; k = 0 is the matte candidate.
-SEARCH_SIGMA = (0.08, 0.15, 0.3, 0.6)
-SEARCH_K = (0.03, 0.1, 0.3, 0.8)
-#: a lobe must lower the cost by this fraction against k = 0, or the region counts as matte
-MATTE_GAIN = 0.05
-#: a sample pixel's cost counts at most this many times the matte candidate's median pixel cost:
-#: misregistered ink and sheet edges must not outvote the bulk (measured on Cycles print
-#: rotate-and-rescan: 1 % of the paper's pixels held 36 % of the plain cost and hid a true
-#: lobe that halves the median cost, so k came out 0.012 against 0.05)
-SEARCH_OUTLIER_FACTOR = 10.0
-
-
-def _outlier_cap(pixel_cost):
-    """SEARCH_OUTLIER_FACTOR × the median pixel cost; ∞ where that median is 0 (noise-free data)."""
-    median = float(np.median(pixel_cost))
-    return SEARCH_OUTLIER_FACTOR * median if median > 0 else np.inf
-
-
-def search_gloss(images, lights, valid, normal, candidates=(), max_pixels=600, seed=0):
-    """The region σ, k under which the full model explains the samples best: (σ, k, cost per sample).
-
-    Photometric stereo on glossy sheets overestimates the albedo where the lamp passes carry
-    highlights, so the reflector pass's specular residual — and the paper's σ, k fit built on it —
-    can come out negative or matte (measured: σ 0.2, k 0.3 on overlapping bumps fitted as matte).
-    Here each (σ, k) of SEARCH_SIGMA × SEARCH_K, plus k = 0 and ``candidates``, is scored by the
-    cost left after refining the normals and albedo of a random subsample of ``max_pixels`` pixels
-    (:func:`_levenberg_marquardt`, one start), each pixel's cost capped at SEARCH_OUTLIER_FACTOR
-    times the matte candidate's median; the best pair starts :func:`fit_region_model`. A region
-    where no lobe lowers the cost by MATTE_GAIN is matte: (0.3, 0.0, cost).
-    images (N, P, C), valid (N, P), normal (P, 3) as in :func:`refine_pixels`.
-    """
-    p = normal.shape[0]
-    pick = np.sort(np.random.default_rng(seed).choice(p, min(p, max_pixels), replace=False))
-    im, va, no = images[:, pick], valid[:, pick], normal[pick]
-    samples = max(int(va.sum()) * images.shape[2], 1)
-    pairs = [(0.3, 0.0)] + [(s, kk) for s in SEARCH_SIGMA for kk in SEARCH_K] + [tuple(c) for c in candidates]
-    best, matte_cost, cap = None, None, None
-    for s, kk in pairs:
-        sig = np.full(pick.size, s, np.float32)
-        kv = np.full(pick.size, kk, np.float32)
-        res = _levenberg_marquardt(im, lights, va, no, sig, kv, max_iterations=8, tolerance_deg=0.01)
-        if cap is None:     # the matte candidate comes first and sets the outlier cap
-            cap = _outlier_cap(res.pixel_cost)
-        cost = float(np.minimum(res.pixel_cost, cap).sum() / samples)
-        matte_cost = cost if kk == 0 else matte_cost
-        if best is None or cost < best[2]:
-            best = (s, kk, cost)
-    if best[2] > (1.0 - MATTE_GAIN) * matte_cost:  # a lobe that barely helps is not there
-        return 0.3, 0.0, matte_cost
-    return best
-
-
-def fit_gloss(images, lights, valid, normal, sigma, k, max_pixels=3000, seed=0):
-    """Region σ, k of the full model with the normals held: (σ, k, cost per sample).
-
-    The albedo of each pixel is eliminated in closed form, as in :func:`refine_pixels`; σ and k are
-    found by least squares (``scipy.optimize.least_squares``, σ in log form) on a random subsample
-    of ``max_pixels``. Every lamp pass and the reflector pass take part, so a broad lobe that the
-    reflector alone cannot tell from the albedo is pinned by how it changes between the lights and
-    by its white colour against a coloured albedo (dichromatic model, §3.3).
-    """
-    from scipy import optimize
-    p = normal.shape[0]
-    pick = np.sort(np.random.default_rng(seed).choice(p, min(p, max_pixels), replace=False))
-    im, va = images[:, pick], valid[:, pick]
-    pp, qq = (g.astype(np.float64) for g in gradients_from_normals(normal[pick], min_nz=0.2))
-    ones = np.ones(pick.size, np.float32)
-    samples = max(int(va.sum()) * images.shape[2], 1)
-
-    def residual(x):
-        r, _, _ = _residual(pp, qq, im, lights, va, np.float32(np.exp(x[0])) * ones, np.float32(x[1]) * ones)
-        return r.ravel().astype(np.float64)
-
-    fit = optimize.least_squares(residual, [np.log(max(sigma, 1e-3)), max(k, 0.0)],
-                                 bounds=([np.log(0.01), 0.0], [np.log(3.0), 10.0]), x_scale=[0.1, 0.05],
-                                 diff_step=1e-3)  # float32 residuals: the default step is below their resolution
-    return float(np.exp(fit.x[0])), float(fit.x[1]), float(2 * fit.cost / samples)
-
-
-def _normal_blocks(A, B, r):
-    """Gauss–Newton blocks of a block-arrow problem: per-pixel Jacobian A (P, m, 2), shared B (P, m, G),
-    residuals r (P, m) → (AᵀA (P, 2, 2), AᵀB (P, 2, G), BᵀB (G, G), Aᵀr (P, 2), Bᵀr (G,))."""
-    return (np.einsum("pmi,pmj->pij", A, A), np.einsum("pmi,pmj->pij", A, B), np.einsum("pmi,pmj->ij", B, B),
-            np.einsum("pmi,pm->pi", A, r), np.einsum("pmi,pm->i", B, r))
-
-
-def _schur_step(blocks, lam):
-    """Levenberg–Marquardt step (du (P, 2), dg (G,)) of :func:`_normal_blocks`, damping ``lam``
-    (Marquardt's diagonal scaling), solved exactly by the Schur complement on the shared parameters."""
-    AtA, AtB, BtB, Atr, Btr = blocks
-    damped = AtA + lam * (np.eye(2) * (np.einsum("pii->pi", AtA)[:, :, None] + 1e-12))
-    det = damped[:, 0, 0] * damped[:, 1, 1] - damped[:, 0, 1] * damped[:, 1, 0]
-    det = np.where(np.abs(det) > 1e-30, det, 1e-30)
-    inv = np.stack([np.stack([damped[:, 1, 1], -damped[:, 0, 1]], -1),
-                    np.stack([-damped[:, 1, 0], damped[:, 0, 0]], -1)], -2) / det[:, None, None]  # (P, 2, 2)
-    BtA_inv = np.einsum("pji,pjk->pik", AtB, inv)        # Bᵀ A (AᵀA + λ)⁻¹
-    S = BtB + lam * np.diag(np.diag(BtB) + 1e-12) - np.einsum("pik,pkj->ij", BtA_inv, AtB)
-    rhs = Btr - np.einsum("pik,pk->i", BtA_inv, Atr)
-    try:
-        dg = -np.linalg.solve(S, rhs)
-    except np.linalg.LinAlgError:   # a singular complement: the least-norm step
-        dg = -np.linalg.pinv(S) @ rhs
-    du = -np.einsum("pij,pj->pi", inv, Atr + np.einsum("pij,j->pi", AtB, dg))
-    return du, dg
-
-
-def _accepted_step(blocks, lam, cost, trial):
-    """Levenberg–Marquardt's inner loop: :func:`_schur_step` with the damping raised tenfold until
-    ``trial(du, dg) → (parameters, residual, cost)`` lowers ``cost`` (or λ passes 1e8).
-    Returns (parameters, residual, cost, λ); the cost is ≥ ``cost`` when no step helped."""
-    while True:
-        params, r_new, cost_new = trial(*_schur_step(blocks, lam))
-        if cost_new < cost or lam > 1e8:
-            return params, r_new, cost_new, lam
-        lam *= 10.0
-
-
-def fit_region_model(images, lights, valid, normal, sigma, k, max_iterations=40, tolerance=1e-5):
-    """σ, k of a region and the normals of its sample pixels under the full model, jointly.
-
-    One Levenberg–Marquardt over x = (log σ, k, p_1, q_1, …, p_P, q_P), the albedo of each pixel
-    eliminated in closed form. The normal equations are block-arrow shaped (a 2 × 2 block per pixel,
-    coupled only through σ, k), so each step is solved exactly by the Schur complement on (σ, k).
-    σ, k and the normals are coupled (a lower k with normals tilted toward the highlight explains
-    much the same data): alternating them descends a narrow valley slowly (measured: 35–60 rounds,
-    and from photometric-stereo normals the first σ, k step can fall into the lobe-free k = 0);
-    together they converge in a few iterations. The normals start refined under (σ, k). Stops when
-    the relative cost decrease falls below ``tolerance``.
-
-    Pixels the model cannot explain (a misregistered edge, a cast shadow) would steer σ, k: a pixel
-    whose cost under the start exceeds SEARCH_OUTLIER_FACTOR × the median is left out, and since a
-    poor start misjudges that, the fit is run once more from its result with the outliers chosen
-    again (measured on Cycles gold rotate-and-rescan, gonio σ 0.238, k 0.452: one round gave 0.213,
-    0.420 at 2.6 × the trimmed cost of a fit started from the truth, which ends at 0.244, 0.495;
-    two rounds end there too).
-    Returns (σ, k, history: [start, result]; the result holds "iterations" (both rounds),
-    "inliers" and "per_iteration", the σ, k, mean normal change (°) and relative cost decrease of
-    every accepted step).
-    """
-    P = normal.shape[0]
-    ones = np.ones(P, np.float32)
-    history, trace, iterations = [], [], 0
-    for _ in range(2):
-        start = _levenberg_marquardt(images, lights, valid, normal, sigma * ones, k * ones, 20, 0.005)
-        if not history:
-            history.append({"sigma": round(float(sigma), 5), "k": round(float(k), 5),
-                            "mean_change_deg": round(float(angular_error_deg(start.normal, normal).mean()), 4)})
-        inlier = start.pixel_cost <= _outlier_cap(start.pixel_cost)
-        sigma, k, p, q, steps = _fit_region_once(images[:, inlier], lights, valid[:, inlier], start.normal[inlier],
-                                                 sigma, k, max_iterations - iterations, tolerance)
-        iterations += len(steps)
-        trace += steps
-        if iterations >= max_iterations:
-            break
-    moved = angular_error_deg(normals_from_gradients(p, q), start.normal[inlier])
-    history.append({"sigma": round(sigma, 5), "k": round(k, 5), "mean_change_deg": round(float(moved.mean()), 4),
-                    "iterations": iterations, "inliers": int(inlier.sum()), "per_iteration": trace})
-    return sigma, k, history
-
-
-def _fit_region_once(images, lights, valid, normal, sigma, k, max_iterations, tolerance):
-    """One Levenberg–Marquardt of :func:`fit_region_model` from (σ, k) and the normals (P, 3):
-    (σ, k, p, q, accepted steps)."""
-    ones = np.ones(normal.shape[0], np.float32)
-    p, q = (g.astype(np.float64) for g in gradients_from_normals(normal, min_nz=0.2))
-    g = np.array([np.log(max(sigma, 0.011)), max(k, 1e-4)])
-
-    def res(p, q, g):
-        return _residual(p, q, images, lights, valid, np.float32(np.exp(g[0])) * ones, np.float32(g[1]) * ones)[0]
-
-    def trial(du, dg):          # a step from the current p, q, g
-        pq_g = (p + du[:, 0], q + du[:, 1], np.clip(g + dg, [np.log(0.01), 0.0], [np.log(3.0), 10.0]))
-        r_try = res(*pq_g)
-        return pq_g, r_try, float((r_try * r_try).sum())
-
-    r = res(p, q, g)
-    cost = float((r * r).sum())
-    lam = 1e-3
-    h = 1e-4
-    trace = []
-    for _ in range(max_iterations):
-        a1 = (res(p + h, q, g) - r) / h                          # (P, m) ∂r/∂p
-        a2 = (res(p, q + h, g) - r) / h
-        b1 = (res(p, q, g + [h, 0]) - r) / h                     # ∂r/∂log σ
-        b2 = (res(p, q, g + [0, h]) - r) / h                     # ∂r/∂k
-        blocks = _normal_blocks(np.stack([a1, a2], -1), np.stack([b1, b2], -1), r)
-        (p_new, q_new, g_new), r_new, cost_new, lam = _accepted_step(blocks, lam, cost, trial)
-        if cost_new >= cost:
-            break
-        decrease = (cost - cost_new) / max(cost, 1e-30)
-        trace.append({"sigma": round(float(np.exp(g_new[0])), 5), "k": round(float(g_new[1]), 5),
-                      "mean_change_deg": round(float(angular_error_deg(normals_from_gradients(p_new, q_new),
-                                                                       normals_from_gradients(p, q)).mean()), 4),
-                      "cost_decrease": round(decrease, 6)})
-        p, q, g, r, cost = p_new, q_new, g_new, r_new, cost_new
-        lam = max(lam * 0.3, 1e-9)
-        if decrease < tolerance:
-            break
-    return float(np.exp(g[0])), float(g[1]), p, q, trace
-
-
 # --------------------------------------------------------------------------- lights in one plane
 # On the two-lamp scanner (paper §4.1, Figure 1 b) the lamps, the reflector and the viewer lie in the
 # y–z plane, so every pass — Lambert term and lobe — sees the normal only through its in-plane part
-# u = Eᵀn (E: (3, 2) in-plane basis, :func:`two_lamp.lamp_plane`); |n·m| = √(1 − |u|²) follows from
+# u = Eᵀn (E: (3, 2) in-plane basis, :func:`glossscan_core.normals.two_lamp.lamp_plane`); |n·m| = √(1 − |u|²) follows from
 # the unit length, its sign from the two-lamp solution. The per-pixel albedo cannot be eliminated
 # here as above: ρ|u| is all the Lambert terms see, so ρ is held per region (§3.1) and u is fitted.
 
@@ -449,7 +256,7 @@ def fit_in_plane_model(images, lights_in, half_in, z_in, valid, u, albedo_of, si
     (log σ, k, u_1, …, u_P) on :func:`in_plane_residual` (every pass, lamps and reflector, every
     channel), the region's albedo tied to σ, k by ``albedo_of(σ, k) → (C,)`` (§3.1: the histogram
     peak less the lobe it holds). Block-arrow normal equations, solved by the Schur complement on
-    (σ, k, ``extra``). Alternating σ, k with u (the fixed point of :func:`two_lamp.remove_lamp_lobes`'
+    (σ, k, ``extra``). Alternating σ, k with u (the fixed point of :func:`glossscan_core.normals.lamp_lobes.remove_lamp_lobes`'
     first rounds) stalls in the valley where a broader, weaker lobe trades with the albedo
     (measured: σ 0.20, k 0.22 for a true 0.3, 0.3); the joint step does not. ``extra``: more shared
     parameters passed on to ``albedo_of`` (unbounded; two_lamp: a log scale per channel).
@@ -479,7 +286,7 @@ def fit_in_plane_model(images, lights_in, half_in, z_in, valid, u, albedo_of, si
     def blocks_at(u, g, r):      # forward-difference Jacobians: A (P, m, 2) in u, B (P, m, G) in g
         A = np.stack([(res(u + [step, 0.0], g) - r) / step, (res(u + [0.0, step], g) - r) / step], -1)
         B = np.stack([(res(u, g + d) - r) / step for d in steps], -1)
-        return _normal_blocks(A, B, r)
+        return normal_blocks(A, B, r)
 
     def trial(du, dg):          # a step from the current u, g
         u_g = (_project_in_plane(u + du, max_norm), np.clip(g + dg, lo, hi))
@@ -487,7 +294,7 @@ def fit_in_plane_model(images, lights_in, half_in, z_in, valid, u, albedo_of, si
         return u_g, r_try, float((r_try * r_try).sum())
 
     for iterations in range(1, max_iterations + 1):
-        (u_new, g_new), r_new, cost_new, lam = _accepted_step(blocks_at(u, g, r), lam, cost, trial)
+        (u_new, g_new), r_new, cost_new, lam = accepted_step(blocks_at(u, g, r), lam, cost, trial)
         if cost_new >= cost:
             break
         decrease = (cost - cost_new) / max(cost, 1e-30)

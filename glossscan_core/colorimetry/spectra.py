@@ -1,27 +1,16 @@
-"""Spectral albedo: multi-band scans → per-pixel spectral reflectance → albedo under any illuminant.
+"""Spectra on one wavelength grid: illuminants, sensors, reflectance sets, observer, band responses.
 
-The paper records "spectral as well as gloss information" and reproduces sheets under an
-arbitrary illuminant (§6, Figure 10). Here:
-
-* every band of a scan (one channel of one pass) has an effective spectral response
-  ``r_b(λ) = lamp(λ)·filter(λ)·sensor_c(λ)``; after white calibration a sheet of spectral
-  reflectance ρ(λ) reads ``v_b = Σ ρ r_b / Σ r_b`` (a perfect white reads 1);
-* with N > 3 bands (passes under other lamps or through colour filters) the reflectance is
-  estimated per pixel by Wiener estimation with a prior learnt from colour-science's measured
-  reflectances (:func:`wiener_estimator`): ``ρ̂ = μ + K Rᵀ (R K Rᵀ + σ² I)⁻¹ (v − R μ)``;
-* the albedo texture and the light colour for an illuminant follow from ρ̂ and the CIE 1931
-  2° observer (:func:`relight_reflectance`, :func:`albedo_under_illuminant`).
-
-Spectra live on :data:`SHAPE` (380–730 nm every 10 nm, 36 samples; the range of the
-ColorChecker data). All data sets (illuminants, light sources, camera sensitivities,
-reflectances, colour matching functions) come from colour-science 0.4.6.
+Every band of a scan (one channel of one pass) has an effective spectral response
+``r_b(λ) = lamp(λ)·filter(λ)·sensor_c(λ)``; after white calibration a sheet of spectral
+reflectance ρ(λ) reads ``v_b = Σ ρ r_b / Σ r_b`` (a perfect white reads 1). Spectra live on
+:data:`SHAPE` (380–730 nm every 10 nm, 36 samples; the range of the ColorChecker data). All data
+sets (illuminants, light sources, camera sensitivities, reflectances, colour matching functions)
+come from colour-science.
 """
 from __future__ import annotations
 
 import csv
-import json
 import warnings
-from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
 
@@ -31,18 +20,9 @@ with warnings.catch_warnings():   # colour-science warns that matplotlib (plotti
     warnings.simplefilter("ignore")
     import colour
     import colour.quality
+from ..errors import IlluminantError, SpectralError
 
-from .errors import IlluminantError, SpectralError
-from .imageio import atomic_write_text, read_exr, write_exr
-
-__all__ = [
-    "SHAPE", "FINE_SHAPE", "WAVELENGTHS_NM", "OBSERVER", "illuminant_names", "illuminant_spd",
-    "read_spd_csv", "sensor_sensitivities", "reflectance_set", "TRAINING_SETS", "observer_weights",
-    "reflectance_to_xyz", "xyz_to_lab", "band_response", "session_band_responses",
-    "WienerEstimator", "wiener_estimator", "write_spectral_exr", "read_spectral_exr",
-    "spectral_maps", "relight_reflectance", "relight_rgb", "light_colour", "albedo_under_illuminant",
-    "SPECTRAL_FILE", "SPECTRAL_ALBEDO_FILE", "white_xy", "reflectance_basis", "metameric_pair",
-]
+__all__ = ['SHAPE', 'FINE_SHAPE', 'WAVELENGTHS_NM', 'OBSERVER', 'illuminant_names', 'illuminant_spd', 'read_spd_csv', 'sensor_sensitivities', 'reflectance_set', 'TRAINING_SETS', 'observer_weights', 'reflectance_to_xyz', 'xyz_to_lab', 'band_response', 'session_band_responses', 'white_xy', 'reflectance_basis', 'metameric_pair']
 
 #: Working grid of estimated spectra: 380–730 nm, 10 nm (36 samples).
 SHAPE = colour.SpectralShape(380, 730, 10)
@@ -50,14 +30,11 @@ SHAPE = colour.SpectralShape(380, 730, 10)
 FINE_SHAPE = colour.SpectralShape(380, 730, 5)
 WAVELENGTHS_NM = np.asarray(SHAPE.wavelengths, dtype=np.float64)
 OBSERVER = "CIE 1931 2 Degree Standard Observer"
-SPECTRAL_FILE = "spectral.exr"
-SPECTRAL_ALBEDO_FILE = "albedo_spectral.exr"
-_EXR_WAVELENGTHS = "glossscan.wavelengths_nm"
 #: Shortest SPD range a user's file must cover, nm (the CIE Y weight outside is < 0.2 %).
 _MIN_RANGE_NM = (400.0, 700.0)
 
 
-def _quiet():
+def quiet():
     ctx = colour.utilities.suppress_warnings(colour_usage_warnings=True, colour_warnings=True,
                                               python_warnings=True)
     return ctx
@@ -69,7 +46,7 @@ def _align(sd, shape=SHAPE, zero_outside=False) -> np.ndarray:
     Outside the data's range the values are held constant (CIE 15 recommends it), or set to 0
     with ``zero_outside`` (sensor sensitivities)."""
     kwargs = {"extrapolator_kwargs": {"method": "Constant", "left": 0.0, "right": 0.0}} if zero_outside else {}
-    with _quiet():
+    with quiet():
         return np.asarray(sd.copy().align(shape, **kwargs).values, dtype=np.float64)
 
 
@@ -173,7 +150,7 @@ def illuminant_spd(illuminant, shape=SHAPE) -> np.ndarray:
         values = _align(table[by_lower[text.lower()]], shape)
     elif text.lower().endswith((".csv", ".txt")) or Path(text).exists():
         wl, val = read_spd_csv(text)
-        with _quiet():
+        with quiet():
             sd = colour.SpectralDistribution(val, wl, name=Path(text).name)
         values = _align(sd, shape)
     else:
@@ -249,13 +226,13 @@ def reflectance_to_xyz(reflectance, illuminant, shape=SHAPE) -> np.ndarray:
 
 def white_xy(illuminant, shape=SHAPE) -> np.ndarray:
     """CIE xy chromaticity of the perfect white under ``illuminant``."""
-    with _quiet():
+    with quiet():
         return colour.XYZ_to_xy(observer_weights(illuminant, shape).sum(axis=0))
 
 
 def xyz_to_lab(xyz, illuminant, shape=SHAPE) -> np.ndarray:
     """CIE L*a*b* of XYZ relative to the white of ``illuminant`` (an observer adapted to it)."""
-    with _quiet():
+    with quiet():
         return colour.XYZ_to_Lab(xyz, white_xy(illuminant, shape))
 
 
@@ -281,7 +258,7 @@ def session_band_responses(session, shape=SHAPE) -> tuple[np.ndarray, list[str],
     ``{"response": "file.csv"}`` (columns wavelength_nm then one effective response per channel)
     or ``{"sensor": …, "lamp": …, "filter": …}`` (names or CSV files inside the session folder).
     """
-    from .session import _inside
+    from ..session import _inside
     rows, labels, used = [], [], []
     for p in session.passes:
         band = getattr(p, "band", None)
@@ -315,201 +292,6 @@ def session_band_responses(session, shape=SHAPE) -> tuple[np.ndarray, list[str],
         raise SpectralError(f"{session.root}: no pass carries 'band' information; multi-band "
                             "estimation needs each pass's spectral response (sensor and lamp, or a response CSV)")
     return np.vstack(rows), labels, used
-
-
-# --------------------------------------------------------------------------- estimation
-@dataclass(frozen=True)
-class WienerEstimator:
-    """Linear reflectance estimator ``ρ̂ = mean + (v − responses @ mean) @ matrix.T``.
-
-    responses : (N, n) band responses; mean : (n,) prior mean; matrix : (n, N) Wiener matrix.
-    """
-
-    responses: np.ndarray
-    mean: np.ndarray
-    matrix: np.ndarray
-    noise: float
-
-    def estimate(self, values) -> np.ndarray:
-        """Reflectance (..., n) float32 from band values (..., N) (white-calibrated, shading removed)."""
-        v = np.asarray(values, dtype=np.float32)
-        if v.shape[-1] != self.responses.shape[0]:
-            raise SpectralError(f"the estimator expects {self.responses.shape[0]} bands, got {v.shape[-1]}")
-        offset = (self.mean - self.matrix @ (self.responses @ self.mean)).astype(np.float32)
-        return (v @ self.matrix.T.astype(np.float32) + offset).astype(np.float32)
-
-
-def wiener_estimator(responses, training=None, noise=5e-4) -> WienerEstimator:
-    """Wiener estimator for bands with ``responses`` (N, n), prior from ``training`` (M, n)
-    reflectances (default: :data:`TRAINING_SETS`), white noise of standard deviation ``noise``
-    (reflectance units). ``ρ̂ = μ + K Rᵀ (R K Rᵀ + σ² I)⁻¹ (v − R μ)`` with μ, K the mean and
-    covariance of the training spectra.
-
-    ``noise`` trades bias for noise: on the simulated 9-band chart (16-bit, per-pixel band noise
-    ≈ 0.003) σ = 5e-4 gives patch ΔE00 max 1.5 (D65) with a per-pixel reflectance noise of 0.029;
-    σ = 2e-3 gives max 2.8 (the black patch) with 0.014 (measured, tests/test_spectral.py setup)."""
-    R = np.asarray(responses, dtype=np.float64)
-    T = reflectance_set("training")[1] if training is None else np.asarray(training, dtype=np.float64)
-    if T.shape[1] != R.shape[1]:
-        raise SpectralError(f"training spectra have {T.shape[1]} samples, responses {R.shape[1]}")
-    mu = T.mean(axis=0)
-    K = np.cov(T, rowvar=False)
-    G = R @ K @ R.T + noise ** 2 * np.eye(R.shape[0])
-    W = np.linalg.solve(G, R @ K).T   # K Rᵀ G⁻¹ (G symmetric)
-    return WienerEstimator(R, mu, W, float(noise))
-
-
-# --------------------------------------------------------------------------- files
-def write_spectral_exr(path, reflectance, wavelengths=WAVELENGTHS_NM, attributes=None) -> None:
-    """Spectral reflectance (H, W, n) as an n-channel float EXR, channels ``reflectance.<λ>nm``,
-    wavelengths (nm) in the header attribute ``glossscan.wavelengths_nm``."""
-    wl = [f"{w:g}" for w in wavelengths]
-    attrs = {_EXR_WAVELENGTHS: ",".join(wl), "glossscan.quantity": "spectral reflectance factor",
-             **(attributes or {})}
-    write_exr(path, reflectance, channels=[f"reflectance.{w}nm" for w in wl], attributes=attrs)
-
-
-def read_spectral_exr(path) -> tuple[np.ndarray, np.ndarray]:
-    """(reflectance (H, W, n) float32, wavelengths (n,) nm) of a file from :func:`write_spectral_exr`."""
-    import OpenEXR
-    array, names = read_exr(path)
-    header = OpenEXR.File(str(path), header_only=True).parts[0].header
-    text = str(header.get(_EXR_WAVELENGTHS, ""))
-    try:
-        wl = np.array([float(w) for w in text.split(",")])
-    except ValueError:
-        raise SpectralError(f"{path}: no {_EXR_WAVELENGTHS} header attribute; not a spectral map") from None
-    if len(wl) != array.shape[2]:
-        raise SpectralError(f"{path}: {len(wl)} wavelengths in the header but {array.shape[2]} channels")
-    return array, wl
-
-
-def spectral_maps(session_dir, out_dir, normal=None, noise=5e-4, space="rec709", force=False) -> dict:
-    """Estimate per-pixel spectral reflectance of a multi-band session; write the files.
-
-    Every pass with ``band`` information contributes its channels; values are divided by the
-    shading ``max(n·s, 0.05)`` of the pass's light (``normal``: (H, W, 3) map or a normal.exr; default
-    the flat sheet, n = +z). Writes ``out_dir/spectral.exr`` and ``out_dir/albedo_spectral.exr``
-    (the reflectance's colour under D65 in the working space) and returns a small report.
-    Existing files are replaced only with ``force``.
-    """
-    from .colour_calibration import xyz_to_working
-    from .session import load_session, open_pass
-    session = load_session(session_dir)
-    responses, labels, used = session_band_responses(session)
-    out = Path(out_dir)
-    targets = [out / SPECTRAL_FILE, out / SPECTRAL_ALBEDO_FILE]
-    if not force and any(t.exists() for t in targets):
-        from .errors import OutputExistsError
-        raise OutputExistsError(f"{out} already holds {SPECTRAL_FILE} or {SPECTRAL_ALBEDO_FILE}; "
-                                "pass --force to replace them")
-    if normal is not None and not isinstance(normal, np.ndarray):
-        normal = read_exr(normal)[0][..., :3]
-    bands, clipped = [], np.zeros((session.height, session.width), bool)
-    for p in used:
-        values, clip = open_pass(session, p).read()
-        s = getattr(p, "sheet_direction", p.light.direction)   # sheet frame (rotated passes)
-        shade = np.float32(s[2]) if normal is None else np.maximum(normal @ s.astype(np.float32), 0.05)[..., None]
-        bands.append(values / shade)
-        clipped |= clip
-    v = np.concatenate(bands, axis=2)
-    estimator = wiener_estimator(responses, noise=noise)
-    reflectance = estimator.estimate(v)
-    rgb = xyz_to_working(reflectance_to_xyz(reflectance, "D65"), space).astype(np.float32)
-    out.mkdir(parents=True, exist_ok=True)
-    write_spectral_exr(targets[0], reflectance, attributes={"glossscan.bands": ";".join(labels)})
-    write_exr(targets[1], rgb, compression="none")
-    report = {"bands": labels, "wavelengths_nm": WAVELENGTHS_NM.tolist(), "estimator": "wiener",
-              "prior": list(TRAINING_SETS), "noise": noise, "space": space,
-              "clipped_pixels": int(clipped.sum()), "files": [t.name for t in targets]}
-    atomic_write_text(out / "spectral_report.json", json.dumps(report, indent=2) + "\n")
-    return report
-
-
-# --------------------------------------------------------------------------- relighting
-def _adapt(xyz, illuminant, adaptation, shape=SHAPE):
-    """XYZ under ``illuminant`` adapted to D65 by the von Kries transform ``adaptation``."""
-    if adaptation not in colour.CHROMATIC_ADAPTATION_TRANSFORMS:
-        raise IlluminantError(f"unknown chromatic adaptation {adaptation!r}; give one of "
-                              f"{', '.join(colour.CHROMATIC_ADAPTATION_TRANSFORMS)} or none")
-    w = observer_weights(illuminant, shape).sum(axis=0)
-    w65 = observer_weights("D65", shape).sum(axis=0)
-    with _quiet():
-        return colour.adaptation.chromatic_adaptation_VonKries(xyz, w, w65, transform=adaptation)
-
-
-def light_colour(illuminant, space="rec709", shape=SHAPE) -> np.ndarray:
-    """Working-space RGB (3,) of the perfect white diffuser under ``illuminant``, luminance Y = 1:
-    the colour to give the light in an RGB renderer. Components are floored at 1e-3."""
-    from .colour_calibration import xyz_to_working
-    rgb = xyz_to_working(observer_weights(illuminant, shape).sum(axis=0), space)
-    return np.maximum(rgb, 1e-3)
-
-
-def relight_reflectance(reflectance, illuminant, adaptation=None, space="rec709",
-                        shape=SHAPE) -> tuple[np.ndarray, np.ndarray]:
-    """(albedo (..., 3) float32, light_rgb (3,)) for spectral reflectance (..., n) under ``illuminant``.
-
-    Without ``adaptation`` the light has the illuminant's colour (:func:`light_colour`) and the
-    albedo is the reflectance's colour divided by it channel-wise, so ``albedo · light`` in an RGB
-    renderer is the sheet's colour under the illuminant seen by a D65-adapted viewer. With
-    ``adaptation`` (a von Kries transform of colour-science: "CAT02", "Bradford", "CAT16", …) the
-    colours are adapted from the illuminant's white to D65, the light is white (1, 1, 1), and
-    the albedo holds the adapted colours.
-    """
-    from .colour_calibration import xyz_to_working
-    xyz = reflectance_to_xyz(reflectance, illuminant, shape)
-    if adaptation is not None:
-        return xyz_to_working(_adapt(xyz, illuminant, adaptation, shape), space).astype(np.float32), np.ones(3)
-    light = light_colour(illuminant, space, shape)
-    return (xyz_to_working(xyz, space) / light).astype(np.float32), light
-
-
-def relight_rgb(albedo_rgb, illuminant, adaptation=None, space="rec709",
-                shape=SHAPE) -> tuple[np.ndarray, np.ndarray]:
-    """(albedo (..., 3) float32, light_rgb (3,)) from a working-space RGB albedo (D65-relative, e.g.
-    a characterised scan): the RGB path, which has no spectra. Without ``adaptation`` the albedo is
-    unchanged and the light takes the illuminant's colour; with it, ``albedo · light`` is adapted
-    to D65 and the light is white. Metamers stay metamers here (they have one RGB albedo)."""
-    from .colour_calibration import working_to_xyz, xyz_to_working
-    albedo = np.asarray(albedo_rgb, dtype=np.float32)
-    light = light_colour(illuminant, space, shape)
-    if adaptation is None:
-        return albedo, light
-    xyz = working_to_xyz(albedo * light.astype(np.float32), space)
-    return xyz_to_working(_adapt(xyz, illuminant, adaptation, shape), space).astype(np.float32), np.ones(3)
-
-
-def albedo_under_illuminant(maps_dir, illuminant, adaptation=None, space="rec709"):
-    """Albedo texture and light colour of a map set under ``illuminant`` (for Blender's Relight panel).
-
-    Uses ``spectral.exr`` when the folder has one (spectral path), else ``albedo.exr``, corrected
-    by the folder's ``colour_correction.json`` or that of the session named in ``report.json``
-    when there is one (characterised RGB path), else taken as working-space RGB as it is.
-
-    Returns (albedo_rgb float32 (H, W, 3) in the working space, light_rgb (3,) float64, luminance 1).
-    Give the Blender light the colour ``light_rgb`` and the base colour the albedo (scene linear,
-    Rec.709 for space "rec709", ACEScg for "acescg").
-    """
-    from .colour_calibration import correction_for_maps
-    maps = Path(maps_dir)
-    if (maps / SPECTRAL_FILE).is_file():
-        reflectance, wl = read_spectral_exr(maps / SPECTRAL_FILE)
-        if not np.array_equal(wl, WAVELENGTHS_NM):
-            shape = colour.SpectralShape(wl[0], wl[-1], wl[1] - wl[0])
-            if not np.allclose(shape.wavelengths, wl):
-                raise SpectralError(f"{maps / SPECTRAL_FILE}: wavelengths are not evenly spaced")
-        else:
-            shape = SHAPE
-        return relight_reflectance(reflectance, illuminant, adaptation, space, shape)
-    if not (maps / "albedo.exr").is_file():
-        raise SpectralError(f"{maps} holds neither {SPECTRAL_FILE} nor albedo.exr; give a reconstruct "
-                            "output folder (or run `glossscan spectral` into it)")
-    albedo = read_exr(maps / "albedo.exr")[0][..., :3]
-    correction = correction_for_maps(maps)
-    if correction is not None:
-        albedo = correction.apply(albedo, space)
-    return relight_rgb(albedo, illuminant, adaptation, space)
 
 
 # --------------------------------------------------------------------------- metamers
@@ -552,6 +334,6 @@ def metameric_pair(equal="D65", differ="A", blind=None, base=None, k=10, bounds=
     scale = np.minimum(up, down).min(axis=1)
     rho2 = rho1 + scale[:, None] * delta
     lab = lambda r: xyz_to_lab(reflectance_to_xyz(r, differ, shape), differ, shape)  # noqa: E731
-    with _quiet():
+    with quiet():
         de = colour.delta_E(lab(rho1), lab(rho2), method="CIE 2000")
     return rho1, rho2[int(np.argmax(de))]

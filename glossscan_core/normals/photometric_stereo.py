@@ -9,9 +9,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .errors import CoplanarLightsError, TooFewPassesError
-from .geometry import unit
-from .parallel import map_chunks
+from ..errors import CoplanarLightsError, TooFewPassesError
+from ..geometry import unit
+from ..parallel import map_chunks
 
 #: pixels per band that the solvers hand to one thread.
 BAND_PIXELS = 1 << 17

@@ -1,0 +1,112 @@
+"""reconstruct: a session folder in, a map set out (OpenEXR maps, previews, report.json).
+
+Stages: calibrated passes → normals and albedo (:mod:`.normals`: photometric stereo §4.2, two
+lamps §4.1 or shape from shading §3.2) → regions by albedo colour → specular separation and σ, k
+per region and per pixel (:mod:`.gloss`, §3.3 eqs. 1–5), with the joint refinement → histogram-peak
+albedo per region (§3.1) → height → files (:mod:`.publish`). Passes are read in bands of rows
+(:mod:`.passes`) so that memory stays bounded on large scans.
+"""
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .. import __version__
+from ..albedo import histogram_peak_albedo
+from ..normals import choose_method
+from ..normals.height import height_from_normals
+from ..regions import segment_albedo
+from ..registration import register_passes, sheet_frame_session
+from ..session import load_session, open_pass
+from .gloss import estimate_gloss, refine_jointly, refinement_blocker
+from .normals import estimate_normals
+from .publish import check_output, write_map_set
+
+
+def reconstruct(session_dir, out_dir, method="auto", force=False, window=31, max_regions=6,
+                progress=None, joint_refinement=True):
+    """Reconstruct the map set of a session folder into ``out_dir``; returns the report (dict).
+
+    Everything is written into a temporary folder beside ``out_dir`` and moved into place at
+    the end, so a failed run leaves no partial output; an existing non-empty ``out_dir`` is
+    replaced only with ``force``, and never when it holds the session itself.
+    """
+    progress = progress or (lambda message: None)
+    t_start = time.perf_counter()
+    timings = {}
+    scan = load_session(session_dir)  # lights in the scanner frame, rotated passes as scanned
+    session = sheet_frame_session(scan)  # what the estimators see: lights in the sheet frame
+    out_dir = Path(out_dir).resolve()
+    check_output(session.root, out_dir, force)
+    requested = method
+    method, reason = choose_method(session, method)
+    progress(f"method {method}: {reason}")
+
+    clock = time.perf_counter()
+    readers = {p.index: open_pass(scan, p) for p in scan.passes}
+    # turned passes turned back; passes registered at acquisition (or turned) warped onto the first
+    readers, registration = register_passes(scan, readers)
+    for entry in registration.values():
+        if "warning" in entry:
+            progress(entry["warning"])
+    # counted as the passes are read; only the first reflector pass is used
+    clipped_counts = {p.file.name: 0 for p in (*session.diffuse_passes, *session.specular_passes[:1])}
+    timings["read"] = time.perf_counter() - clock
+
+    clock = time.perf_counter()
+    maps = estimate_normals(session, readers, clipped_counts, progress, method=method, fallback=requested == "auto")
+    method, reason = maps.pop("fallback", (method, reason))
+    timings["normals"] = time.perf_counter() - clock
+    clock = time.perf_counter()
+    labels, centres = segment_albedo(maps["albedo"], mask=~maps["unsolved"], max_regions=max_regions)
+    timings["regions"] = time.perf_counter() - clock
+    clock = time.perf_counter()
+    gloss = estimate_gloss(session, readers, maps["normal"], maps["albedo"], labels, len(centres),
+                           ~maps["unsolved"], window, clipped_counts)
+    timings["gloss"] = time.perf_counter() - clock
+    clock = time.perf_counter()
+    blocker = refinement_blocker(session, gloss, joint_refinement)
+    if blocker:
+        refinement = {"applied": False, "reason": blocker}
+    else:
+        fits, gloss = gloss[0], None  # frees the first σ, k maps before the refit makes new ones
+        gloss, refinement = refine_jointly(session, readers, maps, fits, labels, len(centres), window, progress)
+    timings["joint_refinement"] = time.perf_counter() - clock
+
+    # §3.1 albedo of each region from the first lamp pass, on a grid of about 4 Mpx.
+    first = session.diffuse_passes[0]
+    step = max(1, int(np.ceil(np.sqrt(session.height * session.width / 4e6))))
+    values, clipped = readers[first.index].read(slice(None, None, step))
+    grid = (slice(None, None, step), slice(None, None, step))
+    peak_albedo = histogram_peak_albedo(values[:, ::step], first.light.direction,
+                                        ~clipped[:, ::step] & ~maps["unsolved"][grid], labels[grid])
+    del readers, values, clipped
+
+    clock = time.perf_counter()
+    height = height_from_normals(maps["normal"], session.pixel_pitch_mm)
+    timings["height"] = time.perf_counter() - clock
+
+    report = {
+        "glossscan": __version__, "session": str(session.root), "method": method, "method_reason": reason,
+        "size_px": [session.width, session.height], "dpi": session.dpi,
+        "size_mm": [round(session.width * session.pixel_pitch_mm, 3), round(session.height * session.pixel_pitch_mm, 3)],
+        "clipped_pixels": clipped_counts,
+        "passes_unused": [p.file.name for p in session.specular_passes[1:]],
+        "unsolved_pixels": int(maps["unsolved"].sum()),
+        "normal_confidence_mean": float(maps["confidence"].mean()),
+        "regions": [], "gloss": gloss[4] if gloss else None,
+        "normals": maps.get("method_report"),
+        "registration": registration or None, "joint_refinement": refinement,
+    }
+    for r, lab in enumerate(centres):
+        in_region = labels == r
+        entry = {"label": r, "lab": [round(float(v), 2) for v in lab], "pixels": int(in_region.sum()),
+                 "albedo_histogram_peak": [round(float(v), 5) for v in peak_albedo[r]],
+                 "albedo_mean": [round(float(v), 5) for v in maps["albedo"][in_region].mean(axis=0)]}
+        if gloss:
+            entry.update(gloss[0][r].as_dict())
+        report["regions"].append(entry)
+    gloss_maps = gloss[1:4] if gloss else (None, None, None)
+    files = write_map_set(out_dir, session, maps, height, *gloss_maps, labels, report, timings, t_start)
+    progress(f"wrote {len(files)} files to {out_dir}")
+    return report

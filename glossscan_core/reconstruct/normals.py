@@ -1,0 +1,264 @@
+"""The normals stage of reconstruct: each method of :mod:`glossscan_core.normals` run on a session.
+"""
+import numpy as np
+
+from ..albedo import histogram_peak_albedo
+from ..errors import AlbedoVariesError
+from ..normals import choose_method
+from ..normals.photometric_stereo import BAND_PIXELS as PS_BAND_PIXELS
+from ..normals.photometric_stereo import (
+    COPLANAR_TOLERANCE,
+    least_squares,
+    light_conditioning,
+    robust,
+)
+from ..parallel import map_chunks
+from ..regions import segment_albedo
+from .passes import read_whole
+
+
+def estimate_normals(session, readers, clipped_counts, progress=None, method=None, fallback=False):
+    """Normals and albedo by ``method`` (default: what :func:`choose_method` picks); full-size maps.
+
+    psn is local and runs band by band (BAND_ROWS rows): the lamp passes are taken as diffuse, as
+    in the paper (§2); highlights in them bias the normals of glossy, steep sheets. ps2 and sfs are
+    global (sign resolution, SFS iterations) and read their passes whole. Peak memory measured
+    with tracemalloc (256–384² px): two_lamp 376 bytes per pixel, remove_lamp_lobes 491,
+    shape_from_shading 387, plus the passes read (N·C·4 bytes per pixel for N passes of C
+    channels): ≈ 4.5 GB for an A4 sheet at 300 dpi (8.7 Mpx), ≈ 18 GB at 600 dpi. Time: ps2
+    ≈ 45 µs per pixel (lobe removal; two_lamp itself 1.4) before the joint in-plane fit, which
+    makes it 1.4× slower (measured side by side at 256², one region: 123 against 87 µs per
+    pixel, whole reconstruct peak memory 2216 against 2165 bytes per pixel; a sheet of several
+    regions fits the lobes twice), sfs ≈ 0.14 ms per pixel per SFS run
+    and up to five runs with a reflector pass (≈ 1.7 h for 8.7 Mpx): scan at 150–300 dpi or in tiles.
+    Clipped pixels are counted into ``clipped_counts``. With ``fallback`` (what ``--method auto``
+    asks for), ps2 on a sheet whose albedo varies within its colour regions (AlbedoVariesError:
+    ill-posed for two lamps, §4.1) falls back to sfs, and the maps carry ``fallback`` = (method,
+    reason) for the report; without it the error is raised.
+    """
+    method = method if method not in (None, "auto") else choose_method(session)[0]
+    if method == "ps2":
+        counted = dict(clipped_counts)
+        try:
+            return _normals_two_lamp(session, readers, clipped_counts, progress)
+        except AlbedoVariesError as exc:
+            if not fallback:
+                raise
+            clipped_counts.update(counted)      # sfs reads its pass again
+            if progress:
+                progress(f"two-lamp photometric stereo is ill-posed here ({exc}); falling back to shape from shading")
+            maps = _normals_sfs(session, readers, clipped_counts, progress)
+            maps["fallback"] = ("sfs", "two-lamp photometric stereo refused the session: " + str(exc)
+                                + " — fell back to shape from shading (§3.2) on the first lamp pass with the "
+                                "histogram-peak albedo per region; its normals are less certain (scan the sheet "
+                                "rotated as well for photometric stereo)")
+            return maps
+    if method == "sfs":
+        return _normals_sfs(session, readers, clipped_counts, progress)
+    diffuse = session.diffuse_passes
+    lights = np.array([p.light.direction for p in diffuse])
+    h, w, c = session.height, session.width, session.channels
+    out = {"normal": np.empty((h, w, 3), np.float32), "albedo": np.empty((h, w, c), np.float32),
+           "confidence": np.empty((h, w), np.float32), "unsolved": np.empty((h, w), bool)}
+    solve = robust if len(diffuse) >= 4 else least_squares
+
+    def band(rows):  # bands small enough that the solver does not split them again
+        n = rows.stop - rows.start
+        images = np.empty((len(diffuse), n, w, c), np.float32)
+        valid = np.empty((len(diffuse), n, w), bool)
+        clipped = []
+        for i, p in enumerate(diffuse):
+            images[i], flags = readers[p.index].read(rows)
+            np.logical_not(flags, out=valid[i])
+            clipped.append(int(flags.sum()))
+        res = solve(images, lights, valid)
+        for key in out:
+            out[key][rows] = getattr(res, key)
+        return clipped
+
+    for counts in map_chunks(band, h, max(1, PS_BAND_PIXELS // w)):
+        for p, n in zip(diffuse, counts):
+            clipped_counts[p.file.name] += n
+    if progress:
+        progress("normals and albedo by photometric stereo")
+    return out
+
+
+def _region_albedo(pseudo_albedo, image, light, mask, max_regions=6):
+    """§3.1 histogram-peak albedo per region, as an (H, W, C) map, and the labels.
+
+    Regions are segmented on ``pseudo_albedo`` (a shading-free stand-in for the albedo colour);
+    each region's albedo is the histogram peak of ``image`` (a lamp pass under ``light``).
+    """
+    labels, _ = segment_albedo(pseudo_albedo, mask=mask, max_regions=max_regions)
+    peak = histogram_peak_albedo(image, light, mask, labels)
+    fallback = histogram_peak_albedo(image, light, mask)
+    peak = np.where(np.isfinite(peak) & (peak > 0), peak, fallback[None, :])
+    return peak[labels].astype(np.float32), labels
+
+
+def _normals_two_lamp(session, readers, clipped_counts, progress):
+    """ps2: two-lamp photometric stereo (§4.1) over the whole image, albedo per region (§3.1)."""
+    from ..errors import TwoLampError
+    from ..normals.lamp_lobes import remove_lamp_lobes
+    from ..normals.two_lamp import lamp_plane, two_lamp
+    diffuse = list(session.diffuse_passes)
+    lights = np.array([p.light.direction for p in diffuse])
+    if len(diffuse) >= 3 and light_conditioning(lights) >= COPLANAR_TOLERANCE:
+        diffuse, lights = diffuse[:2], lights[:2]
+    read = [read_whole(p, readers, clipped_counts) for p in diffuse]
+    images = np.stack([v for v, _ in read])
+    valid = np.stack([ok for _, ok in read])
+    del read
+    # The in-plane part |g_in| = ρ·√(1 − n_x²) per channel is free of the in-plane shading: the
+    # regions are segmented on it, and §3.1's histogram peak is taken of it (light +z: no cosine
+    # to divide by). Its peak is ρ wherever n_x = 0 — flat parts and a line through every bump —
+    # where a lamp pass peaks at ρ·s_z only where n = +z, which a sheet-wide bump lacks.
+    basis, _ = lamp_plane(lights)
+    pinv = np.linalg.pinv(lights @ basis).astype(np.float32)
+    pseudo = np.linalg.norm(np.einsum("kn,nhwc->hwck", pinv, images), axis=-1)
+    mask = valid.all(axis=0)
+    albedo_map, labels = _region_albedo(pseudo, pseudo, np.array([0.0, 0.0, 1.0]), mask)
+    del pseudo
+    specular = specular_light = None
+    lobes = None
+    if session.specular_passes:
+        sp = session.specular_passes[0]
+        specular, specular_ok = read_whole(sp, readers, clipped_counts)
+        specular_light = sp.light.direction
+        try:   # the lamps' own highlights, fitted sign-free from the reflector pass, come off first
+            # one region first: the highlights lift |g_in| (measured: 30 % of a σ 0.2, k 0.5 sheet
+            # by 10 L*), so segmenting the raw pseudo-albedo split a uniform sheet in two and the
+            # lifted "region" got a lobe fit at its bounds; the regions come from the cleaned passes
+            lobes = remove_lamp_lobes(images, lights, specular, specular_light, None, valid, specular_valid=specular_ok)
+            clean = np.linalg.norm(np.einsum("kn,nhwc->hwck", pinv, lobes.images), axis=-1)
+            albedo_map, labels = _region_albedo(clean, clean, np.array([0.0, 0.0, 1.0]), mask)
+            del clean
+            if labels.max() > 0:
+                lobes = remove_lamp_lobes(images, lights, specular, specular_light, labels, valid,
+                                          specular_valid=specular_ok)
+        except TwoLampError:
+            lobes = None                      # reflector off the lamps' plane: passes taken as diffuse
+        if lobes is not None:
+            images = lobes.images
+            albedo_map = lobes.albedo[labels].astype(np.float32)
+    # with a lobe in every region, the albedo was fitted jointly with σ, k and the in-plane normals
+    # (refine.fit_in_plane_model) and two_lamp() keeps it: its rescaling by the least curl picked
+    # ρ·0.9925 on a bump of variance 4 mm², which flattened it (3.9° mean against 1.2°); a matte
+    # region leaves ρ and |u| inseparable, and the histogram peak with the curl's factor stays
+    joint = lobes is not None and all(lobes.report["albedo_fitted"])
+    res = two_lamp(images, lights, albedo_map, specular, specular_light, valid,
+                   **({"albedo_factors": ()} if joint else {}))
+    if lobes is not None:
+        res.report["lamp_lobes"] = {"sigma": lobes.sigma.round(5).tolist(), "k": lobes.k.round(5).tolist(),
+                                    "lobe_max": round(lobes.report["lobe_max"], 5),
+                                    "lobe_at_up": round(lobes.report["lobe_at_up"], 5),
+                                    "removed": any(lobes.report["lamp_lobes_removed"]),
+                                    "removed_per_region": lobes.report["lamp_lobes_removed"],
+                                    "albedo_joint_fit": joint, "joint": lobes.report["joint"]}
+    if progress:
+        progress(f"normals by two-lamp photometric stereo ({int(labels.max()) + 1} albedo region(s), "
+                 f"{res.report['components']} sign component(s))")
+    return {"normal": res.normal, "albedo": res.albedo, "confidence": res.confidence, "unsolved": res.unsolved,
+            "sign_confidence": res.sign_confidence, "method_report": res.report}
+
+
+#: rounds of (SFS, σ and k from the reflector, the lamp's lobe off) in the sfs method
+SFS_LOBE_ROUNDS = 3
+
+
+def _normals_sfs(session, readers, clipped_counts, progress):
+    """sfs: Zheng–Chellappa shape from shading (§3.2) on the first lamp pass, albedo per region (§3.1).
+
+    Without a reflector pass: one SFS run with the histogram-peak albedo of each region. With one,
+    SFS_LOBE_ROUNDS rounds: σ, k per region from the reflector pass with the last normals
+    (two_lamp.fit_reflector_lobe; the albedo tied to the lamp pass's histogram peak less its lobe
+    at n = +z; σ, k damped between rounds) → SFS again with the lamp's lobe in R(p, q); then a
+    last run with the paper's specular term: the reflector's specular peak pins n to its half
+    vector (μ4, sfs.specular_peak_weight), kept if it fits both passes better (full model RMS).
+    """
+    from ..albedo import histogram_peak
+    from ..geometry import half_vector
+    from ..gloss.fit import fit_reflector_lobe
+    from ..normals.photometric_stereo import grey
+    from ..normals.sfs import shape_from_shading, specular_peak_weight
+    from ..reflectance import torrance_sparrow
+    first = session.diffuse_passes[0]
+    light = first.light.direction
+    image, valid = read_whole(first, readers, clipped_counts)
+    g = grey(image)
+    # one image cannot tell albedo from shading: regions by chromaticity (shading-invariant)
+    chroma = image * (np.median(g[valid]) / np.maximum(g, 1e-6))[..., None]
+    albedo_map, labels = _region_albedo(chroma, image, light, valid)
+    del chroma
+    res = shape_from_shading(image, light, albedo_map, valid=valid)
+    lamp_image, report = image, {}
+    if session.specular_passes:
+        sp = session.specular_passes[0]
+        reflector, _ = read_whole(sp, readers, clipped_counts)
+        x_r = grey(reflector)
+        s_r = sp.light.direction
+        regions = int(labels.max()) + 1
+        alpha_z = float(np.arccos(np.clip(half_vector(light)[2], -1.0, 1.0)))
+        peaks = np.array([[histogram_peak(image[..., c][(labels == r) & valid]) for c in range(image.shape[2])]
+                          for r in range(regions)])                       # (R, C), ρ·s_z + lobe at n = +z
+        sigma, k = np.full(regions, 0.2), np.full(regions, 0.05)
+        rng = np.random.default_rng(0)
+        history = []
+        for round_ in range(SFS_LOBE_ROUNDS):
+            normal = res.normal
+            for r in range(regions):
+                idx = np.flatnonzero(((labels == r) & valid).ravel())
+                if idx.size < 20:
+                    continue
+                idx = rng.choice(idx, min(idx.size, 20000), replace=False)
+                nr = normal.reshape(-1, 3)[idx].astype(np.float64)
+                peak_grey = float(peaks[r].mean())
+
+                def rho_of(sg, kk, peak_grey=peak_grey):
+                    return (peak_grey - kk * np.exp(-alpha_z**2 / (2 * sg * sg))) / light[2]
+
+                fs, fk = fit_reflector_lobe(x_r.ravel()[idx], np.maximum(nr @ s_r, 0.0),
+                                            np.arccos(np.clip(nr @ half_vector(s_r), -1.0, 1.0)), nr[:, 2],
+                                            rho_of, (sigma[r], k[r]))
+                sigma[r], k[r] = (np.sqrt(sigma[r] * fs), np.sqrt(k[r] * fk)) if round_ else (fs, fk)
+            lobe_z = (k * np.exp(-alpha_z**2 / (2 * sigma**2)))[:, None]
+            albedo_map = np.maximum((peaks - lobe_z) / light[2], 1e-3)[labels].astype(np.float32)
+            res = shape_from_shading(image, light, albedo_map, valid=valid, gloss=(sigma[labels], k[labels]))
+            lamp_image = np.maximum(image - torrance_sparrow(res.normal, light.astype(np.float32), sigma[labels],
+                                                             k[labels])[..., None], 0.0)
+            history.append({"sigma": sigma.round(5).tolist(), "k": k.round(5).tolist()})
+        rho_grey, sig_map, k_map = grey(albedo_map), sigma[labels], k[labels]
+
+        def misfit(normal):   # RMS of both passes against the full model (Lambert + lobe), pixel units
+            model = [rho_grey * np.maximum(normal @ d.astype(np.float32), 0.0)
+                     + torrance_sparrow(normal, d.astype(np.float32), sig_map, k_map) for d in (light, s_r)]
+            return float(np.sqrt(np.mean(((model[0] - g) ** 2 + (model[1] - x_r) ** 2)[valid]) / 2))
+
+        weight = specular_peak_weight(x_r - rho_grey * np.maximum(res.normal @ s_r.astype(np.float32), 0.0))
+        del reflector
+        used = False
+        if weight.any():
+            # the paper's μ4 term; kept only where it explains the two passes better than without it
+            pinned = shape_from_shading(image, light, albedo_map, specular_mask=weight, specular_light=s_r,
+                                        valid=valid, gloss=(sig_map, k_map))
+            before, after = misfit(res.normal), misfit(pinned.normal)
+            used = after < before
+            if used:
+                res = pinned
+                lamp_image = np.maximum(image - torrance_sparrow(res.normal, light.astype(np.float32), sig_map,
+                                                                 k_map)[..., None], 0.0)
+            report["misfit_without_with_specular_term"] = [round(before, 6), round(after, 6)]
+        report.update({"lamp_lobe_rounds": history, "specular_pixels": int((weight > 0).sum()),
+                       "specular_term_used": used})
+    shading = np.maximum(res.normal @ light.astype(np.float32), 0.0)
+    albedo = np.where(shading[..., None] > 0.1, lamp_image / np.maximum(shading, 1e-6)[..., None], albedo_map)
+    residual = np.abs(grey(albedo_map) * shading - grey(lamp_image)) / np.maximum(grey(albedo_map), 1e-6)
+    confidence = np.where(valid, np.clip(1.0 - residual / 0.1, 0.0, 1.0), 0.0)
+    if progress:
+        progress(f"normals by shape from shading ({int(labels.max()) + 1} albedo region(s), "
+                 f"{report.get('specular_pixels', 0)} specular-peak pixels, sweeps per level {res.iterations})")
+    report.update({"brightness_rms": res.brightness_rms, "excluded_pixels": res.excluded_pixels,
+                   "sweeps_per_level": res.iterations})
+    return {"normal": res.normal, "albedo": albedo.astype(np.float32), "confidence": confidence.astype(np.float32),
+            "unsolved": ~valid, "method_report": report}
