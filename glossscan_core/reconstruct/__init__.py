@@ -55,21 +55,21 @@ def reconstruct(session_dir, out_dir, method="auto", force=False, window=31, max
 
     clock = time.perf_counter()
     maps = estimate_normals(session, readers, clipped_counts, progress, method=method, fallback=requested == "auto")
-    method, reason = maps.pop("fallback", (method, reason))
+    method, reason = maps.fallback or (method, reason)
     timings["normals"] = time.perf_counter() - clock
     clock = time.perf_counter()
-    labels, centres = segment_albedo(maps["albedo"], mask=~maps["unsolved"], max_regions=max_regions)
+    labels, centres = segment_albedo(maps.albedo, mask=~maps.unsolved, max_regions=max_regions)
     timings["regions"] = time.perf_counter() - clock
     clock = time.perf_counter()
-    gloss = estimate_gloss(session, readers, maps["normal"], maps["albedo"], labels, len(centres),
-                           ~maps["unsolved"], window, clipped_counts)
+    gloss = estimate_gloss(session, readers, maps.normal, maps.albedo, labels, len(centres),
+                           ~maps.unsolved, window, clipped_counts)
     timings["gloss"] = time.perf_counter() - clock
     clock = time.perf_counter()
     blocker = refinement_blocker(session, gloss, joint_refinement)
     if blocker:
         refinement = {"applied": False, "reason": blocker}
     else:
-        fits, gloss = gloss[0], None  # frees the first σ, k maps before the refit makes new ones
+        fits, gloss = gloss.fits, None  # frees the first σ, k maps before the refit makes new ones
         gloss, refinement = refine_jointly(session, readers, maps, fits, labels, len(centres), window, progress)
     timings["joint_refinement"] = time.perf_counter() - clock
 
@@ -79,11 +79,11 @@ def reconstruct(session_dir, out_dir, method="auto", force=False, window=31, max
     values, clipped = readers[first.index].read(slice(None, None, step))
     grid = (slice(None, None, step), slice(None, None, step))
     peak_albedo = histogram_peak_albedo(values[:, ::step], first.light.direction,
-                                        ~clipped[:, ::step] & ~maps["unsolved"][grid], labels[grid])
+                                        ~clipped[:, ::step] & ~maps.unsolved[grid], labels[grid])
     del readers, values, clipped
 
     clock = time.perf_counter()
-    height = height_from_normals(maps["normal"], session.pixel_pitch_mm)
+    height = height_from_normals(maps.normal, session.pixel_pitch_mm)
     timings["height"] = time.perf_counter() - clock
 
     report = {
@@ -92,21 +92,20 @@ def reconstruct(session_dir, out_dir, method="auto", force=False, window=31, max
         "size_mm": [round(session.width * session.pixel_pitch_mm, 3), round(session.height * session.pixel_pitch_mm, 3)],
         "clipped_pixels": clipped_counts,
         "passes_unused": [p.file.name for p in session.specular_passes[1:]],
-        "unsolved_pixels": int(maps["unsolved"].sum()),
-        "normal_confidence_mean": float(maps["confidence"].mean()),
-        "regions": [], "gloss": gloss[4] if gloss else None,
-        "normals": maps.get("method_report"),
+        "unsolved_pixels": int(maps.unsolved.sum()),
+        "normal_confidence_mean": float(maps.confidence.mean()),
+        "regions": [], "gloss": gloss.report if gloss else None,
+        "normals": maps.method_report,
         "registration": registration or None, "joint_refinement": refinement,
     }
     for r, lab in enumerate(centres):
         in_region = labels == r
         entry = {"label": r, "lab": [round(float(v), 2) for v in lab], "pixels": int(in_region.sum()),
                  "albedo_histogram_peak": [round(float(v), 5) for v in peak_albedo[r]],
-                 "albedo_mean": [round(float(v), 5) for v in maps["albedo"][in_region].mean(axis=0)]}
+                 "albedo_mean": [round(float(v), 5) for v in maps.albedo[in_region].mean(axis=0)]}
         if gloss:
-            entry.update(gloss[0][r].as_dict())
+            entry.update(gloss.fits[r].as_dict())
         report["regions"].append(entry)
-    gloss_maps = gloss[1:4] if gloss else (None, None, None)
-    files = write_map_set(out_dir, session, maps, height, *gloss_maps, labels, report, timings, t_start)
+    files = write_map_set(out_dir, session, maps, height, gloss, labels, report, timings, t_start)
     progress(f"wrote {len(files)} files to {out_dir}")
     return report

@@ -1,6 +1,8 @@
 """The gloss stage of reconstruct: specular separation, σ, k per region and per pixel, and the
 joint refinement of normals, albedo, σ and k under the full model.
 """
+from dataclasses import dataclass
+
 import numpy as np
 
 from ..geometry import angular_error_deg
@@ -13,11 +15,24 @@ from ..reflectance import lobe_angles
 from .passes import BAND_ROWS
 
 
-def estimate_gloss(session, readers, normal, albedo, labels, n_regions, usable, window, clipped_counts):
-    """Specular separation and the σ, k fit of the reflector pass; None without one.
+@dataclass
+class GlossMaps:
+    """Result of the gloss stage: σ, k per region and per pixel (paper §3.3).
 
-    Returns (fits per region, σ map, k map, confidence map, report dict).
+    fits: a :class:`glossscan_core.gloss.fit.GlossFit` per region; sigma (H, W) float32 σ in
+    radians; k (H, W) float32 in pixel units; confidence (H, W) float32 in [0, 1] of the per-pixel
+    values; report: the specular separation's noise and floors for report.json.
     """
+
+    fits: list
+    sigma: np.ndarray
+    k: np.ndarray
+    confidence: np.ndarray
+    report: dict
+
+
+def estimate_gloss(session, readers, normal, albedo, labels, n_regions, usable, window, clipped_counts):
+    """Specular separation and the σ, k fit of the reflector pass: :class:`GlossMaps`, None without one."""
     if not session.specular_passes:
         return None
     p = session.specular_passes[0]
@@ -52,7 +67,7 @@ def estimate_gloss(session, readers, normal, albedo, labels, n_regions, usable, 
               "region_noise_sigma": [round(float(v), 7) for v in noise],
               "region_noise_floor": [round(float(v), 7) for v in floors],
               "window_px": window, "pixels_above_floor": int(above.sum())}
-    return fits, sigma_map, k_map, conf, report
+    return GlossMaps(fits, sigma_map, k_map, conf, report)
 
 
 #: joint refinement: at most this many iterations of the joint σ, k, normals fit per region
@@ -111,7 +126,7 @@ def refine_jointly(session, readers, maps, fits, labels, n_regions, window, prog
     used = (*session.diffuse_passes, session.specular_passes[0])
     lights = np.array([p.light.direction for p in used])
     chosen, values, valid_s = _gather_region_samples(session, readers, used, maps, labels, n_regions)
-    normal_flat = maps["normal"].reshape(-1, 3)   # a view: follows the refinement
+    normal_flat = maps.normal.reshape(-1, 3)   # a view: follows the refinement
     region_gloss, search = [], []
     for r, (fit, at) in enumerate(zip(fits, chosen)):
         if at is None:
@@ -139,19 +154,19 @@ def refine_jointly(session, readers, maps, fits, labels, n_regions, window, prog
     def refine_band(rows):
         band, clipped = zip(*(readers[p.index].read(rows) for p in used))
         images, valid = np.stack(band), ~np.stack(clipped)
-        normal = maps["normal"][rows]
+        normal = maps.normal[rows]
         sigma, k = region_sigma[labels[rows]], region_k[labels[rows]]
         select = lobe_visible(normal, lamps, sigma, k)
         select |= (np.einsum("hwi,ni->hwn", normal, lamps.astype(np.float32)) < 0.05).any(axis=-1)
-        select &= ~maps["unsolved"][rows] & (valid.sum(axis=0) >= 3) & (k > 0)
+        select &= ~maps.unsolved[rows] & (valid.sum(axis=0) >= 3) & (k > 0)
         if not select.any():
             return None
         res = refine_pixels(images[:, select], lights, valid[:, select], normal[select],
                             sigma[select], k[select], max_iterations=REFINE_PIXEL_ITERATIONS,
                             tolerance_deg=REFINE_PIXEL_TOLERANCE_DEG)
         moved = angular_error_deg(res.normal, normal[select])
-        maps["normal"][rows][select] = res.normal
-        maps["albedo"][rows][select] = res.albedo
+        maps.normal[rows][select] = res.normal
+        maps.albedo[rows][select] = res.albedo
         return res, moved, int(valid[:, select].sum()) * images.shape[-1]
 
     for part in map_chunks(refine_band, session.height, BAND_ROWS // 4):
@@ -172,8 +187,8 @@ def refine_jointly(session, readers, maps, fits, labels, n_regions, window, prog
             per[i] += c * n
     pixels = max(totals["pixels"], 1)
     scratch = {p.file.name: 0 for p in session.passes}  # clipped pixels are already counted
-    gloss = estimate_gloss(session, readers, maps["normal"], maps["albedo"], labels, n_regions,
-                           ~maps["unsolved"], window, scratch)
+    gloss = estimate_gloss(session, readers, maps.normal, maps.albedo, labels, n_regions,
+                           ~maps.unsolved, window, scratch)
     converged = all(h is None or h[-1]["iterations"] < REFINE_ITERATIONS for h in history)
     progress(f"joint refinement of {totals['pixels']} pixels, σ/k: "
              + ", ".join(f"{g[0]:.3f}/{g[1]:.3f}" for g in region_gloss))
@@ -197,7 +212,7 @@ def _gather_region_samples(session, readers, used, maps, labels, n_regions, max_
     rng = np.random.default_rng(seed)
     chosen = []
     for r in range(n_regions):
-        idx = np.flatnonzero((labels == r).ravel() & ~maps["unsolved"].ravel())
+        idx = np.flatnonzero((labels == r).ravel() & ~maps.unsolved.ravel())
         chosen.append(np.sort(rng.choice(idx, min(idx.size, max_pixels), replace=False)) if idx.size >= 50 else None)
     wanted = np.unique(np.concatenate([c for c in chosen if c is not None] or [np.zeros(0, int)]))
     rows_of, cols = np.divmod(wanted, session.width)

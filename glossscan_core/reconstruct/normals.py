@@ -1,5 +1,7 @@
 """The normals stage of reconstruct: each method of :mod:`glossscan_core.normals` run on a session.
 """
+from dataclasses import dataclass
+
 import numpy as np
 
 from ..albedo import histogram_peak_albedo
@@ -17,8 +19,27 @@ from ..regions import segment_albedo
 from .passes import read_whole
 
 
+@dataclass
+class NormalMaps:
+    """Result of the normals stage: full-size maps in the sheet frame (docs/conventions.md).
+
+    normal (H, W, 3) float32 unit vectors; albedo (H, W, C) float32 linear ρ; confidence (H, W)
+    float32 in [0, 1]; unsolved (H, W) bool. ``sign_confidence`` (H, W) is two-lamp PS's
+    confidence in the sign of n_x; ``method_report`` the estimator's diagnostics for report.json;
+    ``fallback`` = (method, reason) when ``auto`` fell back to another method than it chose.
+    """
+
+    normal: np.ndarray
+    albedo: np.ndarray
+    confidence: np.ndarray
+    unsolved: np.ndarray
+    sign_confidence: np.ndarray | None = None
+    method_report: dict | None = None
+    fallback: tuple[str, str] | None = None
+
+
 def estimate_normals(session, readers, clipped_counts, progress=None, method=None, fallback=False):
-    """Normals and albedo by ``method`` (default: what :func:`choose_method` picks); full-size maps.
+    """:class:`NormalMaps` by ``method`` (default: what :func:`choose_method` picks).
 
     psn is local and runs band by band (BAND_ROWS rows): the lamp passes are taken as diffuse, as
     in the paper (§2); highlights in them bias the normals of glossy, steep sheets. ps2 and sfs are
@@ -48,7 +69,7 @@ def estimate_normals(session, readers, clipped_counts, progress=None, method=Non
             if progress:
                 progress(f"two-lamp photometric stereo is ill-posed here ({exc}); falling back to shape from shading")
             maps = _normals_sfs(session, readers, clipped_counts, progress)
-            maps["fallback"] = ("sfs", "two-lamp photometric stereo refused the session: " + str(exc)
+            maps.fallback = ("sfs", "two-lamp photometric stereo refused the session: " + str(exc)
                                 + " — fell back to shape from shading (§3.2) on the first lamp pass with the "
                                 "histogram-peak albedo per region; its normals are less certain (scan the sheet "
                                 "rotated as well for photometric stereo)")
@@ -81,7 +102,7 @@ def estimate_normals(session, readers, clipped_counts, progress=None, method=Non
             clipped_counts[p.file.name] += n
     if progress:
         progress("normals and albedo by photometric stereo")
-    return out
+    return NormalMaps(**out)
 
 
 def _region_albedo(pseudo_albedo, image, light, mask, max_regions=6):
@@ -159,8 +180,8 @@ def _normals_two_lamp(session, readers, clipped_counts, progress):
     if progress:
         progress(f"normals by two-lamp photometric stereo ({int(labels.max()) + 1} albedo region(s), "
                  f"{res.report['components']} sign component(s))")
-    return {"normal": res.normal, "albedo": res.albedo, "confidence": res.confidence, "unsolved": res.unsolved,
-            "sign_confidence": res.sign_confidence, "method_report": res.report}
+    return NormalMaps(res.normal, res.albedo, res.confidence, res.unsolved,
+                      sign_confidence=res.sign_confidence, method_report=res.report)
 
 
 #: rounds of (SFS, σ and k from the reflector, the lamp's lobe off) in the sfs method
@@ -260,5 +281,5 @@ def _normals_sfs(session, readers, clipped_counts, progress):
                  f"{report.get('specular_pixels', 0)} specular-peak pixels, sweeps per level {res.iterations})")
     report.update({"brightness_rms": res.brightness_rms, "excluded_pixels": res.excluded_pixels,
                    "sweeps_per_level": res.iterations})
-    return {"normal": res.normal, "albedo": albedo.astype(np.float32), "confidence": confidence.astype(np.float32),
-            "unsolved": ~valid, "method_report": report}
+    return NormalMaps(res.normal, albedo.astype(np.float32), confidence.astype(np.float32), ~valid,
+                      method_report=report)

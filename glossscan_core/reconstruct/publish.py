@@ -38,9 +38,12 @@ def _normalised(x):
     return np.clip((x - lo) / max(hi - lo, 1e-12), 0, 1)
 
 
-def write_map_set(out_dir, session, maps, height, sigma_map, k_map, gloss_conf, labels, report,
-                   timings, t_start):
-    """Write every file into a fresh temporary folder, then move it to ``out_dir`` in one step."""
+def write_map_set(out_dir, session, maps, height, gloss, labels, report, timings, t_start):
+    """Write every file into a fresh temporary folder, then move it to ``out_dir`` in one step.
+
+    maps: the normals stage's NormalMaps; gloss: the gloss stage's GlossMaps or None.
+    """
+    sigma_map, k_map, gloss_conf = (gloss.sigma, gloss.k, gloss.confidence) if gloss else (None, None, None)
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.tmp-", dir=out_dir.parent))
     try:
@@ -50,10 +53,10 @@ def write_map_set(out_dir, session, maps, height, sigma_map, k_map, gloss_conf, 
         # with ZIP at 5–10× the write time (measured on 8.7 Mpx maps), so only the labels are
         # compressed; labels and confidences need no more than half floats (an A4 label map of two
         # regions writes in 0.24 s instead of 0.45 s, one that changes every pixel 0.75 s instead of 1.1 s)
-        exr = {"albedo.exr": (maps["albedo"], "linear diffuse reflectance ρ", "none", False),
-               "normal.exr": (maps["normal"], "unit normal xyz in R,G,B, sheet frame = tangent space", "none", False),
+        exr = {"albedo.exr": (maps.albedo, "linear diffuse reflectance ρ", "none", False),
+               "normal.exr": (maps.normal, "unit normal xyz in R,G,B, sheet frame = tangent space", "none", False),
                "height.exr": (height, "height above the sheet's base plane, mm", "none", False),
-               "normal_confidence.exr": (maps["confidence"], "photometric-stereo confidence in [0, 1]", "none", True),
+               "normal_confidence.exr": (maps.confidence, "photometric-stereo confidence in [0, 1]", "none", True),
                "regions.exr": (labels, "region label by albedo colour", "zip", True)}
         if sigma_map is not None:
             exr["roughness.exr"] = (sigma_map, "simplified Torrance–Sparrow σ, radians", "none", False)
@@ -66,8 +69,8 @@ def write_map_set(out_dir, session, maps, height, sigma_map, k_map, gloss_conf, 
         clock = time.perf_counter()
         preview = tmp / "preview"
         preview.mkdir()
-        write_png16(preview / "albedo.png", to_display(_preview(maps["albedo"])))
-        write_png16(preview / "normal.png", 0.5 * _preview(maps["normal"]) + 0.5)
+        write_png16(preview / "albedo.png", to_display(_preview(maps.albedo)))
+        write_png16(preview / "normal.png", 0.5 * _preview(maps.normal) + 0.5)
         write_png16(preview / "height.png", _normalised(_preview(height)))
         if sigma_map is not None:
             write_png16(preview / "roughness.png", np.clip(_preview(sigma_map), 0, 1))
