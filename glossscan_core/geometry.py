@@ -26,12 +26,6 @@ def direction_from_angles(elevation_deg, azimuth_deg):
     return np.array([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)])
 
 
-def angles_from_direction(s):
-    """(elevation, azimuth) in degrees of a unit vector; the inverse of direction_from_angles."""
-    s = np.asarray(s, dtype=float)
-    return float(np.degrees(np.arcsin(np.clip(s[2], -1, 1)))), float(np.degrees(np.arctan2(s[1], s[0])))
-
-
 def dot(vectors, v):
     """vectors (..., 3) · v (3,) → (...), float32.
 

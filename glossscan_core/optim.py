@@ -5,6 +5,29 @@ exactly by the Schur complement.
 import numpy as np
 
 
+def damped_step_2x2(j0, j1, r, lam):
+    """Levenberg–Marquardt step (d0, d1) of P independent two-parameter problems, vectorised.
+
+    j0, j1: (P, m) Jacobian columns of the residuals r (P, m); lam: (P,) damping, applied as
+    Marquardt's diagonal scaling (1 + λ)·diag(JᵀJ). Solves the damped 2 × 2 normal equations in
+    closed form; a singular system gets a determinant of 1e-30 instead of a division by zero.
+    """
+    a11, a12, a22 = (j0 * j0).sum(1), (j0 * j1).sum(1), (j1 * j1).sum(1)
+    b1, b2 = (j0 * r).sum(1), (j1 * r).sum(1)
+    d11, d22 = a11 * (1 + lam) + 1e-12, a22 * (1 + lam) + 1e-12
+    det = d11 * d22 - a12 * a12
+    det = np.where(np.abs(det) > 1e-30, det, 1e-30)
+    return -(d22 * b1 - a12 * b2) / det, -(d11 * b2 - a12 * b1) / det
+
+
+def update_damping(lam, better, moved, tolerance):
+    """(λ, done) after a trial step of each problem: λ × 0.3 where the step lowered the cost, × 10
+    where it did not; a problem is done once an accepted step moved it less than ``tolerance`` or
+    its damping passed 1e6."""
+    lam = np.where(better, lam * 0.3, lam * 10.0)
+    return lam, (better & (moved < tolerance)) | (lam > 1e6)
+
+
 def normal_blocks(A, B, r):
     """Gauss–Newton blocks of a block-arrow problem: per-pixel Jacobian A (P, m, 2), shared B (P, m, G),
     residuals r (P, m) → (AᵀA (P, 2, 2), AᵀB (P, 2, G), BᵀB (G, G), Aᵀr (P, 2), Bᵀr (G,))."""

@@ -27,7 +27,7 @@ from ..geometry import (
     normals_from_gradients,
     unit,
 )
-from ..optim import accepted_step, normal_blocks
+from ..optim import accepted_step, damped_step_2x2, normal_blocks, update_damping
 from ..reflectance import MIN_COS_THETA, torrance_sparrow
 
 #: a pixel is refined where the predicted lobe in some pass exceeds this (pixel units)
@@ -132,14 +132,7 @@ def fit_pixels(images, lights, valid, normal, sigma, k, max_iterations=30, toler
         ra = r[a]
         rp, _, _ = model_residual(p[a] + step, q[a], *args)
         rq, _, _ = model_residual(p[a], q[a] + step, *args)
-        jp, jq = (rp - ra) / step, (rq - ra) / step
-        a11, a12, a22 = (jp * jp).sum(1), (jp * jq).sum(1), (jq * jq).sum(1)
-        b1, b2 = (jp * ra).sum(1), (jq * ra).sum(1)
-        d11, d22 = a11 * (1 + lam[a]) + 1e-12, a22 * (1 + lam[a]) + 1e-12
-        det = d11 * d22 - a12 * a12
-        det = np.where(np.abs(det) > 1e-30, det, 1e-30)
-        dp = -(d22 * b1 - a12 * b2) / det
-        dq = -(d11 * b2 - a12 * b1) / det
+        dp, dq = damped_step_2x2((rp - ra) / step, (rq - ra) / step, ra, lam[a])
         r_new, albedo_new, n_new = model_residual(p[a] + dp, q[a] + dq, *args)
         cost_new = np.einsum("pj,pj->p", r_new, r_new)
         better = cost_new < cost[a]
@@ -148,8 +141,7 @@ def fit_pixels(images, lights, valid, normal, sigma, k, max_iterations=30, toler
         ok = a[better]
         p[ok], q[ok] = p[ok] + dp[better], q[ok] + dq[better]
         r[ok], albedo[ok], current[ok], cost[ok] = r_new[better], albedo_new[better], n_new[better], cost_new[better]
-        lam[a] = np.where(better, lam[a] * 0.3, lam[a] * 10.0)
-        done = (better & (moved < tolerance_deg)) | (lam[a] > 1e6)
+        lam[a], done = update_damping(lam[a], better, moved, tolerance_deg)
         active = a[~done]
     return Refinement(current.astype(np.float32), albedo.astype(np.float32), iterations, changes, cost_start,
                       float(cost.sum() / max(valid.sum() * images.shape[2], 1)), cost)
@@ -227,14 +219,8 @@ def refine_in_plane(images, lights_in, half_in, z_in, valid, u, albedo, sigma, k
             break
         a = active
         ra = r[a]
-        j0 = (res(u[a] + [step, 0.0], a) - ra) / step
-        j1 = (res(u[a] + [0.0, step], a) - ra) / step
-        a11, a12, a22 = (j0 * j0).sum(1), (j0 * j1).sum(1), (j1 * j1).sum(1)
-        b1, b2 = (j0 * ra).sum(1), (j1 * ra).sum(1)
-        d11, d22 = a11 * (1 + lam[a]) + 1e-12, a22 * (1 + lam[a]) + 1e-12
-        det = d11 * d22 - a12 * a12
-        det = np.where(np.abs(det) > 1e-30, det, 1e-30)
-        du = np.stack([-(d22 * b1 - a12 * b2) / det, -(d11 * b2 - a12 * b1) / det], -1)
+        du = np.stack(damped_step_2x2((res(u[a] + [step, 0.0], a) - ra) / step,
+                                      (res(u[a] + [0.0, step], a) - ra) / step, ra, lam[a]), -1)
         u_new = _project_in_plane(u[a] + du)
         r_new = res(u_new, a)
         cost_new = np.einsum("pj,pj->p", r_new, r_new)
@@ -242,8 +228,7 @@ def refine_in_plane(images, lights_in, half_in, z_in, valid, u, albedo, sigma, k
         ok = a[better]
         moved = np.linalg.norm(u_new - u[a], axis=-1)
         u[ok], r[ok], cost[ok] = u_new[better], r_new[better], cost_new[better]
-        lam[a] = np.where(better, lam[a] * 0.3, lam[a] * 10.0)
-        done = (better & (moved < tolerance)) | (lam[a] > 1e6)
+        lam[a], done = update_damping(lam[a], better, moved, tolerance)
         active = a[~done]
     return u, cost
 
