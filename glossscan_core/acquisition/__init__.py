@@ -11,7 +11,7 @@ sheet turns (:mod:`.manual`). The session runner (:mod:`.runner`) carries out a
 :class:`ScanPlan` (:mod:`.plan`) with an append-only journal and resumes after any crash.
 """
 
-from ..errors import ScanPlanError
+from .backends import BACKENDS, make_backend
 from .base import Backend, Capabilities, DeviceInfo, Light, ScanResult, ScanSettings
 from .plan import ScanPlan, Step, load_plan, plan_from_geometry
 from .runner import Lights, SessionProgress, resume_session, run_session, session_state
@@ -19,18 +19,3 @@ from .runner import Lights, SessionProgress, resume_session, run_session, sessio
 __all__ = ["Backend", "Capabilities", "DeviceInfo", "Light", "ScanResult", "ScanSettings", "ScanPlan", "Step",
            "load_plan", "plan_from_geometry", "Lights", "SessionProgress", "run_session", "resume_session",
            "session_state", "make_backend", "BACKENDS"]
-
-BACKENDS = ("simulated", "sane")
-
-
-def make_backend(config: dict) -> Backend:
-    """A backend from its :meth:`Backend.config` dict ({"backend": name, ...options})."""
-    options = {k: v for k, v in config.items() if k != "backend"}
-    name = config.get("backend", "simulated")
-    if name == "simulated":
-        from .simulated import SimulatedBackend
-        return SimulatedBackend(**options)
-    if name == "sane":
-        from .sane import SaneBackend
-        return SaneBackend(**options)
-    raise ScanPlanError(f"unknown acquisition backend {name!r}; choose one of {', '.join(BACKENDS)}")

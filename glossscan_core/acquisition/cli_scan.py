@@ -24,7 +24,7 @@ def _area(text: str):
 
 
 def _backend(args):
-    from . import make_backend
+    from .backends import make_backend
     if args.backend == "simulated":
         return make_backend({"backend": "simulated", "kind": args.kind, "size_px": [args.size, args.size],
                              "seed": args.seed, "seconds_per_pass": args.seconds_per_pass,
@@ -178,7 +178,7 @@ def add_scan_parser(sub) -> None:
     """Add ``scan`` (with run, resume, status, devices, import) to the glossscan subparsers."""
     from ..scanner import GEOMETRIES
     from ..synthetic import SHEET_KINDS
-    from . import BACKENDS
+    from .backends import BACKENDS
     scan = sub.add_parser("scan", help="acquire a session: scanner, lamp controller, folder import, simulator")
     ssub = scan.add_subparsers(dest="scan_command", required=True)
 

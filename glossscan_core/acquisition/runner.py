@@ -153,7 +153,7 @@ def resume_session(folder, backend: Backend | None = None, lights: Lights | None
                            "there is nothing to resume (import again into a new folder if it was cut short)")
     plan = ScanPlan.from_json(records[0]["plan"])
     if backend is None:
-        from . import make_backend
+        from .backends import make_backend
         backend = make_backend(records[0]["backend"])
     elif backend.config().get("backend") != records[0]["backend"].get("backend"):
         raise ScanPlanError(f"{folder} was started with the {records[0]['backend'].get('backend')!r} backend, "

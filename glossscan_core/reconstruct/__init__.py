@@ -9,10 +9,7 @@ albedo per region (§3.1) → height → files (:mod:`.publish`). Passes are rea
 import time
 from pathlib import Path
 
-import numpy as np
 
-from .. import __version__
-from ..albedo import histogram_peak_albedo
 from ..normals import choose_method
 from ..normals.height import height_from_normals
 from ..regions import segment_albedo
@@ -21,6 +18,7 @@ from ..session import load_session, open_pass
 from .gloss import estimate_gloss, refine_jointly, refinement_blocker
 from .normals import estimate_normals
 from .publish import check_output, write_map_set
+from .report import build_report, region_peak_albedo
 
 
 def reconstruct(session_dir, out_dir, method="auto", force=False, window=31, max_regions=6,
@@ -73,39 +71,15 @@ def reconstruct(session_dir, out_dir, method="auto", force=False, window=31, max
         gloss, refinement = refine_jointly(session, readers, maps, fits, labels, len(centres), window, progress)
     timings["joint_refinement"] = time.perf_counter() - clock
 
-    # §3.1 albedo of each region from the first lamp pass, on a grid of about 4 Mpx.
-    first = session.diffuse_passes[0]
-    step = max(1, int(np.ceil(np.sqrt(session.height * session.width / 4e6))))
-    values, clipped = readers[first.index].read(slice(None, None, step))
-    grid = (slice(None, None, step), slice(None, None, step))
-    peak_albedo = histogram_peak_albedo(values[:, ::step], first.light.direction,
-                                        ~clipped[:, ::step] & ~maps.unsolved[grid], labels[grid])
-    del readers, values, clipped
+    peak_albedo = region_peak_albedo(session, readers, maps.unsolved, labels)
+    del readers
 
     clock = time.perf_counter()
     height = height_from_normals(maps.normal, session.pixel_pitch_mm)
     timings["height"] = time.perf_counter() - clock
 
-    report = {
-        "glossscan": __version__, "session": str(session.root), "method": method, "method_reason": reason,
-        "size_px": [session.width, session.height], "dpi": session.dpi,
-        "size_mm": [round(session.width * session.pixel_pitch_mm, 3), round(session.height * session.pixel_pitch_mm, 3)],
-        "clipped_pixels": clipped_counts,
-        "passes_unused": [p.file.name for p in session.specular_passes[1:]],
-        "unsolved_pixels": int(maps.unsolved.sum()),
-        "normal_confidence_mean": float(maps.confidence.mean()),
-        "regions": [], "gloss": gloss.report if gloss else None,
-        "normals": maps.method_report,
-        "registration": registration or None, "joint_refinement": refinement,
-    }
-    for r, lab in enumerate(centres):
-        in_region = labels == r
-        entry = {"label": r, "lab": [round(float(v), 2) for v in lab], "pixels": int(in_region.sum()),
-                 "albedo_histogram_peak": [round(float(v), 5) for v in peak_albedo[r]],
-                 "albedo_mean": [round(float(v), 5) for v in maps.albedo[in_region].mean(axis=0)]}
-        if gloss:
-            entry.update(gloss.fits[r].as_dict())
-        report["regions"].append(entry)
+    report = build_report(session, method, reason, maps, gloss, labels, centres, peak_albedo, clipped_counts,
+                          registration, refinement)
     files = write_map_set(out_dir, session, maps, height, gloss, labels, report, timings, t_start)
     progress(f"wrote {len(files)} files to {out_dir}")
     return report
