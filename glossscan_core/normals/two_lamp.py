@@ -134,6 +134,96 @@ def _smoothed(values, mask, px):
     return gaussian_filter(np.where(mask, values, 0.0), px) / np.maximum(gaussian_filter(mask.astype(float), px), 1e-6)
 
 
+def _albedo_factor_by_curl(g_in, rho, solved, sigma, m, albedo_factors, inconsistent_sigmas, root_sigmas,
+                           root_smoothing_px, opening_px):
+    """(factor, curl energy per factor): the scale of the given albedo under which two-lamp PS is
+    most integrable (§3.1's histogram peak is biased on a sheet-wide bump).
+
+    g_in (H, W, 3) in-plane part of ρn; rho (H, W) the given albedo; the other arguments as in
+    :func:`two_lamp`.
+    """
+    h, w = rho.shape
+    # §3.1's histogram peak is ρ where n·m = 0 is common; on a sheet-wide bump it is not, and a
+    # low ρ inflates |n·m| everywhere. Integrability tells: q = −g_y/g_z does not depend on ρ,
+    # |p| does. Of the factors that leave at most 0.5 % more pixels with |g_in| > ρ than the
+    # albedo given, the one whose signed field has the least curl (mean square, the largest
+    # 1 % and the region borders left out) scales the albedo given, if it lowers that curl by
+    # 20 % or more against the albedo given.
+    energies = []
+    # region borders of the albedo map (where a label may be off by a pixel) leave the energy
+    edge = np.zeros((h, w), bool)
+    edge[:, 1:] |= rho[:, 1:] != rho[:, :-1]
+    edge[1:, :] |= rho[1:, :] != rho[:-1, :]
+    scored = solved & ~binary_dilation(edge, iterations=3)
+    n_1 = g_in / rho[..., None]
+    base_inconsistent = float(np.mean((1.0 - np.sum(n_1 * n_1, axis=-1))[solved] < -inconsistent_sigmas * sigma))
+    for f in albedo_factors:
+        n_f = g_in / (f * rho)[..., None]
+        w2_f = 1.0 - np.sum(n_f * n_f, axis=-1)
+        if np.mean(w2_f[solved] < -inconsistent_sigmas * sigma) > base_inconsistent + 0.005:
+            energies.append(np.inf)          # this albedo is too low for the data: |g_in| > ρ
+            continue
+        seeds_f = solved & (_smoothed(w2_f, solved, root_smoothing_px)
+                            <= root_sigmas * sigma / max(2.0 * np.sqrt(np.pi) * root_smoothing_px, 1.0))
+        a_f = np.where(seeds_f | ~solved, 0.0, np.sqrt(np.clip(w2_f, 0.0, None)))
+        used_f = np.where(seeds_f[..., None] | (w2_f[..., None] < 0), unit(n_f), n_f)
+        sign_f, _, _ = resolve_signs(used_f, a_f, m, seeds_f, solved, opening_px)
+        p_f, q_f = gradients_from_normals(unit(used_f + (sign_f * a_f)[..., None] * m))
+        c2 = (curl(p_f, q_f) ** 2)[scored]
+        energies.append(float(np.mean(np.sort(c2)[: max(int(0.99 * c2.size), 1)])) if c2.size else 0.0)
+    albedo_factor = float(albedo_factors[int(np.argmin(energies))]) if np.isfinite(energies).any() else 1.0
+    if 1.0 in albedo_factors and np.isfinite(energies[albedo_factors.index(1.0)]) and \
+            min(energies) > 0.8 * energies[albedo_factors.index(1.0)]:
+        albedo_factor = 1.0                  # keep the histogram peak unless the curl drops by 20 %
+    report_energies = [round(e, 7) for e in energies]
+    return albedo_factor, report_energies
+
+
+def _lamp_highlights(x, lights, rho, inconsistent):
+    """(H, W) bool: inconsistent pixels (|g_in| > ρ) at a lamp's own highlight, with a one-pixel rim.
+
+    x (N, H, W) grey lamp passes under ``lights`` (N, 3); rho (H, W) the albedo.
+    """
+    h, w = rho.shape
+    n = len(lights)
+    near_peak = np.zeros((h, w), bool)
+    for i in range(n):
+        hv = half_vector(lights[i])
+        at_peak = x[i] >= (float(hv @ lights[i]) - 0.05) * rho
+        for j in range(n):
+            if j != i:
+                at_peak &= x[j] <= (float(hv @ lights[j]) + 0.25) * rho
+        near_peak |= at_peak
+    return binary_dilation(inconsistent & near_peak, iterations=1)
+
+
+def _refine_by_columns(normal, a, sigma_eff, sigma_px, solved, highlight):
+    """(normal (H, W, 3) float64, sign flips per round): p refined column by column under the
+    measured variances, pixels whose sign clearly disagrees flipped and the columns solved again.
+
+    a (H, W) = |n·m| measured; sigma_eff, sigma_px (H, W) the noise of w2 = (n·m)² per pixel.
+    """
+    p, q = gradients_from_normals(normal)
+    nz = np.maximum(normal[..., 2], 0.05)
+    # var(a) from var(w2) = σ²: δa ≈ σ/(2a), at most √σ where the root is (nearly) double
+    var_a = np.minimum(sigma_eff / (4.0 * np.maximum(a, 1e-6) ** 2), 1.0) * sigma_eff   # σ: sigma_eff
+    var_a = np.maximum(var_a, 0.25 * sigma_eff * sigma_eff)
+    var_p = np.where(solved & ~highlight, var_a / nz**2, 1e6)
+    var_step = np.maximum(0.25 * (sigma_px[1:] ** 2 + sigma_px[:-1] ** 2), 1e-8)   # 0.5 σ² per link
+    p, q = p.astype(np.float64), q.astype(np.float64)
+    flips = []
+    for _ in range(4):
+        p_ref = refine_columns(p, q, var_p, var_step)
+        # a pixel whose refined p clearly disagrees in sign with its measured p (a component
+        # merged across a noisy bridge) takes the refined sign, and the columns are solved again
+        flip = (np.sign(p_ref) != np.sign(p)) & (np.abs(p_ref) > 2.0 * np.sqrt(var_p)) & (np.abs(p) > 0)
+        flips.append(int(flip.sum()))
+        if not flip.any():
+            break
+        p = np.where(flip, -p, p)
+    return normals_from_gradients(p_ref, q).astype(np.float64), flips
+
+
 def two_lamp(images, lights, albedo, specular=None, specular_light=None, valid=None, root_sigmas=3.0,
              inconsistent_sigmas=4.0, max_inconsistent=0.05, refine=True, root_smoothing_px=2.0, opening_px=5,
              albedo_factors=ALBEDO_FACTORS, flat_px=16.0):
@@ -169,39 +259,9 @@ def two_lamp(images, lights, albedo, specular=None, specular_light=None, valid=N
     sigma = _noise_sigma(x, np.linalg.pinv(l_in), rho, solved)
     albedo_factor, report_energies = 1.0, None
     if albedo_factors:
-        # §3.1's histogram peak is ρ where n·m = 0 is common; on a sheet-wide bump it is not, and a
-        # low ρ inflates |n·m| everywhere. Integrability tells: q = −g_y/g_z does not depend on ρ,
-        # |p| does. Of the factors that leave at most 0.5 % more pixels with |g_in| > ρ than the
-        # albedo given, the one whose signed field has the least curl (mean square, the largest
-        # 1 % and the region borders left out) scales the albedo given, if it lowers that curl by
-        # 20 % or more against the albedo given.
-        energies = []
-        # region borders of the albedo map (where a label may be off by a pixel) leave the energy
-        edge = np.zeros((h, w), bool)
-        edge[:, 1:] |= rho[:, 1:] != rho[:, :-1]
-        edge[1:, :] |= rho[1:, :] != rho[:-1, :]
-        scored = solved & ~binary_dilation(edge, iterations=3)
-        n_1 = g_in / rho[..., None]
-        base_inconsistent = float(np.mean((1.0 - np.sum(n_1 * n_1, axis=-1))[solved] < -inconsistent_sigmas * sigma))
-        for f in albedo_factors:
-            n_f = g_in / (f * rho)[..., None]
-            w2_f = 1.0 - np.sum(n_f * n_f, axis=-1)
-            if np.mean(w2_f[solved] < -inconsistent_sigmas * sigma) > base_inconsistent + 0.005:
-                energies.append(np.inf)          # this albedo is too low for the data: |g_in| > ρ
-                continue
-            seeds_f = solved & (_smoothed(w2_f, solved, root_smoothing_px)
-                                <= root_sigmas * sigma / max(2.0 * np.sqrt(np.pi) * root_smoothing_px, 1.0))
-            a_f = np.where(seeds_f | ~solved, 0.0, np.sqrt(np.clip(w2_f, 0.0, None)))
-            used_f = np.where(seeds_f[..., None] | (w2_f[..., None] < 0), unit(n_f), n_f)
-            sign_f, _, _ = resolve_signs(used_f, a_f, m, seeds_f, solved, opening_px)
-            p_f, q_f = gradients_from_normals(unit(used_f + (sign_f * a_f)[..., None] * m))
-            c2 = (curl(p_f, q_f) ** 2)[scored]
-            energies.append(float(np.mean(np.sort(c2)[: max(int(0.99 * c2.size), 1)])) if c2.size else 0.0)
-        albedo_factor = float(albedo_factors[int(np.argmin(energies))]) if np.isfinite(energies).any() else 1.0
-        if 1.0 in albedo_factors and np.isfinite(energies[albedo_factors.index(1.0)]) and \
-                min(energies) > 0.8 * energies[albedo_factors.index(1.0)]:
-            albedo_factor = 1.0                  # keep the histogram peak unless the curl drops by 20 %
-        report_energies = [round(e, 7) for e in energies]
+        albedo_factor, report_energies = _albedo_factor_by_curl(
+            g_in, rho, solved, sigma, m, albedo_factors, inconsistent_sigmas, root_sigmas, root_smoothing_px,
+            opening_px)
         rho = rho * albedo_factor
         rho_c = rho_c * albedo_factor
     n_in = g_in / rho[..., None]
@@ -215,15 +275,7 @@ def two_lamp(images, lights, albedo, specular=None, specular_light=None, valid=N
     # least ρ·(h_i·s_i) − 5 %, and every other lamp j about ρ·(h_i·s_j), at most 25 % more. Such
     # inconsistent pixels (and a one-pixel rim) are highlights, not albedo: they keep the in-plane
     # normal and leave the refinement's data term.
-    near_peak = np.zeros((h, w), bool)
-    for i in range(n):
-        hv = half_vector(lights[i])
-        at_peak = x[i] >= (float(hv @ lights[i]) - 0.05) * rho
-        for j in range(n):
-            if j != i:
-                at_peak &= x[j] <= (float(hv @ lights[j]) + 0.25) * rho
-        near_peak |= at_peak
-    highlight = binary_dilation(inconsistent & near_peak, iterations=1) & solved
+    highlight = _lamp_highlights(x, lights, rho, inconsistent) & solved
     # multiple roots: eq. (1) within noise, judged on w2 smoothed over ``root_smoothing_px`` (a
     # Gaussian of std s divides white noise by 2√π·s), so that gentle slopes still form components
     smooth = _smoothed(w2, solved, root_smoothing_px)
@@ -281,26 +333,7 @@ def two_lamp(images, lights, albedo, specular=None, specular_light=None, valid=N
     normal = unit(n_in_used + (sign * a)[..., None] * m)
     refined = refine and abs(m[0]) > 0.98
     if refined:
-        p, q = gradients_from_normals(normal)
-        nz = np.maximum(normal[..., 2], 0.05)
-        # var(a) from var(w2) = σ²: δa ≈ σ/(2a), at most √σ where the root is (nearly) double
-        var_a = np.minimum(sigma_eff / (4.0 * np.maximum(a, 1e-6) ** 2), 1.0) * sigma_eff   # σ: sigma_eff
-        var_a = np.maximum(var_a, 0.25 * sigma_eff * sigma_eff)
-        var_p = np.where(solved & ~highlight, var_a / nz**2, 1e6)
-        var_step = np.maximum(0.25 * (sigma_px[1:] ** 2 + sigma_px[:-1] ** 2), 1e-8)   # 0.5 σ² per link
-        p, q = p.astype(np.float64), q.astype(np.float64)
-        flips = []
-        for _ in range(4):
-            p_ref = refine_columns(p, q, var_p, var_step)
-            # a pixel whose refined p clearly disagrees in sign with its measured p (a component
-            # merged across a noisy bridge) takes the refined sign, and the columns are solved again
-            flip = (np.sign(p_ref) != np.sign(p)) & (np.abs(p_ref) > 2.0 * np.sqrt(var_p)) & (np.abs(p) > 0)
-            flips.append(int(flip.sum()))
-            if not flip.any():
-                break
-            p = np.where(flip, -p, p)
-        report["sign_flips"] = flips
-        normal = normals_from_gradients(p_ref, q).astype(np.float64)
+        normal, report["sign_flips"] = _refine_by_columns(normal, a, sigma_eff, sigma_px, solved, highlight)
     report["refined"] = bool(refined)
     normal = np.where(solved[..., None], normal, np.array([0.0, 0.0, 1.0]))
     shading = np.maximum(np.einsum("hwk,nk->nhw", normal, lights), 0.0) * ok
