@@ -61,7 +61,7 @@ def run(session, cache, joint):
     """reconstruct in a fresh process: (report, wall seconds, peak resident GB of that process)."""
     with tempfile.TemporaryDirectory(dir=cache) as tmp:
         out = Path(tmp) / "maps"
-        code = ("import resource; from glossscan_core.pipeline import reconstruct; "
+        code = ("import resource; from glossscan_core.reconstruct import reconstruct; "
                 f"reconstruct({str(session)!r}, {str(out)!r}, joint_refinement={joint}); "
                 "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)")
         t = time.perf_counter()

@@ -7,7 +7,7 @@ the whole suite.
 For every case (a sheet of ``blender_addon.simulator.SHEET_KINDS``) and scanner geometry
 (paper Figure 1 and rotate-and-rescan) the sheet is rendered by Cycles
 (``blender_addon.simulator.render_session``), reconstructed with every normal method that
-``glossscan_core.pipeline`` offers (one that raises is "not available"), and compared with the
+``glossscan_core.normals.METHODS`` offers (one that raises is "not available"), and compared with the
 true maps: normal error mean/p95/max (°), albedo ΔE2000 (colour-science), σ and k relative error
 (median over the pixels), height RMSE (mm, after removing the free constant). The map set of the
 method ``auto`` picks is then built into a Blender material by ``blender_addon.material.build_sheet``
