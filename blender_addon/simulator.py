@@ -44,6 +44,7 @@ from glossscan_core.geometry import direction_from_angles
 from glossscan_core.gloss.fit import MATTE_SIGMA, fit_region
 from glossscan_core.imageio import atomic_write_bytes, atomic_write_text, read_exr, write_exr
 from glossscan_core.scanner import GEOMETRIES, REFLECTOR_DELTA_DEG
+from glossscan_core.session import session_document, write_session
 from glossscan_core.synthetic import SheetMaps, gaussian_bumps, normals_from_height, write_truth
 
 #: rotate-and-rescan: the scanner lamp (45°, −y side) with the sheet turned by these angles
@@ -744,19 +745,20 @@ def render_session(out_dir, sheet="print", geometry="three-light", size=256, dpi
         write_exr(out / "truth" / "sheet_mask.exr", spec.extra["sheet_mask"].astype(np.float32),
                   attributes={"glossscan:meaning": "1 on the sheet, 0 on the lid's backing around it"})
     atomic_write_text(out / "truth" / "gonio.json", json.dumps(table, indent=2) + "\n")
-    document = {"format": "glossscan-session", "version": 1, "dpi": spec.dpi,
-                "device": {"backend": "cycles simulator", "geometry": geometry, "bit_depth": bit_depth,
-                           "lamp": lamp, "variant": variant, "samples": samples},
-                "passes": entries,
-                "metadata": {"seed": seed, "sheet": spec.kind, "margin_px": margin, "truth": "truth/", "simulated_shift_px": shifts,
-                             "materials": [{"name": m.name, "sigma_design": m.sigma, "k_design": m.k}
-                                           for m in spec.materials]}}
+    document = session_document(spec.dpi,
+                                device={"backend": "cycles simulator", "geometry": geometry, "bit_depth": bit_depth,
+                                        "lamp": lamp, "variant": variant, "samples": samples},
+                                passes=entries,
+                                metadata={"seed": seed, "sheet": spec.kind, "margin_px": margin, "truth": "truth/",
+                                          "simulated_shift_px": shifts,
+                                          "materials": [{"name": m.name, "sigma_design": m.sigma, "k_design": m.k}
+                                                        for m in spec.materials]})
     if lamp == "linear":
         document["white_reflectance"] = WHITE_REFLECTANCE
         for e in entries:
             if "white" in e:
                 del e["light"]["intensity"]
-    atomic_write_text(out / "session.json", json.dumps(document, indent=2) + "\n")
+    write_session(out, document)
     return out
 
 

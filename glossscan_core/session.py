@@ -2,7 +2,8 @@
 
 A session folder holds ``session.json`` and the image files it names: one file per scanner
 pass, each under one light, optionally with a white reference and a dark frame. The JSON
-schema is ``glossscan_core/schemas/session-v1.schema.json``.
+schema is ``glossscan_core/schemas/session-v1.schema.json``. :func:`load_session` is its one
+reader and :func:`write_session` its one writer.
 
 Calibrated values follow docs/conventions.md: a Lambertian surface of albedo ρ and normal n under the
 light direction s reads ``ρ·max(0, n·s)``. An integer file's code c becomes ``c / max_code``
@@ -31,13 +32,15 @@ import jsonschema
 import numpy as np
 
 from .errors import GlossScanError, ImageError, ImageMismatchError, LightDirectionError, SessionError
-from .imageio import RawImage, _probe, read_image
+from .imageio import RawImage, _probe, atomic_write_text, read_image
 
 __all__ = ["Light", "Pass", "Session", "PassReader", "load_session", "open_pass",
-           "check_session", "describe_session", "SESSION_FILE", "FORMAT", "SUPPORTED_VERSIONS"]
+           "check_session", "describe_session", "session_document", "write_session",
+           "SESSION_FILE", "FORMAT", "VERSION", "SUPPORTED_VERSIONS"]
 
 SESSION_FILE = "session.json"
 FORMAT = "glossscan-session"
+VERSION = 1  # the version write_session writes
 SUPPORTED_VERSIONS = (1,)
 UNIT_TOLERANCE = 1e-3  # allowed | |s| − 1 | of a light direction
 _BAND_PIXELS = 1 << 17  # pixels per internal band of PassReader.read
@@ -188,6 +191,21 @@ def _json_path(parts) -> str:
     return out or "(top level)"
 
 
+def _schema_problems(doc) -> list[str]:
+    """"field: message" for every place where ``doc`` breaks the session schema, sorted by field."""
+    errors = sorted(_validator().iter_errors(doc), key=lambda e: list(map(str, e.absolute_path)))
+    return [f"{_json_path(e.absolute_path)}: {e.message}" for e in errors]
+
+
+def _iso_time(text: str) -> bool:
+    """Whether ``text`` is an ISO 8601 time (a trailing Z for UTC allowed)."""
+    try:
+        datetime.fromisoformat(text.replace("Z", "+00:00"))
+    except ValueError:
+        return False
+    return True
+
+
 def _read_document(root: Path, problems: _Problems) -> tuple[Path, dict | None]:
     """Find and parse session.json; check format and version; validate against the schema."""
     if root.is_file() and root.name == SESSION_FILE:
@@ -220,8 +238,7 @@ def _read_document(root: Path, problems: _Problems) -> tuple[Path, dict | None]:
         raise SessionError(f"{path}: session format version {version!r} is not supported; this "
                            f"glossscan_core reads version(s) {', '.join(map(str, SUPPORTED_VERSIONS))}"
                            " (update glossscan_core or re-export the session)")
-    errors = sorted(_validator().iter_errors(doc), key=lambda e: list(map(str, e.absolute_path)))
-    lines = [f"{_json_path(e.absolute_path)}: {e.message}" for e in errors]
+    lines = _schema_problems(doc)
     if lines and problems.collect:
         problems.messages += [f"{path}: {line}" for line in lines]
         return root, None
@@ -270,12 +287,9 @@ def _load(root, problems: _Problems) -> Session | None:
     if doc is None:
         return None
     created = doc.get("created")
-    if created is not None:
-        try:
-            datetime.fromisoformat(created.replace("Z", "+00:00"))
-        except ValueError:
-            problems.add(SessionError(f"{root / SESSION_FILE}: \"created\" {created!r} is not an "
-                                      "ISO 8601 time such as 2026-12-12T12:00:00Z"))
+    if created is not None and not _iso_time(created):
+        problems.add(SessionError(f"{root / SESSION_FILE}: \"created\" {created!r} is not an "
+                                  "ISO 8601 time such as 2026-12-12T12:00:00Z"))
 
     def locate(rel, where):
         try:
@@ -396,6 +410,92 @@ def check_session(root, decode: bool = True) -> list[str]:
     except Exception as exc:  # a bug must not hide the other findings from `glossscan info`
         problems.messages.append(f"unexpected error while checking {root}: {type(exc).__name__}: {exc}")
     return problems.messages
+
+
+# --------------------------------------------------------------------------- writing
+def session_document(dpi: float, **fields) -> dict:
+    """A session.json document: ``format``, ``version`` and ``dpi`` (pixels per inch) first,
+    then ``fields`` in the order given (``passes``, ``device``, ``metadata``, ... as in the schema).
+    Nothing is checked here; :func:`write_session` checks it."""
+    return {"format": FORMAT, "version": VERSION, "dpi": dpi, **fields}
+
+
+def _json_problems(value, where: str, out: list[str]) -> None:
+    """Values json.dumps cannot write, or that the reader refuses (non-finite numbers)."""
+    if isinstance(value, dict):
+        for key, item in value.items():
+            if not isinstance(key, (str, int, float, bool)) and key is not None:
+                out.append(f"{where}: key {key!r} ({type(key).__name__}) is not a JSON object key")
+            else:
+                _json_problems(item, f"{where}.{key}" if where != "(top level)" else str(key), out)
+    elif isinstance(value, (list, tuple)):
+        for i, item in enumerate(value):
+            _json_problems(item, f"{where}[{i}]", out)
+    elif isinstance(value, float):
+        if not math.isfinite(value):
+            out.append(f"{where}: {value!r} is not a finite number (session.json holds finite numbers only)")
+    elif value is not None and not isinstance(value, (str, int)):
+        out.append(f"{where}: {type(value).__name__} {value!r} is not a JSON value; give a str, int, "
+                   "float, bool, None, list or dict (e.g. float(x), x.tolist())")
+
+
+def _meaning_problems(root: Path, doc: dict) -> list[str]:
+    """What load_session would refuse in the document itself (the image files are not looked at):
+    light directions, paths leaving the folder, the ``created`` time, rotation against rotation_deg."""
+    out = []
+    if "created" in doc and not _iso_time(doc["created"]):
+        out.append(f"created: {doc['created']!r} is not an ISO 8601 time such as 2026-12-12T12:00:00Z")
+    paths = [(doc[k], k) for k in ("dark", "colour_correction") if k in doc]
+    for i, raw in enumerate(doc["passes"]):
+        where = f"passes[{i}]"
+        try:
+            _light(raw["light"], f"{where}.light")
+        except LightDirectionError as exc:
+            out.append(str(exc))
+        paths += [(raw[k], f"{where}.{k}") for k in ("file", "white", "dark") if k in raw]
+        if "rotation" in raw and "rotation_deg" in raw and raw["rotation"] != raw["rotation_deg"]:
+            out.append(f"{where}: rotation {raw['rotation']} and rotation_deg {raw['rotation_deg']} "
+                       "disagree; give only rotation_deg")
+    for rel, where in paths:
+        try:
+            _inside(root, rel, where)
+        except SessionError as exc:
+            out.append(str(exc))
+    return out
+
+
+def write_session(folder, document: dict) -> Path:
+    """Write ``document`` as ``folder/session.json`` (2-space indented JSON, ASCII, one trailing
+    newline), atomically; returns the file's path.
+
+    The document is checked first, as :func:`load_session` will read it: JSON values only and
+    finite numbers, the schema (session-v1.schema.json), unit light directions above the sheet,
+    paths relative to and inside ``folder``, an ISO 8601 ``created``. The image files are not
+    looked at (they may be written later). ``folder`` must exist.
+
+    Raises SessionError naming every problem; then nothing is written and an existing
+    session.json stays as it was.
+    """
+    folder = Path(folder)
+    path = folder / SESSION_FILE
+    if not folder.is_dir():
+        raise SessionError(f"{path} not written: the session folder {folder} does not exist (or is not "
+                           "a folder); create it first")
+    if not isinstance(document, dict):
+        raise SessionError(f"{path} not written: the document must be a dict (a JSON object), "
+                           f"not {type(document).__name__}")
+    problems: list[str] = []
+    _json_problems(document, "(top level)", problems)
+    if not problems:
+        text = json.dumps(document, indent=2) + "\n"
+        parsed = json.loads(text)   # checked as it will be read back (tuples become lists, ...)
+        problems = _schema_problems(parsed) or _meaning_problems(folder.resolve(), parsed)
+    if problems:
+        more = f"\n  ... and {len(problems) - 10} more" if len(problems) > 10 else ""
+        raise SessionError(f"{path} not written: the session document is invalid; fix these fields (see "
+                           "glossscan_core/schemas/session-v1.schema.json):\n  " + "\n  ".join(problems[:10]) + more)
+    atomic_write_text(path, text)
+    return path
 
 
 # --------------------------------------------------------------------------- pixels

@@ -5,7 +5,6 @@ scan renders each pass with :func:`glossscan_core.reflectance.render`, adds shot
 noise, quantises like a scanner and writes a session folder (format v1) plus the true maps.
 """
 import io
-import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -14,8 +13,9 @@ import numpy as np
 import tifffile
 
 from .geometry import direction_from_angles, normals_from_gradients
-from .imageio import atomic_write_bytes, atomic_write_text, write_exr
+from .imageio import atomic_write_bytes, write_exr
 from .reflectance import render
+from .session import session_document, write_session
 from .scanner import (
     GEOMETRIES,
     LID_ALBEDO,
@@ -150,10 +150,9 @@ def write_synthetic_session(maps, folder, geometry="three-light", bit_depth=16, 
                                  "intensity": exposure}})
     if truth:
         write_truth(maps, folder / "truth")
-    document = {"format": "glossscan-session", "version": 1, "dpi": maps.dpi,
-                "device": {"backend": "forward-model simulator", "geometry": geometry, "bit_depth": bit_depth},
-                "passes": passes, "metadata": {"seed": seed, **({"truth": "truth/"} if truth else {})}}
-    atomic_write_text(folder / "session.json", json.dumps(document, indent=2) + "\n")
+    write_session(folder, session_document(
+        maps.dpi, device={"backend": "forward-model simulator", "geometry": geometry, "bit_depth": bit_depth},
+        passes=passes, metadata={"seed": seed, **({"truth": "truth/"} if truth else {})}))
     return folder
 
 
@@ -285,12 +284,11 @@ def write_rotated_session(maps, folder, placements=None, lamp=(45.0, -90.0), bit
                    "light": {"direction": [round(float(c), 9) for c in reflector], "name": label, "intensity": exposure}})
     if truth:
         write_truth(maps, folder / "truth")
-    document = {"format": "glossscan-session", "version": 1, "dpi": maps.dpi,
-                "device": {"backend": "forward-model simulator", "geometry": ROTATE_AND_RESCAN, "bit_depth": bit_depth},
-                "passes": passes,
-                "metadata": {"seed": seed, "placements": {str(r): a.as_dict() for r, a in placements.items()},
-                             **({"truth": "truth/"} if truth else {})}}
-    atomic_write_text(folder / "session.json", json.dumps(document, indent=2) + "\n")
+    write_session(folder, session_document(
+        maps.dpi, device={"backend": "forward-model simulator", "geometry": ROTATE_AND_RESCAN, "bit_depth": bit_depth},
+        passes=passes,
+        metadata={"seed": seed, "placements": {str(r): a.as_dict() for r, a in placements.items()},
+                  **({"truth": "truth/"} if truth else {})}))
     return folder
 
 
@@ -387,13 +385,11 @@ def write_chart_session(folder, chart="BabelColor Average", dpi=30.0, lamps=CHAR
                        "light": {"direction": [round(float(c), 9) for c in direction], "name": f"lamp 45° ({lamp})",
                                  "intensity": exposure},
                        "band": {"name": lamp, "sensor": sensor, "lamp": lamp}})
-    document = {"format": "glossscan-session", "version": 1, "dpi": dpi,
-                "device": {"backend": "forward-model simulator", "kind": "colour chart", "sensor": sensor},
-                "passes": passes,
-                "metadata": {"seed": seed, "chart": {"reference": chart if isinstance(chart, str) else "custom",
-                                                     "corners_px": np.round(corners, 3).tolist(),
-                                                     "lamps": list(lamps)}}}
-    atomic_write_text(folder / "session.json", json.dumps(document, indent=2) + "\n")
+    write_session(folder, session_document(
+        dpi, device={"backend": "forward-model simulator", "kind": "colour chart", "sensor": sensor},
+        passes=passes,
+        metadata={"seed": seed, "chart": {"reference": chart if isinstance(chart, str) else "custom",
+                                          "corners_px": np.round(corners, 3).tolist(), "lamps": list(lamps)}}))
     return folder
 
 

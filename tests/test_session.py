@@ -516,3 +516,75 @@ def test_large_reads_are_banded_internally(tmp_path, monkeypatch):
         np.testing.assert_array_equal(got[0], whole[0][rows])
         np.testing.assert_array_equal(got[1], whole[1][rows])
     assert reader.read()[1].sum() == 1
+
+
+# --------------------------------------------------------------------------- writing
+def test_write_session_writes_what_load_session_reads(good):
+    from glossscan_core.session import session_document, write_session
+    doc = session_document(600, device={"backend": "test"}, passes=[pass_entry(f"pass_{i}.png", s) for i, s in
+                                                                    enumerate(LIGHTS[:3])],
+                           metadata={"note": "lamp 45°", "shape": (H, W)})
+    assert list(doc)[:3] == ["format", "version", "dpi"] and list(doc)[3:] == ["device", "passes", "metadata"]
+    path = write_session(good, doc)
+    assert path == good / "session.json"
+    # the layout every writer used: 2-space indent, ASCII escapes, one trailing newline
+    assert path.read_text("utf-8") == json.dumps(doc, indent=2) + "\n"
+    s = load_session(good)
+    assert len(s.passes) == 3 and s.document["metadata"] == {"note": "lamp 45°", "shape": [H, W]}
+    assert not [p.name for p in good.iterdir() if p.name.startswith(".")]   # no temporary file left
+
+
+def test_write_session_is_atomic(good, monkeypatch):
+    """A write that fails half way leaves the old session.json whole, and no temporary file."""
+    from glossscan_core.session import session_document, write_session
+    before = (good / "session.json").read_bytes()
+
+    def fail(src, dst):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(os, "replace", fail)
+    with pytest.raises(OSError, match="disk full"):
+        write_session(good, session_document(300, passes=[pass_entry("pass_0.png", LIGHTS[0])]))
+    assert (good / "session.json").read_bytes() == before
+    assert not [p.name for p in good.iterdir() if p.name.startswith(".")]
+
+
+@pytest.mark.parametrize("change, message", [
+    (lambda d: d["passes"][0].update(role="lamp"), r"passes\[0\]\.role: 'lamp' is not one of"),
+    (lambda d: d["passes"][1].pop("light"), r"passes\[1\]: 'light' is a required property"),
+    (lambda d: d.update(dpi=0), r"dpi: 0 is less than or equal to the minimum of 0"),
+    (lambda d: d.update(dpii=300), r"Additional properties are not allowed \('dpii'"),
+    (lambda d: d.update(version=2), r"version: 1 was expected"),
+    (lambda d: d.update(passes=[]), r"passes: \[\] should be non-empty"),
+    (lambda d: d["passes"][0]["light"].update(direction=[0, 0, 2]), r"passes\[0\]\.light\.direction .*has length 2"),
+    (lambda d: d["passes"][0]["light"].update(direction=[0, 1, 0]), r"light is at or below the sheet"),
+    (lambda d: d["passes"][0].update(file="../outside.png"), r"passes\[0\]\.file: '\.\./outside\.png' leads outside"),
+    (lambda d: d["passes"][0].update(white="/abs/w.png"), r"passes\[0\]\.white: '/abs/w\.png' is an absolute path"),
+    (lambda d: d.update(created="yesterday"), r"created: 'yesterday' is not an ISO 8601 time"),
+    (lambda d: d["passes"][0].update(rotation=90, rotation_deg=180), r"rotation 90 and rotation_deg 180 disagree"),
+    (lambda d: d.update(metadata={"seed": float("nan")}), r"metadata\.seed: nan is not a finite number"),
+    (lambda d: d.update(metadata={"mean": np.float32(0.5)}), r"metadata\.mean: float32 0\.5 is not a JSON value"),
+])
+def test_write_session_refuses_an_invalid_document(good, change, message):
+    from glossscan_core.session import session_document, write_session
+    before = (good / "session.json").read_bytes()
+    doc = session_document(600, passes=[pass_entry(f"pass_{i}.png", s) for i, s in enumerate(LIGHTS[:3])])
+    change(doc)
+    with pytest.raises(SessionError, match=message) as info:
+        write_session(good, doc)
+    assert "session.json not written" in str(info.value)
+    assert (good / "session.json").read_bytes() == before      # nothing written
+    assert not [p.name for p in good.iterdir() if p.name.startswith(".")]
+
+
+def test_write_session_lists_every_problem_and_needs_the_folder(tmp_path):
+    from glossscan_core.session import session_document, write_session
+    doc = session_document(-1, passes=[{"file": "a.png", "role": "lamp", "light": {"direction": [0, 0, 1]}}])
+    with pytest.raises(SessionError, match=r"(?s)dpi: -1 .*passes\[0\]\.role") as info:
+        write_session(tmp_path, doc)
+    assert "fix these fields" in str(info.value)
+    with pytest.raises(SessionError, match="does not exist"):
+        write_session(tmp_path / "missing", session_document(300, passes=[pass_entry("a.png", LIGHTS[0])]))
+    with pytest.raises(SessionError, match="must be a dict"):
+        write_session(tmp_path, [1, 2])
+    assert list(tmp_path.iterdir()) == []

@@ -32,7 +32,7 @@ import tifffile
 from ..errors import FolderImportError, GlossScanError
 from ..geometry import direction_from_angles
 from ..imageio import SUPPORTED_EXTENSIONS, atomic_write_bytes, read_image
-from ..session import SESSION_FILE
+from ..session import SESSION_FILE, session_document
 from .journal import Journal, sha256_file
 from .runner import write_registered_session
 
@@ -225,10 +225,9 @@ def import_folder(source, dest, sidecar=None, pattern: str | None = None, dpi: f
             if field in q:
                 q[field] = rename[q[field]]
         passes.append(q)
-    doc = {"format": "glossscan-session", "version": 1, "dpi": float(given),
-           "device": {"backend": "folder", "source": str(source.resolve()), "bit_depth": rbits},
-           "passes": passes, "metadata": {"journal": journal.path.name, "checksums": checksums,
-                                          **({"import": desc["metadata"]} if isinstance(desc.get("metadata"), dict) else {})}}
+    doc = session_document(float(given), device={"backend": "folder", "source": str(source.resolve()), "bit_depth": rbits},
+                           passes=passes, metadata={"journal": journal.path.name, "checksums": checksums,
+                                                    **({"import": desc["metadata"]} if isinstance(desc.get("metadata"), dict) else {})})
     for key in ("transfer", "white_reflectance", "created"):
         if key in desc:
             doc[key] = desc[key]

@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import hashlib
 import io
-import json
 import os
 import threading
 from dataclasses import dataclass
@@ -29,9 +28,9 @@ import numpy as np
 import tifffile
 
 from ..errors import AcquisitionError, JournalError, RegistrationError, ScanCancelledError, ScanPlanError
-from ..imageio import atomic_write_bytes, atomic_write_text, read_image
+from ..imageio import atomic_write_bytes, read_image
 from ..registration import register, register_session
-from ..session import SESSION_FILE, load_session, open_pass
+from ..session import SESSION_FILE, load_session, open_pass, session_document, write_session
 from .base import Backend, Light, ScanResult, check_cancel
 from .journal import Journal, now_iso, sha256_file
 from .plan import ScanPlan, Step, with_settings
@@ -312,7 +311,7 @@ def write_registered_session(folder: Path, doc: dict, journal: Journal) -> Path:
     fiducials). A pass that does not register reliably (:attr:`Registration.reliable`) gets no
     transform; why is recorded in the journal and in ``metadata.registration.unregistered``.
     """
-    atomic_write_text(folder / SESSION_FILE, json.dumps(doc, indent=2) + "\n")
+    write_session(folder, doc)
     session = load_session(folder)
     try:
         entries, problems = register_session(session, {p.index: open_pass(session, p) for p in session.passes})
@@ -324,7 +323,7 @@ def write_registered_session(folder: Path, doc: dict, journal: Journal) -> Path:
         doc["metadata"]["registration"] = {"unregistered": problems}
     journal.append("registration", passes={doc["passes"][i]["file"]: e for i, e in entries.items()},
                    unregistered=problems)
-    atomic_write_text(folder / SESSION_FILE, json.dumps(doc, indent=2) + "\n")
+    write_session(folder, doc)
     load_session(folder)  # what is written must load
     return folder
 
@@ -351,7 +350,7 @@ def _write_session(folder: Path, journal: Journal, plan: ScanPlan, backend: Back
     if ("drift", 0) in by_kind:
         metadata["drift"] = _drift(folder, by_kind[("sheet", 0)]["file"], by_kind[("drift", 0)]["file"])
     records = journal.records()
-    doc = {"format": "glossscan-session", "version": 1, "dpi": plan.settings.dpi,
-           "created": records[0]["time"], "device": {**backend.config(), "bit_depth": plan.settings.bit_depth},
-           "transfer": "linear", "white_reflectance": plan.white_reflectance, "passes": passes, "metadata": metadata}
+    doc = session_document(plan.settings.dpi, created=records[0]["time"],
+                           device={**backend.config(), "bit_depth": plan.settings.bit_depth}, transfer="linear",
+                           white_reflectance=plan.white_reflectance, passes=passes, metadata=metadata)
     return write_registered_session(folder, doc, journal)
