@@ -17,7 +17,6 @@ Specular IOR Level; albedo → Base Color that undoes the specular layer's dimmi
 normal is encoded 0.5·n + 0.5 (docs/conventions.md), written as float EXR into ``MAPS/principled/`` so
 that Blender's own glTF exporter finds plain image → socket links.
 """
-import json
 import math
 from pathlib import Path
 
@@ -44,20 +43,24 @@ class SheetError(Exception):
 
 def _core():
     try:
-        from glossscan_core import errors, imageio, microfacet, relight
+        from glossscan_core import errors, imageio, maps, microfacet
     except ImportError as exc:  # pragma: no cover - only without the bundled wheels
         raise SheetError(f"glossscan_core is not importable ({exc}); install the GlossScan extension "
                          "zip for this platform, which bundles it") from exc
-    return errors, imageio, microfacet, relight
+    return errors, imageio, maps, microfacet
 
 
 def read_report(maps_dir):
     """(report dict, width px, height px, dpi) of a ``glossscan reconstruct`` output folder."""
-    path = Path(maps_dir) / "report.json"
-    if not path.is_file():
+    errors, _, maps, _ = _core()
+    path = Path(maps_dir) / maps.REPORT_FILE
+    try:
+        report = maps.read_report(maps_dir)
+    except errors.GlossScanError as exc:
+        raise SheetError(str(exc)) from exc
+    if report is None:
         raise SheetError(f"{path} not found: choose a folder written by 'glossscan reconstruct'")
     try:
-        report = json.loads(path.read_text(encoding="utf-8"))
         width, height = (int(v) for v in report["size_px"])
         dpi = float(report["dpi"])
     except (ValueError, KeyError, TypeError) as exc:
@@ -74,13 +77,13 @@ def sheet_size_m(width_px, height_px, dpi):
 
 def derive_images(maps_dir):
     """Write the Principled images of a map set into ``maps_dir/principled``; returns their paths."""
-    errors, imageio, microfacet, relight = _core()
+    errors, imageio, maps, microfacet = _core()
     maps_dir = Path(maps_dir)
     try:
-        albedo, normal, sigma, k = relight.load_maps(maps_dir)
-        height = imageio.read_exr(maps_dir / "height.exr")[0][..., 0] if (maps_dir / "height.exr").exists() else None
-    except errors.GlossScanError as exc:
-        raise SheetError(f"{exc}; reconstruct the session again") from exc
+        m = maps.MapSet.read(maps_dir, ("albedo", "normal", "height", "sigma", "k"))
+    except errors.GlossScanError as exc:   # the message says what to do
+        raise SheetError(str(exc)) from exc
+    albedo, normal, sigma, k, height = m.albedo, m.normal, m.sigma, m.k, m.height
     albedo = albedo[..., :3] if albedo.shape[-1] >= 3 else np.repeat(albedo[..., :1], 3, -1)
     if sigma is None:
         roughness = np.ones(albedo.shape[:2], np.float32)

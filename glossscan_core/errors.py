@@ -37,6 +37,10 @@ class OutputExistsError(GlossScanError):
     """The output folder exists and is not empty; pass --force to replace it."""
 
 
+class MapSetError(GlossScanError):
+    """A map set folder is missing, incomplete, or holds unreadable or mismatched maps."""
+
+
 # --- acquisition (glossscan_core.acquisition) ---------------------------------------------
 class AcquisitionError(GlossScanError):
     """Scanning, lamp switching or importing scans failed; the session stays resumable."""

@@ -1,23 +1,19 @@
 """Relighting a map set under new directional lights with the forward model."""
-from pathlib import Path
-
 import numpy as np
 
 from .geometry import direction_from_angles
-from .imageio import read_exr
+from .maps import MapSet
 from .reflectance import render
+
+#: the maps the forward model needs.
+RELIGHT_MAPS = ("albedo", "normal", "sigma", "k")
 
 
 def load_maps(maps_dir):
-    """(albedo, normal, σ, k) float32 arrays from a reconstruct output folder (σ, k None if absent)."""
-    maps_dir = Path(maps_dir)
-    albedo, _ = read_exr(maps_dir / "albedo.exr")
-    normal, _ = read_exr(maps_dir / "normal.exr")
-    sigma = k = None
-    if (maps_dir / "roughness.exr").exists():
-        sigma = read_exr(maps_dir / "roughness.exr")[0][..., 0]
-        k = read_exr(maps_dir / "specular.exr")[0][..., 0]
-    return albedo, normal, sigma, k
+    """(albedo (H, W, C), normal (H, W, 3), σ (H, W) rad, k (H, W)) float32 of a map set folder,
+    σ and k None without gloss maps: :meth:`MapSet.read` of :data:`RELIGHT_MAPS`."""
+    m = MapSet.read(maps_dir, RELIGHT_MAPS)
+    return m.albedo, m.normal, m.sigma, m.k
 
 
 def relight(albedo, normal, sigma, k, elevation_deg, azimuth_deg, intensity=1.0):

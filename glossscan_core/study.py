@@ -24,7 +24,8 @@ from .normals import METHODS
 from .reconstruct import reconstruct
 from .errors import GlossScanError, OutputExistsError
 from .geometry import angular_error_deg
-from .imageio import atomic_write_bytes, atomic_write_text, read_exr
+from .imageio import atomic_write_bytes, atomic_write_text
+from .maps import MapSet
 from .synthetic import (
     gaussian_sheet,
     gonio_lights,
@@ -95,11 +96,10 @@ def run_case(maps, setup, bit_depth, seed, work):
         report = reconstruct(session, work / "maps", method=method, force=True)
     except GlossScanError as exc:
         return {"available": True, "error": str(exc)}
-    normal = read_exr(work / "maps" / "normal.exr")[0]
-    mask = _sheet_error_mask(normal.shape[:2], rotate)
-    err = angular_error_deg(normal, sheet.normal)[mask]
-    labels = read_exr(work / "maps" / "regions.exr")[0].astype(int)
-    labels = labels[..., 0] if labels.ndim == 3 else labels
+    result = MapSet.read(work / "maps", ("normal", "labels"))
+    mask = _sheet_error_mask(result.shape, rotate)
+    err = angular_error_deg(result.normal, sheet.normal)[mask]
+    labels = result.labels
     region = int(np.bincount(labels[mask].ravel()).argmax())   # the sheet's region
     fit = next(r for r in report["regions"] if r["label"] == region)
     matte = bool(fit.get("matte"))        # no lobe found: no σ, k estimate (shown as –)

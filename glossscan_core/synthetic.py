@@ -14,6 +14,7 @@ import tifffile
 
 from .geometry import direction_from_angles, normals_from_gradients
 from .imageio import atomic_write_bytes, write_exr
+from .maps import MAP_FILES
 from .reflectance import render
 from .session import session_document, write_session
 from .scanner import (
@@ -117,14 +118,13 @@ def quantise(v, bit_depth, read_noise, shot_noise, rng):
 
 
 def write_truth(maps, folder):
-    """True maps as float EXR: albedo, normal, height (mm), roughness σ (rad), specular k."""
+    """True maps as float32 EXR under the map set's names (glossscan_core.maps.MAP_FILES), so that
+    MapSet.read reads them: albedo, normal, height (mm), roughness σ (rad), specular k; ZIP, no
+    attributes (unlike a reconstructed map set)."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    write_exr(folder / "albedo.exr", maps.albedo)
-    write_exr(folder / "normal.exr", maps.normal)
-    write_exr(folder / "height.exr", maps.height)
-    write_exr(folder / "roughness.exr", maps.sigma)
-    write_exr(folder / "specular.exr", maps.k)
+    for key in ("albedo", "normal", "height", "sigma", "k"):
+        write_exr(folder / MAP_FILES[key].file, getattr(maps, key))
 
 
 def write_synthetic_session(maps, folder, geometry="three-light", bit_depth=16, exposure=0.5, seed=0,

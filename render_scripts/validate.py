@@ -34,7 +34,9 @@ import numpy as np  # noqa: E402
 from glossscan_core.errors import GlossScanError  # noqa: E402
 from glossscan_core.geometry import angular_error_deg, direction_from_angles  # noqa: E402
 from glossscan_core.imageio import atomic_write_bytes, atomic_write_text, read_exr, write_png16  # noqa: E402
-from glossscan_core.relight import load_maps, to_display  # noqa: E402
+from glossscan_core.maps import MAP_FILES, REPORT_FILE, MapSet, read_map  # noqa: E402
+from glossscan_core.relight import to_display  # noqa: E402
+from glossscan_core.session import load_session  # noqa: E402
 
 sys.path.insert(0, str(ROOT / "render_scripts"))
 from _addon import addon_module, script_argv  # noqa: E402
@@ -80,10 +82,15 @@ def sheet_mask(truth_dir, shape, erode_px=2):
     return binary_erosion(read_exr(path)[0][..., 0] > 0.5, iterations=erode_px)
 
 
+#: the maps compare_maps compares (every map of a truth/ folder).
+COMPARED_MAPS = ("albedo", "normal", "height", "sigma", "k")
+
+
 def compare_maps(maps_dir, truth_dir):
     """Errors of a reconstructed map set against the true maps (dict of floats)."""
-    albedo, normal, sigma, k = load_maps(maps_dir)
-    t_albedo, t_normal, t_sigma, t_k = load_maps(truth_dir)
+    rec, true = (MapSet.read(d, COMPARED_MAPS) for d in (maps_dir, truth_dir))
+    albedo, normal, sigma, k = rec.albedo, rec.normal, rec.sigma, rec.k
+    t_albedo, t_normal, t_sigma, t_k = true.albedo, true.normal, true.sigma, true.k
     on = sheet_mask(truth_dir, t_normal.shape[:2])
     albedo, normal, t_albedo, t_normal = albedo[on], normal[on], t_albedo[on], t_normal[on]
     if sigma is not None:
@@ -107,8 +114,7 @@ def compare_maps(maps_dir, truth_dir):
         # per material (the paper's Table 2): median estimate over its pixels; the worst material
         out["sigma_rel"] = max(abs(m["sigma_est_median"] / m["sigma_true"] - 1) for m in out["materials"])
         out["k_rel"] = max(abs(m["k_est_median"] / max(m["k_true"], 1e-9) - 1) for m in out["materials"])
-    height = read_exr(Path(maps_dir) / "height.exr")[0][..., 0]
-    t_height = read_exr(Path(truth_dir) / "height.exr")[0][..., 0]
+    height, t_height = rec.height, true.height
     d = (height.astype(np.float64) - t_height)[on]
     t_height = t_height[on]
     out["height_rmse_mm"] = float(np.sqrt(np.mean((d - d.mean()) ** 2)))
@@ -183,11 +189,11 @@ def truth_map_set(session_dir, out_dir):
     """The session's true maps (truth/) as a map-set folder that ``build_sheet`` reads (adds report.json)."""
     session_dir, out_dir = Path(session_dir), Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    for name in ("albedo", "normal", "height", "roughness", "specular"):
-        atomic_write_bytes(out_dir / f"{name}.exr", (session_dir / "truth" / f"{name}.exr").read_bytes())
-    h, w = read_exr(out_dir / "normal.exr")[0].shape[:2]
-    dpi = json.loads((session_dir / "session.json").read_text())["dpi"]
-    atomic_write_text(out_dir / "report.json", json.dumps({"size_px": [w, h], "dpi": dpi,
+    for name in (MAP_FILES[key].file for key in COMPARED_MAPS):
+        atomic_write_bytes(out_dir / name, (session_dir / "truth" / name).read_bytes())
+    h, w = MapSet.read(out_dir, ("normal",)).shape
+    dpi = load_session(session_dir).document["dpi"]
+    atomic_write_text(out_dir / REPORT_FILE, json.dumps({"size_px": [w, h], "dpi": dpi,
                                                            "note": "true maps of the simulated sheet"}) + "\n")
     return out_dir
 
@@ -377,7 +383,7 @@ def mark_duplicates(rows):
     groups = {}
     for r in rows:
         if r["status"] == "ok" and Path(r.get("maps", "")).is_dir():
-            normal = read_exr(Path(r["maps"]) / "normal.exr")[0]
+            normal = read_map(r["maps"], "normal")
             groups.setdefault((r["case"], r["geometry"], normal.tobytes().__hash__()), []).append(r)
     for group in groups.values():
         if len(group) < 2:

@@ -23,8 +23,9 @@ with warnings.catch_warnings():   # colour-science warns that matplotlib (plotti
         apply_matrix_colour_correction,
         matrix_colour_correction,
     )
-from ..errors import ChartError, ColourCorrectionError
+from ..errors import ChartError, ColourCorrectionError, MapSetError
 from ..imageio import atomic_write_text
+from ..maps import read_report
 from .chart import (
     COLORCHECKER_CLASSIC,
     corner_ids,
@@ -256,13 +257,11 @@ def correction_for_maps(maps_dir) -> ColourCorrection | None:
     maps = Path(maps_dir)
     if (maps / CORRECTION_FILE).is_file():
         return load_correction(maps / CORRECTION_FILE)
-    report = maps / "report.json"
-    if report.is_file():
-        try:
-            session_dir = json.loads(report.read_text("utf-8")).get("session")
-        except (OSError, json.JSONDecodeError):
-            session_dir = None
-        if session_dir and Path(session_dir).is_dir():
-            from ..session import load_session
-            return session_correction(load_session(session_dir))
+    try:
+        session_dir = (read_report(maps) or {}).get("session")
+    except MapSetError:   # an unreadable report names no session
+        session_dir = None
+    if session_dir and Path(session_dir).is_dir():
+        from ..session import load_session
+        return session_correction(load_session(session_dir))
     return None

@@ -13,7 +13,7 @@ with warnings.catch_warnings():   # colour-science warns that matplotlib (plotti
     import colour
     import colour.quality
 from ..errors import IlluminantError, SpectralError
-from ..imageio import read_exr
+from ..maps import MAP_FILES, read_map
 from .spectra import SHAPE, WAVELENGTHS_NM, observer_weights, quiet, reflectance_to_xyz
 from .wiener import SPECTRAL_FILE, read_spectral_exr
 
@@ -96,10 +96,10 @@ def albedo_under_illuminant(maps_dir, illuminant, adaptation=None, space="rec709
         else:
             shape = SHAPE
         return relight_reflectance(reflectance, illuminant, adaptation, space, shape)
-    if not (maps / "albedo.exr").is_file():
-        raise SpectralError(f"{maps} holds neither {SPECTRAL_FILE} nor albedo.exr; give a reconstruct "
+    if not (maps / MAP_FILES["albedo"].file).is_file():
+        raise SpectralError(f"{maps} holds neither {SPECTRAL_FILE} nor {MAP_FILES['albedo'].file}; give a reconstruct "
                             "output folder (or run `glossscan spectral` into it)")
-    albedo = read_exr(maps / "albedo.exr")[0][..., :3]
+    albedo = read_map(maps, "albedo")[..., :3]
     correction = correction_for_maps(maps)
     if correction is not None:
         albedo = correction.apply(albedo, space)

@@ -1,4 +1,7 @@
 """Publishing a map set: every file written into a temporary folder, synced, then moved into place.
+
+The maps themselves are written by :meth:`glossscan_core.maps.MapSet.write`; this adds the
+previews and report.json.
 """
 import json
 import os
@@ -10,7 +13,8 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import OutputExistsError
-from ..imageio import atomic_write_text, sync_tree, write_exr, write_png16
+from ..imageio import atomic_write_text, sync_tree, write_png16
+from ..maps import PREVIEW_DIR, REPORT_FILE, MapSet
 from ..relight import to_display
 
 #: longest edge of the PNG previews, pixels.
@@ -45,26 +49,14 @@ def write_map_set(out_dir, session, maps, height, sigma_map, k_map, gloss_conf, 
     tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.tmp-", dir=out_dir.parent))
     try:
         clock = time.perf_counter()
-        attrs = {"glossscan:dpi": str(session.dpi), "glossscan:session": str(session.root)}
-        # (array, meaning, compression, half): float32 maps, noisy or smooth, shrink by only 2–7 %
-        # with ZIP at 5–10× the write time (measured on 8.7 Mpx maps), so only the labels are
-        # compressed; labels and confidences need no more than half floats (an A4 label map of two
-        # regions writes in 0.24 s instead of 0.45 s, one that changes every pixel 0.75 s instead of 1.1 s)
-        exr = {"albedo.exr": (maps["albedo"], "linear diffuse reflectance ρ", "none", False),
-               "normal.exr": (maps["normal"], "unit normal xyz in R,G,B, sheet frame = tangent space", "none", False),
-               "height.exr": (height, "height above the sheet's base plane, mm", "none", False),
-               "normal_confidence.exr": (maps["confidence"], "photometric-stereo confidence in [0, 1]", "none", True),
-               "regions.exr": (labels, "region label by albedo colour", "zip", True)}
-        if sigma_map is not None:
-            exr["roughness.exr"] = (sigma_map, "simplified Torrance–Sparrow σ, radians", "none", False)
-            exr["specular.exr"] = (k_map, "simplified Torrance–Sparrow k, pixel units", "none", False)
-            exr["gloss_confidence.exr"] = (gloss_conf, "confidence of the per-pixel σ, k in [0, 1]", "none", True)
-        for name, (array, meaning, compression, half) in exr.items():   # synced all at once below
-            write_exr(tmp / name, array, attributes={**attrs, "glossscan:meaning": meaning}, compression=compression,
-                      half=half, durable=False)
+        map_set = MapSet(albedo=maps["albedo"], normal=maps["normal"], height=height, sigma=sigma_map, k=k_map,
+                         normal_confidence=maps["confidence"], gloss_confidence=gloss_conf, labels=labels,
+                         dpi=session.dpi)
+        # file names, meanings, compression and half floats: maps.MAP_FILES; synced all at once below
+        map_set.write(tmp, {"glossscan:session": str(session.root)}, durable=False)
         timings["write_exr"] = time.perf_counter() - clock
         clock = time.perf_counter()
-        preview = tmp / "preview"
+        preview = tmp / PREVIEW_DIR
         preview.mkdir()
         write_png16(preview / "albedo.png", to_display(_preview(maps["albedo"])))
         write_png16(preview / "normal.png", 0.5 * _preview(maps["normal"]) + 0.5)
@@ -78,8 +70,8 @@ def write_map_set(out_dir, session, maps, height, sigma_map, k_map, gloss_conf, 
         timings["sync"] = time.perf_counter() - clock
         timings["total"] = time.perf_counter() - t_start
         report["timings_s"] = {key: round(v, 3) for key, v in timings.items()}
-        report["files"] = sorted(str(p.relative_to(tmp)) for p in tmp.rglob("*") if p.is_file()) + ["report.json"]
-        atomic_write_text(tmp / "report.json", json.dumps(report, indent=2) + "\n")
+        report["files"] = sorted(str(p.relative_to(tmp)) for p in tmp.rglob("*") if p.is_file()) + [REPORT_FILE]
+        atomic_write_text(tmp / REPORT_FILE, json.dumps(report, indent=2) + "\n")
         os.chmod(tmp, 0o755)
         if out_dir.exists():
             old = out_dir.with_name(f".{out_dir.name}.old-{os.getpid()}")

@@ -1,0 +1,212 @@
+"""Map sets: the folder of maps of one sheet that ``glossscan reconstruct`` writes.
+
+A map set folder holds one float OpenEXR file per map (:data:`MAP_FILES`: file names, meanings,
+compression and half-float choices), ``report.json`` (how the maps were made) and ``preview/``
+(16-bit PNGs, not read back). Every map is H × W pixels, row 0 at the sheet's +y end, in the
+sheet frame and pixel units of docs/conventions.md. :meth:`MapSet.read` is the one reader and
+:meth:`MapSet.write` writes the maps (:func:`glossscan_core.reconstruct.publish.write_map_set`
+publishes a whole folder with it). No bpy here: the Blender add-on reads map sets with this module.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .errors import ImageError, MapSetError
+from .imageio import read_exr, write_exr
+
+__all__ = ["MapFile", "MapSet", "MAP_FILES", "REQUIRED", "REPORT_FILE", "PREVIEW_DIR", "read_map", "read_report"]
+
+REPORT_FILE = "report.json"
+PREVIEW_DIR = "preview"
+
+
+@dataclass(frozen=True)
+class MapFile:
+    """How one map is stored: ``file`` in the folder, ``meaning`` (its ``glossscan:meaning`` EXR
+    attribute), ``channels`` (None: as many as the map has; 1: stored as one channel, read back
+    as (H, W)), ``compression`` ("none" or "zip", :func:`glossscan_core.imageio.write_exr`) and
+    ``half`` (16-bit floats)."""
+
+    file: str
+    meaning: str
+    channels: int | None
+    compression: str
+    half: bool
+
+
+#: MapSet field -> how it is stored. Float32 maps, noisy or smooth, shrink by only 2–7 % with ZIP
+#: at 5–10× the write time (measured on 8.7 Mpx maps), so only the labels are compressed; labels
+#: (exact up to 2048) and confidences need no more than half floats (an A4 label map of two regions
+#: writes in 0.24 s instead of 0.45 s, one that changes every pixel in 0.75 s instead of 1.1 s).
+MAP_FILES: dict[str, MapFile] = {
+    "albedo": MapFile("albedo.exr", "linear diffuse reflectance ρ", None, "none", False),
+    "normal": MapFile("normal.exr", "unit normal xyz in R,G,B, sheet frame = tangent space", 3, "none", False),
+    "height": MapFile("height.exr", "height above the sheet's base plane, mm", 1, "none", False),
+    "normal_confidence": MapFile("normal_confidence.exr", "photometric-stereo confidence in [0, 1]", 1, "none", True),
+    "labels": MapFile("regions.exr", "region label by albedo colour", 1, "zip", True),
+    "sigma": MapFile("roughness.exr", "simplified Torrance–Sparrow σ, radians", 1, "none", False),
+    "k": MapFile("specular.exr", "simplified Torrance–Sparrow k, pixel units", 1, "none", False),
+    "gloss_confidence": MapFile("gloss_confidence.exr", "confidence of the per-pixel σ, k in [0, 1]", 1, "none", True),
+}
+#: maps every map set holds (reconstruct also always writes height, normal_confidence and labels;
+#: a folder of true maps, truth/ of a simulated session, has albedo, normal, height, sigma, k).
+REQUIRED = ("albedo", "normal")
+#: maps that come together or not at all (no reflector pass: no gloss).
+_PAIRED = ("sigma", "k")
+
+
+def _folder(folder) -> Path:
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise MapSetError(f"map set folder {folder} does not exist (or is not a folder); give the output "
+                          "folder of `glossscan reconstruct` (--out)")
+    return folder
+
+
+def read_map(folder, key: str) -> np.ndarray:
+    """One map of a map set folder, float32: (H, W, C) for albedo, (H, W, 3) for normal, (H, W)
+    otherwise (labels as int32). Raises MapSetError when the file is missing or unreadable."""
+    spec = MAP_FILES.get(key)
+    if spec is None:
+        raise KeyError(f"no map {key!r}; the maps are {', '.join(MAP_FILES)}")
+    path = _folder(folder) / spec.file
+    if not path.is_file():
+        raise MapSetError(f"{folder} holds no {spec.file} ({spec.meaning}): not a complete map set; "
+                          "give a folder written by `glossscan reconstruct`, or reconstruct the session again")
+    try:
+        array, _ = read_exr(path)
+    except ImageError as exc:
+        raise MapSetError(f"{exc}; the map is damaged or not a GlossScan map, reconstruct the session again") from exc
+    if spec.channels == 3 and array.shape[2] != 3:
+        raise MapSetError(f"{path} has {array.shape[2]} channel(s), not 3 ({spec.meaning}); "
+                          "reconstruct the session again")
+    if spec.channels == 1:
+        array = array[..., 0]
+    return array.astype(np.int32) if key == "labels" else array
+
+
+def read_report(folder) -> dict | None:
+    """The parsed ``report.json`` of a map set folder, or None when it has none.
+    Raises MapSetError when it is unreadable or not a JSON object."""
+    path = _folder(folder) / REPORT_FILE
+    if not path.is_file():
+        return None
+    try:
+        report = json.loads(path.read_text("utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise MapSetError(f"{path} cannot be read ({exc}); reconstruct the session again") from exc
+    if not isinstance(report, dict):
+        raise MapSetError(f"{path}: the top level must be a JSON object, not {type(report).__name__}; "
+                          "reconstruct the session again")
+    return report
+
+
+@dataclass(eq=False)
+class MapSet:
+    """The maps of one sheet, each (H, W) or (H, W, C) float32 in the sheet frame; None where absent.
+
+    albedo : (H, W, C) linear diffuse reflectance ρ (C = 3, RGB in the scanner's space).
+    normal : (H, W, 3) unit normal (x, y, z), sheet frame = the tangent space of a plane.
+    height : (H, W) height above the sheet's base plane, mm.
+    sigma : (H, W) simplified Torrance–Sparrow σ, radians (None without a reflector pass).
+    k : (H, W) simplified Torrance–Sparrow k, pixel units (with sigma, or None).
+    normal_confidence : (H, W) confidence of the normal in [0, 1].
+    gloss_confidence : (H, W) confidence of the per-pixel σ, k in [0, 1] (with sigma, or None).
+    labels : (H, W) int32 region label by albedo colour (0, 1, ...).
+    dpi : scan resolution, pixels per inch (a pixel is 25.4 / dpi mm), from the report; None without one.
+    report : the parsed report.json, or None.
+    folder : the folder it was read from, or None.
+    """
+
+    albedo: np.ndarray | None = None
+    normal: np.ndarray | None = None
+    height: np.ndarray | None = None
+    sigma: np.ndarray | None = None
+    k: np.ndarray | None = None
+    normal_confidence: np.ndarray | None = None
+    gloss_confidence: np.ndarray | None = None
+    labels: np.ndarray | None = None
+    dpi: float | None = None
+    report: dict | None = None
+    folder: Path | None = None
+
+    @property
+    def maps(self) -> dict[str, np.ndarray]:
+        """The maps present, by field name, in the order of :data:`MAP_FILES`."""
+        return {key: getattr(self, key) for key in MAP_FILES if getattr(self, key) is not None}
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """(H, W) of the maps, pixels."""
+        first = next(iter(self.maps.values()), None)
+        if first is None:
+            raise ValueError("the map set holds no map")
+        return first.shape[:2]
+
+    @classmethod
+    def read(cls, folder, maps=None) -> MapSet:
+        """Read a map set folder.
+
+        ``maps``: the fields to read (e.g. ``("albedo", "normal", "sigma", "k")``); default every
+        map the folder holds. Of those asked, albedo and normal must be there, sigma and k come as a
+        pair, the others are None where the folder has no file. report.json is read when present.
+
+        Raises MapSetError (a GlossScanError) for a missing folder, a missing or unreadable map, σ
+        without k (or k without σ), maps of different sizes, or a report.json that is unreadable or
+        gives another size; the message names the file and what to do.
+        """
+        folder = _folder(folder)
+        keys = list(MAP_FILES) if maps is None else list(maps)
+        unknown = [key for key in keys if key not in MAP_FILES]
+        if unknown:
+            raise KeyError(f"no map {', '.join(map(repr, unknown))}; the maps are {', '.join(MAP_FILES)}")
+        present = {key for key in keys if (folder / MAP_FILES[key].file).is_file()}
+        for key in REQUIRED:
+            if key in keys and key not in present:
+                read_map(folder, key)   # raises: the required map is missing
+        if set(_PAIRED) <= set(keys) and len(present & set(_PAIRED)) == 1:
+            have, lack = (MAP_FILES[k].file for k in sorted(_PAIRED, key=lambda k: k not in present))
+            raise MapSetError(f"{folder} holds {have} but not {lack}: σ and k are written together; the map set "
+                              "is incomplete, reconstruct the session again")
+        arrays = {key: read_map(folder, key) for key in MAP_FILES if key in keys and key in present}
+        report = read_report(folder)
+        size = None
+        for key, array in arrays.items():
+            if size is None:
+                size, first = array.shape[:2], key
+            elif array.shape[:2] != size:
+                raise MapSetError(f"{folder}: {MAP_FILES[key].file} is {array.shape[1]} × {array.shape[0]} px "
+                                  f"(width × height) but {MAP_FILES[first].file} is {size[1]} × {size[0]} px; the "
+                                  "maps of one map set have one size; reconstruct the session again")
+        if report is not None and size is not None and "size_px" in report:
+            try:
+                width, height = (int(v) for v in report["size_px"])
+            except (TypeError, ValueError):
+                width = height = None
+            if (height, width) != tuple(size):
+                raise MapSetError(f"{folder / REPORT_FILE}: size_px {report['size_px']} is not the "
+                                  f"{size[1]} × {size[0]} px of {MAP_FILES[first].file}; the report is of "
+                                  "another map set, reconstruct the session again")
+        dpi = report.get("dpi") if report is not None else None
+        return cls(**arrays, dpi=None if dpi is None else float(dpi), report=report, folder=folder)
+
+    def write(self, folder, attributes=None, durable: bool = True) -> list[str]:
+        """Write every map present into ``folder`` (which must exist) as :data:`MAP_FILES` says,
+        each file atomically; returns the file names written. The EXR headers get
+        ``glossscan:dpi`` (when ``dpi`` is set), ``attributes`` (str → str) and ``glossscan:meaning``.
+        ``durable`` False leaves the fsync to the caller (:func:`glossscan_core.imageio.sync_tree`).
+        report.json is the caller's."""
+        folder = Path(folder)
+        head = {} if self.dpi is None else {"glossscan:dpi": str(self.dpi)}
+        written = []
+        for key, array in self.maps.items():
+            spec = MAP_FILES[key]
+            write_exr(folder / spec.file, array, attributes={**head, **(attributes or {}), "glossscan:meaning": spec.meaning},
+                      compression=spec.compression, half=spec.half, durable=durable)
+            written.append(spec.file)
+        return written
+

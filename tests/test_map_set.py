@@ -1,0 +1,149 @@
+"""glossscan_core.maps: the map set folder, written by MapSet.write and read by MapSet.read."""
+import json
+
+import numpy as np
+import OpenEXR
+import pytest
+
+from glossscan_core.errors import GlossScanError, MapSetError
+from glossscan_core.imageio import write_exr
+from glossscan_core.maps import MAP_FILES, REPORT_FILE, MapSet, read_map, read_report
+from glossscan_core.relight import load_maps
+
+H, W = 9, 13
+
+
+def map_set(gloss=True, seed=0):
+    rng = np.random.default_rng(seed)
+    n = rng.normal(size=(H, W, 3)) + [0, 0, 4]
+    return MapSet(albedo=rng.uniform(0.1, 0.9, (H, W, 3)).astype(np.float32),
+                  normal=(n / np.linalg.norm(n, axis=-1, keepdims=True)).astype(np.float32),
+                  height=rng.normal(0, 0.1, (H, W)).astype(np.float32),
+                  sigma=rng.uniform(0.05, 0.3, (H, W)).astype(np.float32) if gloss else None,
+                  k=rng.uniform(0.0, 0.5, (H, W)).astype(np.float32) if gloss else None,
+                  normal_confidence=rng.uniform(0, 1, (H, W)).astype(np.float32),
+                  gloss_confidence=rng.uniform(0, 1, (H, W)).astype(np.float32) if gloss else None,
+                  labels=rng.integers(0, 5, (H, W)).astype(np.int32), dpi=300.0)
+
+
+@pytest.fixture
+def folder(tmp_path):
+    """A written map set with gloss and a report.json."""
+    out = tmp_path / "maps"
+    out.mkdir()
+    map_set().write(out, {"glossscan:session": "/somewhere"})
+    (out / REPORT_FILE).write_text(json.dumps({"size_px": [W, H], "dpi": 300.0, "method": "psn"}))
+    return out
+
+
+def test_round_trip(folder):
+    written = map_set()
+    m = MapSet.read(folder)
+    assert m.folder == folder and m.shape == (H, W) and m.dpi == 300.0 and m.report["method"] == "psn"
+    for key in ("albedo", "normal", "height", "sigma", "k"):   # float32 maps: exact
+        np.testing.assert_array_equal(getattr(m, key), getattr(written, key))
+        assert getattr(m, key).dtype == np.float32
+    assert m.albedo.shape == (H, W, 3) and m.normal.shape == (H, W, 3) and m.height.shape == (H, W)
+    for key in ("normal_confidence", "gloss_confidence"):       # half floats: to 1/2048 in [0, 1]
+        np.testing.assert_allclose(getattr(m, key), getattr(written, key), atol=1 / 2048)
+    assert m.labels.dtype == np.int32
+    np.testing.assert_array_equal(m.labels, written.labels)
+    assert list(m.maps) == list(MAP_FILES)
+
+
+def test_files_follow_the_table(folder):
+    for key, spec in MAP_FILES.items():
+        part = OpenEXR.File(str(folder / spec.file)).parts[0]
+        header = part.header
+        assert header["glossscan:meaning"] == spec.meaning
+        assert header["glossscan:dpi"] == "300.0" and header["glossscan:session"] == "/somewhere"
+        compression = OpenEXR.ZIP_COMPRESSION if spec.compression == "zip" else OpenEXR.NO_COMPRESSION
+        assert header["compression"] == compression, key
+        dtypes = {c.pixels.dtype for c in part.channels.values()}
+        assert dtypes == {np.dtype(np.float16 if spec.half else np.float32)}, key
+
+
+def test_without_gloss_and_subsets(tmp_path):
+    map_set(gloss=False).write(tmp_path)
+    m = MapSet.read(tmp_path)
+    assert m.sigma is None and m.k is None and m.gloss_confidence is None and m.report is None and m.dpi is None
+    assert m.height is not None and m.labels is not None
+    albedo, normal, sigma, k = load_maps(tmp_path)
+    assert sigma is None and k is None and albedo.shape == (H, W, 3)
+    only = MapSet.read(tmp_path, ("normal",))
+    assert only.albedo is None and only.normal.shape == (H, W, 3)
+    assert read_map(tmp_path, "height").shape == (H, W)
+    with pytest.raises(KeyError, match="no map 'roughness'"):
+        MapSet.read(tmp_path, ("roughness",))
+
+
+def test_reconstruct_output_reads_back(tmp_path):
+    from glossscan_core.reconstruct import reconstruct
+    from glossscan_core.synthetic import synthetic_sheet, write_synthetic_session
+    session = write_synthetic_session(synthetic_sheet("print", (24, 24), 150, seed=3), tmp_path / "s")
+    report = reconstruct(session, tmp_path / "maps")
+    m = MapSet.read(tmp_path / "maps")
+    assert m.shape == (24, 24) and m.dpi == 150 and m.report == report
+    assert set(m.maps) == set(MAP_FILES)
+    truth = MapSet.read(session / "truth")          # true maps: same names, no report
+    assert truth.report is None and truth.sigma.shape == (24, 24) and truth.labels is None
+
+
+# --------------------------------------------------------------------------- errors
+def test_missing_folder(tmp_path):
+    with pytest.raises(MapSetError, match="does not exist.*glossscan reconstruct"):
+        MapSet.read(tmp_path / "nowhere")
+    assert issubclass(MapSetError, GlossScanError)
+
+
+@pytest.mark.parametrize("key", ["albedo", "normal"])
+def test_missing_required_map(folder, key):
+    (folder / MAP_FILES[key].file).unlink()
+    with pytest.raises(MapSetError, match=f"holds no {MAP_FILES[key].file}.*reconstruct the session again"):
+        MapSet.read(folder)
+
+
+def test_missing_optional_map_is_none(folder):
+    (folder / "height.exr").unlink()
+    assert MapSet.read(folder).height is None
+
+
+@pytest.mark.parametrize("gone, kept", [("sigma", "k"), ("k", "sigma")])
+def test_sigma_and_k_come_together(folder, gone, kept):
+    (folder / MAP_FILES[gone].file).unlink()
+    with pytest.raises(MapSetError, match=f"holds {MAP_FILES[kept].file} but not {MAP_FILES[gone].file}"):
+        MapSet.read(folder)
+
+
+def test_unreadable_map(folder):
+    (folder / "normal.exr").write_bytes(b"not an EXR file")
+    with pytest.raises(MapSetError, match="normal.exr: cannot read the EXR file.*damaged"):
+        MapSet.read(folder)
+
+
+def test_normal_needs_three_channels(folder):
+    write_exr(folder / "normal.exr", np.ones((H, W), np.float32))
+    with pytest.raises(MapSetError, match="normal.exr has 1 channel"):
+        MapSet.read(folder)
+
+
+def test_maps_of_different_sizes(folder):
+    write_exr(folder / "roughness.exr", np.ones((H, W + 1), np.float32))
+    with pytest.raises(MapSetError, match=f"roughness.exr is {W + 1} × {H} px .*albedo.exr is {W} × {H} px"):
+        MapSet.read(folder)
+
+
+def test_report_of_another_size(folder):
+    (folder / REPORT_FILE).write_text(json.dumps({"size_px": [W, H + 2], "dpi": 300}))
+    with pytest.raises(MapSetError, match=rf"size_px \[{W}, {H + 2}\] is not the {W} × {H} px"):
+        MapSet.read(folder)
+
+
+@pytest.mark.parametrize("text, message", [("{not json", "cannot be read"), ("[1, 2]", "must be a JSON object")])
+def test_unreadable_report(folder, text, message):
+    (folder / REPORT_FILE).write_text(text)
+    with pytest.raises(MapSetError, match=message):
+        MapSet.read(folder)
+    with pytest.raises(MapSetError, match=message):
+        read_report(folder)
+    assert read_map(folder, "albedo").shape == (H, W, 3)    # one map is read without the report
