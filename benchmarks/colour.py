@@ -11,7 +11,6 @@
 Usage: python benchmarks/colour.py [--dpi 40] [--seed 0]
 """
 import argparse
-import json
 import sys
 import tempfile
 import time
@@ -65,7 +64,7 @@ def main(argv=None):
 def run(args, tmp):
     chart = write_chart_session(tmp / "chart", dpi=args.dpi, lamps=CHART_LAMPS, seed=args.seed,
                                 angle_deg=2.0, offset_mm=(3.0, -2.0))
-    corners = json.loads((chart / "session.json").read_text())["metadata"]["chart"]["corners_px"]
+    corners = load_session(chart).document["metadata"]["chart"]["corners_px"]
 
     # 1. characterisation ------------------------------------------------------------------------
     names, train_fine = sp.reflectance_set("training", sp.FINE_SHAPE)
@@ -122,7 +121,7 @@ def run(args, tmp):
     layout = ChartLayout(rows=2, cols=2, pitch_mm=44.5, patch_mm=40.0, card_mm=(100.0, 100.0))
     pair = write_chart_session(tmp / "pair", chart=np.stack([rho1, rho2, rho2, rho1]), dpi=args.dpi,
                                lamps=CHART_LAMPS, seed=args.seed + 1, angle_deg=1.0, layout=layout)
-    pc = json.loads((pair / "session.json").read_text())["metadata"]["chart"]["corners_px"]
+    pc = load_session(pair).document["metadata"]["chart"]["corners_px"]
     pv = band_values(pair, pc, layout)[:2]
     correction = results[("root-polynomial", "given corners")].correction
     rgb_albedo = correction.apply(pv[:, :3])
