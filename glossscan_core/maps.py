@@ -172,27 +172,34 @@ class MapSet:
             have, lack = (MAP_FILES[k].file for k in sorted(_PAIRED, key=lambda k: k not in present))
             raise MapSetError(f"{folder} holds {have} but not {lack}: σ and k are written together; the map set "
                               "is incomplete, reconstruct the session again")
-        arrays = {key: read_map(folder, key) for key in MAP_FILES if key in keys and key in present}
-        report = read_report(folder)
-        size = None
-        for key, array in arrays.items():
-            if size is None:
-                size, first = array.shape[:2], key
+        report = read_report(folder)   # small: a bad report fails before the maps are read
+        arrays, first = {}, None
+        for key in (k for k in MAP_FILES if k in keys and k in present):
+            array = read_map(folder, key)
+            if first is None:
+                first, size = key, array.shape[:2]
             elif array.shape[:2] != size:
                 raise MapSetError(f"{folder}: {MAP_FILES[key].file} is {array.shape[1]} × {array.shape[0]} px "
                                   f"(width × height) but {MAP_FILES[first].file} is {size[1]} × {size[0]} px; the "
                                   "maps of one map set have one size; reconstruct the session again")
-        if report is not None and size is not None and "size_px" in report:
+            arrays[key] = array
+        dpi = None
+        if report is not None:
+            if first is not None and "size_px" in report:
+                try:
+                    width, height = (int(v) for v in report["size_px"])
+                except (TypeError, ValueError):
+                    width = height = None
+                if (height, width) != tuple(size):
+                    raise MapSetError(f"{folder / REPORT_FILE}: size_px {report['size_px']} is not the "
+                                      f"{size[1]} × {size[0]} px of {MAP_FILES[first].file}; the report is of "
+                                      "another map set, reconstruct the session again")
             try:
-                width, height = (int(v) for v in report["size_px"])
+                dpi = None if report.get("dpi") is None else float(report["dpi"])
             except (TypeError, ValueError):
-                width = height = None
-            if (height, width) != tuple(size):
-                raise MapSetError(f"{folder / REPORT_FILE}: size_px {report['size_px']} is not the "
-                                  f"{size[1]} × {size[0]} px of {MAP_FILES[first].file}; the report is of "
-                                  "another map set, reconstruct the session again")
-        dpi = report.get("dpi") if report is not None else None
-        return cls(**arrays, dpi=None if dpi is None else float(dpi), report=report, folder=folder)
+                raise MapSetError(f"{folder / REPORT_FILE}: dpi {report['dpi']!r} is not a number; "
+                                  "reconstruct the session again") from None
+        return cls(**arrays, dpi=dpi, report=report, folder=folder)
 
     def write(self, folder, attributes=None, durable: bool = True) -> list[str]:
         """Write every map present into ``folder`` (which must exist) as :data:`MAP_FILES` says,

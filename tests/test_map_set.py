@@ -147,3 +147,9 @@ def test_unreadable_report(folder, text, message):
     with pytest.raises(MapSetError, match=message):
         read_report(folder)
     assert read_map(folder, "albedo").shape == (H, W, 3)    # one map is read without the report
+
+
+def test_report_dpi_must_be_a_number(folder):
+    (folder / REPORT_FILE).write_text(json.dumps({"size_px": [W, H], "dpi": "high"}))
+    with pytest.raises(MapSetError, match="dpi 'high' is not a number"):
+        MapSet.read(folder)
