@@ -5,7 +5,6 @@ scan renders each pass with :func:`glossscan_core.reflectance.render`, adds shot
 noise, quantises like a scanner and writes a session folder (format v1) plus the true maps.
 """
 import io
-import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -14,8 +13,10 @@ import numpy as np
 import tifffile
 
 from .geometry import direction_from_angles, normals_from_gradients
-from .imageio import atomic_write_bytes, atomic_write_text, write_exr
+from .imageio import atomic_write_bytes, write_exr
+from .maps import MAP_FILES
 from .reflectance import render
+from .session import session_document, write_session
 from .scanner import (
     GEOMETRIES,
     LID_ALBEDO,
@@ -117,14 +118,13 @@ def quantise(v, bit_depth, read_noise, shot_noise, rng):
 
 
 def write_truth(maps, folder):
-    """True maps as float EXR: albedo, normal, height (mm), roughness σ (rad), specular k."""
+    """True maps as float32 EXR under the map set's names (glossscan_core.maps.MAP_FILES), so that
+    MapSet.read reads them: albedo, normal, height (mm), roughness σ (rad), specular k; ZIP, no
+    attributes (unlike a reconstructed map set)."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    write_exr(folder / "albedo.exr", maps.albedo)
-    write_exr(folder / "normal.exr", maps.normal)
-    write_exr(folder / "height.exr", maps.height)
-    write_exr(folder / "roughness.exr", maps.sigma)
-    write_exr(folder / "specular.exr", maps.k)
+    for key in ("albedo", "normal", "height", "sigma", "k"):
+        write_exr(folder / MAP_FILES[key].file, getattr(maps, key))
 
 
 def write_synthetic_session(maps, folder, geometry="three-light", bit_depth=16, exposure=0.5, seed=0,
@@ -150,10 +150,9 @@ def write_synthetic_session(maps, folder, geometry="three-light", bit_depth=16, 
                                  "intensity": exposure}})
     if truth:
         write_truth(maps, folder / "truth")
-    document = {"format": "glossscan-session", "version": 1, "dpi": maps.dpi,
-                "device": {"backend": "forward-model simulator", "geometry": geometry, "bit_depth": bit_depth},
-                "passes": passes, "metadata": {"seed": seed, **({"truth": "truth/"} if truth else {})}}
-    atomic_write_text(folder / "session.json", json.dumps(document, indent=2) + "\n")
+    write_session(folder, session_document(
+        maps.dpi, device={"backend": "forward-model simulator", "geometry": geometry, "bit_depth": bit_depth},
+        passes=passes, metadata={"seed": seed, **({"truth": "truth/"} if truth else {})}))
     return folder
 
 
@@ -285,12 +284,11 @@ def write_rotated_session(maps, folder, placements=None, lamp=(45.0, -90.0), bit
                    "light": {"direction": [round(float(c), 9) for c in reflector], "name": label, "intensity": exposure}})
     if truth:
         write_truth(maps, folder / "truth")
-    document = {"format": "glossscan-session", "version": 1, "dpi": maps.dpi,
-                "device": {"backend": "forward-model simulator", "geometry": ROTATE_AND_RESCAN, "bit_depth": bit_depth},
-                "passes": passes,
-                "metadata": {"seed": seed, "placements": {str(r): a.as_dict() for r, a in placements.items()},
-                             **({"truth": "truth/"} if truth else {})}}
-    atomic_write_text(folder / "session.json", json.dumps(document, indent=2) + "\n")
+    write_session(folder, session_document(
+        maps.dpi, device={"backend": "forward-model simulator", "geometry": ROTATE_AND_RESCAN, "bit_depth": bit_depth},
+        passes=passes,
+        metadata={"seed": seed, "placements": {str(r): a.as_dict() for r, a in placements.items()},
+                  **({"truth": "truth/"} if truth else {})}))
     return folder
 
 
@@ -387,13 +385,11 @@ def write_chart_session(folder, chart="BabelColor Average", dpi=30.0, lamps=CHAR
                        "light": {"direction": [round(float(c), 9) for c in direction], "name": f"lamp 45° ({lamp})",
                                  "intensity": exposure},
                        "band": {"name": lamp, "sensor": sensor, "lamp": lamp}})
-    document = {"format": "glossscan-session", "version": 1, "dpi": dpi,
-                "device": {"backend": "forward-model simulator", "kind": "colour chart", "sensor": sensor},
-                "passes": passes,
-                "metadata": {"seed": seed, "chart": {"reference": chart if isinstance(chart, str) else "custom",
-                                                     "corners_px": np.round(corners, 3).tolist(),
-                                                     "lamps": list(lamps)}}}
-    atomic_write_text(folder / "session.json", json.dumps(document, indent=2) + "\n")
+    write_session(folder, session_document(
+        dpi, device={"backend": "forward-model simulator", "kind": "colour chart", "sensor": sensor},
+        passes=passes,
+        metadata={"seed": seed, "chart": {"reference": chart if isinstance(chart, str) else "custom",
+                                          "corners_px": np.round(corners, 3).tolist(), "lamps": list(lamps)}}))
     return folder
 
 
