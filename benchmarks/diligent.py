@@ -6,12 +6,15 @@ each divided by its light's RGB intensity; saturated samples are invalid. The "8
 decode the PNGs at 8 bits (value >> 8, as cv2/PIL do by default), which is how the widely
 quoted plain least-squares figures (ball 4.61°, bear 9.14° measured here) arise.
 
-    python benchmarks/diligent.py --root DILIGENT_DIR     (or GLOSSSCAN_DILIGENT=DILIGENT_DIR)
+    python benchmarks/diligent.py --root DILIGENT_DIR [--json PATH]     (or GLOSSSCAN_DILIGENT=DILIGENT_DIR)
+
+``--json PATH`` also writes every row as JSON (what ``tools/docs_figures.py`` renders into the docs).
 
 DILIGENT_DIR holds the objects' folders (``ballPNG``, ``bearPNG``) as the DiLiGenT release lays
 them out; the data is not part of the repository.
 """
 import argparse
+import json
 import os
 import sys
 import time
@@ -63,6 +66,8 @@ def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--root", type=Path, default=data_root(),
                         help=f"the DiLiGenT folder (holding ballPNG/, bearPNG/); default ${DATA_VARIABLE}")
+    parser.add_argument("--json", type=Path, metavar="PATH",
+                        help="also write the rows as JSON to PATH (atomically)")
     args = parser.parse_args()
     if args.root is None:
         parser.error(f"say where the DiLiGenT data is: --root DIR or {DATA_VARIABLE}=DIR")
@@ -72,6 +77,7 @@ def main():
                      "the folder that holds the DiLiGenT objects")
     print("| object | method | decode | mean ° | median ° | p95 ° | seconds | reference |")
     print("|---|---|---|---:|---:|---:|---:|---|")
+    rows = []
     for name in OBJECTS:
         raw, lights, intensities, truth = load(args.root / f"{name}PNG")
         for method, solve in (("least squares", least_squares), ("robust", robust)):
@@ -85,6 +91,21 @@ def main():
                        f"target ≤ {TARGET_ROBUST[name]}°" if method == "robust" and bits == 16 else "")
                 print(f"| {name} | {method} | {bits}-bit | {err.mean():.2f} | {np.median(err):.2f} | "
                       f"{np.percentile(err, 95):.2f} | {seconds:.2f} | {ref} |", flush=True)
+                rows.append({"object": name, "method": method, "bits": bits, "mean_deg": float(err.mean()),
+                             "median_deg": float(np.median(err)), "p95_deg": float(np.percentile(err, 95)),
+                             "seconds": round(seconds, 3), "reference": ref, "pixels": int(truth.shape[0]),
+                             "lights": int(lights.shape[0]), "unsolved": int(np.count_nonzero(result.unsolved))})
+    if args.json is not None:
+        write_json(args.json, {"benchmark": "diligent", "objects": list(OBJECTS), "rows": rows,
+                               "reference_least_squares_8bit": REFERENCE, "target_robust_16bit": TARGET_ROBUST,
+                               "command": ["python", "benchmarks/diligent.py", *sys.argv[1:]]})
+
+
+def write_json(path, data):
+    """``data`` as indented JSON in ``path``, written to a temporary file and renamed into place."""
+    from glossscan_core.imageio import atomic_write_text
+    path.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(path, json.dumps(data, indent=1) + "\n")
 
 
 if __name__ == "__main__":

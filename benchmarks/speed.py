@@ -6,7 +6,9 @@ reconstruct runs in a fresh process whose peak resident memory is read from the 
 Runs it twice, without joint refinement (the stages before joint refinement) and with it (the default), and
 prints for each a table of seconds and Mpx/s per stage, the wall time and the peak memory.
 
-    python benchmarks/speed.py [--width 4960 --height 7016] [--cache out/bench-a4]
+    python benchmarks/speed.py [--width 4960 --height 7016] [--cache out/bench-a4] [--json PATH]
+
+``--json PATH`` also writes both runs as JSON (what ``tools/docs_figures.py`` renders into the docs).
 """
 import argparse
 import json
@@ -35,14 +37,19 @@ def main():
     parser.add_argument("--height", type=int, default=7016)
     parser.add_argument("--dpi", type=float, default=600.0)
     parser.add_argument("--cache", default=str(ROOT / "out" / "bench-a4"))
+    parser.add_argument("--json", type=Path, metavar="PATH", help="also write both runs as JSON to PATH (atomically)")
     args = parser.parse_args()
     session = Path(args.cache) / f"session-{args.width}x{args.height}"
     if not (session / "session.json").exists():
         print(f"simulating {args.width}×{args.height} px session into {session} …", flush=True)
         print(f"  simulated in {simulate(session, args.width, args.height, args.dpi):.1f} s", flush=True)
     mpx = args.width * args.height / 1e6
+    runs = []
     for joint in (False, True):
         report, wall, peak_gb = run(session, args.cache, joint)
+        runs.append({"joint_refinement": joint, "timings_s": report["timings_s"], "wall_s": round(wall, 3),
+                     "peak_rss_gb": round(peak_gb, 3), "passes": len(report["clipped_pixels"]),
+                     "method": report["method"]})
         title = ("the stages before joint refinement: albedo, normals, gloss fit, height, EXR writing (--no-joint-refinement)"
                  if not joint else "the default, with joint refinement")
         print(f"\nreconstruct of {args.width}×{args.height} px ({mpx:.1f} Mpx), "
@@ -55,13 +62,20 @@ def main():
         print(f"| **total (in process)** | **{total:.2f}** | {mpx / total:.1f} |")
         print(f"| **wall incl. start-up** | **{wall:.2f}** | |")
         print(f"\npeak resident memory: {peak_gb:.2f} GB")
+    if args.json is not None:
+        from glossscan_core.imageio import atomic_write_text
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(args.json, json.dumps({
+            "benchmark": "speed", "size_px": [args.width, args.height], "dpi": args.dpi, "megapixels": mpx,
+            "cpu_count": os.cpu_count(), "threads": os.environ.get("GLOSSSCAN_THREADS"), "runs": runs,
+            "command": ["python", "benchmarks/speed.py", *sys.argv[1:]]}, indent=1) + "\n")
 
 
 def run(session, cache, joint):
     """reconstruct in a fresh process: (report, wall seconds, peak resident GB of that process)."""
     with tempfile.TemporaryDirectory(dir=cache) as tmp:
         out = Path(tmp) / "maps"
-        code = ("import resource; from glossscan_core.pipeline import reconstruct; "
+        code = ("import resource; from glossscan_core.reconstruct import reconstruct; "
                 f"reconstruct({str(session)!r}, {str(out)!r}, joint_refinement={joint}); "
                 "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)")
         t = time.perf_counter()
