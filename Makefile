@@ -4,7 +4,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: setup system-deps run test bench-diligent bench-speed simulate validate extension fit-principled clean
+.PHONY: setup system-deps run test bench-diligent bench-speed simulate validate extension fit-principled docs-figures clean
 
 setup: system-deps $(STAMP)
 
@@ -56,6 +56,14 @@ extension: setup
 # re-fit the σ, k → Principled BSDF constants of glossscan_core/microfacet.py in Cycles
 fit-principled: setup
 	$(BIN)/python render_scripts/fit_principled_mapping.py
+
+# The measured figures of README.md and docs/: run the measuring scripts, copy their results files
+# into docs/results/, then regenerate every marked block from them (tools/docs_figures.py).
+# ONLY=demo,suite,study,diligent,speed runs some of them (the suite renders for tens of minutes);
+# diligent is skipped unless GLOSSSCAN_DILIGENT is set. `tools/docs_figures.py --check` compares.
+docs-figures: setup
+	$(BIN)/python tools/docs_figures.py measure $(if $(ONLY),--only $(ONLY))
+	$(BIN)/python tools/docs_figures.py render
 
 clean:
 	rm -rf $(VENV) out
