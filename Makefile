@@ -8,7 +8,7 @@ STAMP  := $(VENV)/.installed
 
 setup: system-deps $(STAMP)
 
-# Debian packages (issue 6): SANE's scanimage/libsane (+ headers for python-sane), libusb for
+# Debian packages: SANE's scanimage/libsane (+ headers for python-sane), libusb for
 # pyusb, QEMU, a static busybox and udev for the lamp controller's VM test (tests/qemu/). Idempotent
 # and quiet: apt runs only when one is missing.
 SYSTEM_PKGS := sane-utils libsane1 libsane-dev libusb-1.0-0 python3-dev gcc qemu-system-x86 busybox-static udev
@@ -41,15 +41,15 @@ bench-diligent: setup
 bench-speed: setup
 	$(BIN)/python benchmarks/speed.py
 
-# The paper's §5 simulation study (issue 3): out/simulation/report.md and its figures.
+# The paper's §5 simulation study: out/simulation/report.md and its figures.
 simulate: setup
 	$(BIN)/glossscan simulate --out out/simulation --seed 0 --force
 
-# Cycles validation suite (issue 5): six sheets × four scanner geometries, report in out/validate/
+# Cycles validation suite: six sheets × four scanner geometries, report in out/validate/
 validate: setup
 	$(BIN)/python render_scripts/validate.py --out out/validate
 
-# Blender extension (issue 4): per-platform zips with bundled wheels in dist/, validated
+# Blender extension: per-platform zips with bundled wheels in dist/, validated
 extension: setup
 	$(BIN)/python tools/build_extension.py --out dist
 
