@@ -1,5 +1,6 @@
 """Scene properties (``scene.glossscan``): the session, the reconstruction and the relight rig."""
 import bpy
+from glossscan_core.scanner import CYCLES, FORWARD_MODEL, SHEETS
 
 from . import backends
 
@@ -10,9 +11,9 @@ METHOD_ITEMS = [("auto", "Auto", "The core chooses from the passes (the report s
 GEOMETRY_ITEMS = [("three-light", "Three Lights", "Three lamps around the sheet and the 0−δ° reflector"),
                   ("two-lamp", "Two Lamps", "Lamps at +45° and −45° and the reflector (paper Fig. 1)"),
                   ("one-lamp", "One Lamp", "The scanner's lamp and the reflector")]
-SHEET_ITEMS = [("print", "Print", "Two materials (ink on paper) over bumps"),
-               ("bumps", "Bumps", "Random Gaussian bumps"), ("bump", "Bump", "One Gaussian bump"),
-               ("flat", "Flat", "A plane")]
+#: the sheets of the catalogue that both simulated scanners build (Cycles, and the forward model it falls back to).
+SHEET_ITEMS = [(s.name, s.name.title(), s.description[:1].upper() + s.description[1:]) for s in SHEETS
+               if CYCLES in s.generators and FORWARD_MODEL in s.generators]
 
 
 def _move_sun(self, context):

@@ -200,8 +200,7 @@ def summarise_report(report):
 
 def build_parser():
     from .normals import METHODS
-    from .scanner import GEOMETRIES
-    from .synthetic import SHEET_KINDS
+    from .scanner import FORWARD_MODEL_SHEETS, GEOMETRIES
     parser = argparse.ArgumentParser(prog="glossscan", description="Flat-bed gloss scanning: passes in, maps out.")
     sub = parser.add_subparsers(dest="command", required=True)
 
@@ -223,7 +222,7 @@ def build_parser():
 
     p = sub.add_parser("synth", help="write a simulated scan of a synthetic sheet (forward model)")
     p.add_argument("--out", required=True)
-    p.add_argument("--kind", default="bumps", choices=SHEET_KINDS)
+    p.add_argument("--kind", default="bumps", choices=FORWARD_MODEL_SHEETS)
     p.add_argument("--geometry", default="three-light", choices=list(GEOMETRIES))
     p.add_argument("--size", type=int, default=256)
     p.add_argument("--dpi", type=float, default=300.0)
@@ -285,7 +284,7 @@ def build_parser():
 
     p = sub.add_parser("demo", help="the main job on the built-in default sheet: simulate, reconstruct, relight")
     p.add_argument("--out", default="out/demo")
-    p.add_argument("--kind", default="print", choices=SHEET_KINDS)
+    p.add_argument("--kind", default="print", choices=FORWARD_MODEL_SHEETS)
     p.add_argument("--size", type=int, default=256)
     p.add_argument("--dpi", type=float, default=300.0)
     p.add_argument("--seed", type=int, default=0)

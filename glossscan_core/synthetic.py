@@ -17,8 +17,11 @@ from .geometry import direction_from_angles, normals_from_gradients
 from .imageio import atomic_write_bytes, atomic_write_text, write_exr
 from .reflectance import render
 from .scanner import (
+    CHART_LID_REFLECTANCE,
+    FORWARD_MODEL_LID_ALBEDO,
+    FORWARD_MODEL_SHEETS,
     GEOMETRIES,
-    LID_ALBEDO,
+    GONIO_ANGLES_DEG,
     ROTATE_AND_RESCAN,
     ROTATIONS,
     geometry_lights,
@@ -55,17 +58,15 @@ def normals_from_height(height, dpi):
     return normals_from_gradients(dz_dcol, -dz_drow)
 
 
-SHEET_KINDS = ("flat", "bump", "bumps", "print")
-
-
 def synthetic_sheet(kind="bumps", size=(256, 256), dpi=300.0, sigma=0.1, k=0.2, seed=0):
-    """A synthetic sheet of ``kind`` ∈ SHEET_KINDS with uniform or two-region albedo and gloss.
+    """The forward model's sheet ``kind`` ∈ ``scanner.FORWARD_MODEL_SHEETS``: true maps, σ (rad) and k given.
 
-    flat: a plane; bump: one Gaussian bump; bumps: several random bumps; print: bumps under a
-    two-material print (a matte-ish dark ink on a glossier paper, regions of different σ, k).
+    flat: a plane; bump: one Gaussian bump; bumps: seven random bumps; print: the bumps under a
+    checkerboard of dark blue ink (σ·0.6, k·0.5) on the paper (σ, k). Albedo (0.72, 0.62, 0.45)
+    elsewhere; height in mm, 25.4/dpi mm a pixel.
     """
-    if kind not in SHEET_KINDS:
-        raise ValueError(f"unknown sheet kind {kind!r}; choose one of {', '.join(SHEET_KINDS)}")
+    if kind not in FORWARD_MODEL_SHEETS:
+        raise ValueError(f"unknown sheet kind {kind!r}; choose one of {', '.join(FORWARD_MODEL_SHEETS)}")
     h, w = size
     rng = np.random.default_rng(seed)
     extent = min(h, w) * 25.4 / dpi           # mm
@@ -167,7 +168,7 @@ def _write_scan(path, image, file_format):
         atomic_write_bytes(path, imagecodecs.png_encode(image, level=3))
 
 
-def on_platen(maps, margin_px, lid_albedo=LID_ALBEDO, edge_blur_px=0.7):
+def on_platen(maps, margin_px, lid_albedo=FORWARD_MODEL_LID_ALBEDO, edge_blur_px=0.7):
     """The sheet ``maps`` with a margin of ``margin_px`` of matte, flat platen lid around it.
 
     The sheet's edge is blurred by a Gaussian of ``edge_blur_px`` (a scanner's optics and sensor
@@ -299,8 +300,7 @@ def write_rotated_session(maps, folder, placements=None, lamp=(45.0, -90.0), bit
 #: a halogen (CIE A) lamp and an RGB LED lamp; with an RGB sensor, 3 passes give 9 bands.
 CHART_LAMPS = ("LED-B3", "A", "3-LED-1 (457/540/605)")
 CHART_SENSOR = "Nikon 5100 (NPL)"
-#: Spectrally flat reflectances of the white scanner lid and of the chart's black card.
-CHART_LID_REFLECTANCE = 0.85
+#: Spectrally flat reflectance of the chart's black card (the white lid's: scanner.CHART_LID_REFLECTANCE).
 CHART_CARD_REFLECTANCE = 0.04
 
 
@@ -414,7 +414,7 @@ def gaussian_sheet(size=(96, 96), dpi=300.0, variance_mm2=2.0, amplitude_mm=0.5,
                      np.full(size, sigma, np.float32), np.full(size, k, np.float32), float(dpi))
 
 
-def gonio_lights(angles_deg=tuple(range(-40, 41, 5))):
+def gonio_lights(angles_deg=GONIO_ANGLES_DEG):
     """Lights in the y–z plane at ``angles_deg`` from the viewer (the paper's §6 series, −40…40° in 5° steps)."""
     a = np.radians(np.asarray(angles_deg, dtype=float))
     return np.stack([np.zeros_like(a), np.sin(a), np.cos(a)], axis=-1)

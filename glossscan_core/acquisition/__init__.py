@@ -2,7 +2,7 @@
 
 Backends (:class:`Backend`: devices, capabilities, scan → 16-bit image + dpi + metadata):
 
-- ``simulated`` (default): the core forward renderer, or the add-on's Cycles simulator;
+- ``simulated`` (default): a synthetic sheet of the forward model, or of any renderer passed in;
 - ``sane``: any SANE scanner, through python-sane's ``arr_scan()`` or the ``scanimage`` program;
 - ``folder``: scans made with any software, imported one file per pass (:mod:`.folder`).
 

@@ -176,8 +176,7 @@ def cmd_scan_import(args):
 
 def add_scan_parser(sub) -> None:
     """Add ``scan`` (with run, resume, status, devices, import) to the glossscan subparsers."""
-    from ..scanner import GEOMETRIES
-    from ..synthetic import SHEET_KINDS
+    from ..scanner import FORWARD_MODEL_SHEETS, GEOMETRIES
     from . import BACKENDS
     scan = sub.add_parser("scan", help="acquire a session: scanner, lamp controller, folder import, simulator")
     ssub = scan.add_subparsers(dest="scan_command", required=True)
@@ -185,7 +184,7 @@ def add_scan_parser(sub) -> None:
     def backend_options(p):
         p.add_argument("--backend", default="simulated", choices=BACKENDS)
         p.add_argument("--device", default="", help="device name (e.g. a SANE name from `glossscan scan devices`)")
-        p.add_argument("--kind", default="print", choices=SHEET_KINDS, help="simulated sheet")
+        p.add_argument("--kind", default="print", choices=FORWARD_MODEL_SHEETS, help="simulated sheet")
         p.add_argument("--size", type=int, default=128, help="simulated sheet size, pixels")
         p.add_argument("--seed", type=int, default=0, help="simulated sheet and noise seed")
         p.add_argument("--seconds-per-pass", type=float, default=0.0, help="simulated scan duration, seconds")

@@ -1,9 +1,8 @@
 """The simulated scanner, the default backend: a synthetic sheet rendered under each plan light.
 
-Outside Blender the renderer is the core's forward model (:func:`glossscan_core.synthetic.simulate_scan`:
+The renderer is the core's forward model (:func:`glossscan_core.synthetic.simulate_scan`:
 Lambert + the simplified Torrance–Sparrow lobe of paper §3.3, read and shot noise, 8/16-bit
-quantisation). Inside Blender the add-on passes its Cycles simulator
-(``blender_addon.simulator.render_session``) as ``renderer``: any callable
+quantisation) unless a ``renderer`` is passed: any callable
 
     renderer(target, light, size_px, dpi) -> (H, W, 3) float32
 
@@ -38,7 +37,8 @@ import numpy as np
 from ..errors import ScanPlanError
 from ..reflectance import render
 from ..registration import Affine, rotate_direction
-from ..synthetic import SHEET_KINDS, SheetMaps, on_platen, place, quantise, simulate_scan, synthetic_sheet
+from ..scanner import FORWARD_MODEL_SHEETS
+from ..synthetic import SheetMaps, on_platen, place, quantise, simulate_scan, synthetic_sheet
 from .base import Backend, Capabilities, DeviceInfo, Light, ScanProgress, ScanResult, ScanSettings, check_cancel
 
 __all__ = ["SimulatedBackend", "Renderer"]
@@ -50,8 +50,9 @@ _BAND_ROWS = 32  # rows rendered between progress reports and cancel checks
 class SimulatedBackend(Backend):
     """A virtual flat-bed scanner that renders a synthetic sheet.
 
-    kind, size_px, seed, sigma, k : the synthetic sheet (:func:`synthetic_sheet`); size_px is
-        (height, width) in pixels when the scan settings give no area.
+    kind, size_px, seed, sigma, k : the forward model's sheet (:func:`synthetic_sheet`, a kind of
+        ``scanner.FORWARD_MODEL_SHEETS``); size_px is (height, width) in pixels when the scan
+        settings give no area.
     exposure : scale of a pass (its light intensity in the session), < 1 leaves highlight headroom.
     seconds_per_pass : wall time a pass takes, spread over its bands (a real scan takes time;
         the kill -9 test relies on it).
@@ -67,8 +68,8 @@ class SimulatedBackend(Backend):
                  k: float = 0.2, exposure: float = 0.5, seconds_per_pass: float = 0.0,
                  renderer: Renderer | None = None, margin_px: int = 0, placement_px: float = 0.0,
                  scale_error: float = 0.0, angle_deg: float = 0.0):
-        if kind not in SHEET_KINDS:
-            raise ScanPlanError(f"unknown sheet kind {kind!r}; choose one of {', '.join(SHEET_KINDS)}")
+        if kind not in FORWARD_MODEL_SHEETS:
+            raise ScanPlanError(f"unknown sheet kind {kind!r}; choose one of {', '.join(FORWARD_MODEL_SHEETS)}")
         self.kind, self.size_px, self.seed = kind, (int(size_px[0]), int(size_px[1])), int(seed)
         self.sigma, self.k, self.exposure = float(sigma), float(k), float(exposure)
         self.seconds_per_pass, self.renderer = float(seconds_per_pass), renderer
