@@ -1,13 +1,15 @@
 """Acquisition backends behind the Scan operator: one function, :func:`scan`, dispatches.
 
-SIMULATED (default): the Cycles simulated scanner (``blender_addon.simulator.render_session``)
-when that module is present, otherwise the core's forward model
+SIMULATED (default): the Cycles scanner (``render_scripts/cycles_scanner.py``, ``render_session``)
+when this build has it, otherwise the core's forward model
 (:func:`glossscan_core.synthetic.write_synthetic_session`). FORWARD_MODEL: always the latter.
+Either way the sheet is a kind that both generators build (``glossscan_core.scanner.SHEETS``).
 SANE: a real scanner through ``glossscan_core.acquisition`` (SANE backend, scan plan of the
 chosen geometry, the journaled session runner); external lamps through the USB lamp controller
 when the preferences name one, else switched by hand when the interface can ask.
 """
 import importlib.util
+import sys
 from pathlib import Path
 
 BACKEND_ITEMS = [
@@ -23,11 +25,25 @@ class BackendError(Exception):
     """The chosen backend cannot scan (the message says what to do)."""
 
 
+#: the Cycles scanner's module: in the extension zip beside these modules (tools/build_extension.py
+#: stages it), in a checkout in render_scripts/ beside the add-on's folder.
+CYCLES_SCANNER = "cycles_scanner"
+
+
 def cycles_simulator():
-    """The Cycles simulator module, or None when it is not part of this build."""
-    if importlib.util.find_spec(f"{__package__}.simulator") is None:
+    """The Cycles scanner module, or None when it is not part of this build."""
+    if importlib.util.find_spec(f"{__package__}.{CYCLES_SCANNER}") is not None:
+        return importlib.import_module(f"{__package__}.{CYCLES_SCANNER}")
+    if CYCLES_SCANNER in sys.modules:                   # imported by a render script or a test
+        return sys.modules[CYCLES_SCANNER]
+    path = Path(__file__).resolve().parents[1] / "render_scripts" / f"{CYCLES_SCANNER}.py"
+    if not path.is_file():
         return None
-    return importlib.import_module(f"{__package__}.simulator")
+    spec = importlib.util.spec_from_file_location(CYCLES_SCANNER, path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[CYCLES_SCANNER] = module
+    spec.loader.exec_module(module)
+    return module
 
 
 def resolve(backend):

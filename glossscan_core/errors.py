@@ -101,3 +101,7 @@ class TwoLampError(GlossScanError):
 
 class AlbedoVariesError(GlossScanError):
     """The albedo varies from pixel to pixel: the two-lamp problem is ill-posed with the albedo given."""
+
+
+class SimulatorError(GlossScanError):
+    """A simulated scan cannot be made as asked (unknown sheet kind, geometry, variant or option)."""

@@ -1,4 +1,5 @@
-"""From the simplified Torrance–Sparrow lobe (σ, k) to Blender's Principled BSDF, and back.
+"""From the simplified Torrance–Sparrow lobe (σ, k) to Blender's Principled BSDF, and back; and to
+the Glossy BSDF (Beckmann) that the Cycles scanner's ``glossy`` sheets are made of.
 
 The core reports gloss as the paper's lobe (§3.3, eq. 1; docs/conventions.md)::
 
@@ -87,3 +88,17 @@ def base_color_from_albedo(albedo, specular_ior_level):
     if np.ndim(t) == albedo.ndim - 1:
         t = t[..., None]
     return np.clip(albedo / t, 0.0, 1.0).astype(np.float32)
+
+
+def glossy_from_torrance_sparrow(sigma, k):
+    """(roughness r, colour c) of a Cycles Glossy BSDF (Beckmann) whose lobe is k·exp(−α²/2σ²)/cos θ.
+
+    Cycles' Beckmann lobe under a sun of strength π, seen along +z, is
+    c·G·exp(−tan²α/a²)/(4a²·cos⁴α·cos θ) with a = r²; for small α (tan α ≈ α, cos α ≈ 1,
+    G ≈ 1) that is eq. (1) with σ = a/√2 and k = c/(4a²) = c/(8σ²). At large α it departs from
+    eq. (1), which is why the Cycles scanner measures its truth goniometrically
+    (``cycles_sheets.gonio_result``) rather than taking it from here. float64 arrays.
+    """
+    sigma = np.asarray(sigma, dtype=np.float64)
+    a = np.sqrt(2.0) * sigma
+    return np.sqrt(a), 8.0 * sigma**2 * np.asarray(k, dtype=np.float64)

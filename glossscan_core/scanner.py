@@ -7,6 +7,7 @@ keeps the platen glass's own specular reflection out of the sensor.
 """
 from dataclasses import dataclass
 
+from .errors import SimulatorError
 from .geometry import direction_from_angles
 
 #: Scanner geometries of the paper's Figure 1, as (role, elevation°, azimuth°, name).
@@ -36,6 +37,24 @@ def geometry_lights(name):
 #: reflector pass unturned.
 ROTATE_AND_RESCAN = "rotate-and-rescan"
 ROTATIONS = (0, 90, 180, 270)
+#: every geometry a simulated scan can be made with: Figure 1's three and rotate-and-rescan.
+ALL_GEOMETRIES = (*GEOMETRIES, ROTATE_AND_RESCAN)
+
+
+def scanner_passes(geometry):
+    """[(role, direction (3,) in the scanner frame, name, rotation°)] of ``geometry`` ∈ ALL_GEOMETRIES.
+
+    Figure 1's geometries are :data:`GEOMETRIES` unturned; rotate-and-rescan is the 45° lamp
+    (−y side) with the sheet turned by each of ROTATIONS, then the reflector unturned.
+    """
+    if geometry == ROTATE_AND_RESCAN:
+        lamp = direction_from_angles(45.0, -90.0)
+        out = [("diffuse", lamp, f"lamp 45°, sheet turned {r}°", r) for r in ROTATIONS]
+        out.append(("specular", direction_from_angles(90.0 - REFLECTOR_DELTA_DEG, -90.0), "reflector 0−δ°", 0))
+        return out
+    if geometry not in GEOMETRIES:
+        raise SimulatorError(f"unknown scanner geometry {geometry!r}; choose one of {', '.join(ALL_GEOMETRIES)}")
+    return [(role, direction_from_angles(e, a), name, 0) for role, e, a, name in GEOMETRIES[geometry]]
 
 
 # --------------------------------------------------------------------------- goniometric truth

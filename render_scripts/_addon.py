@@ -1,9 +1,10 @@
 """What the render scripts share: the add-on's modules (repo root on sys.path) and their arguments.
 
-``addon_module("simulator")`` is ``import blender_addon.simulator``. While the package's
+``addon_module("material")`` is ``import blender_addon.material``. While the package's
 ``__init__`` cannot be imported (it registers the add-on's other modules; with bpy present
 importing it is meant to be harmless), the module file is loaded on its own by path instead,
 with a note on stderr, so the render scripts never depend on the add-on's registration code.
+The Cycles scanner is no part of the add-on: scripts import ``cycles_scanner`` from this folder.
 """
 import importlib
 import importlib.util

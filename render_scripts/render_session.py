@@ -12,18 +12,19 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path[:0] = [str(ROOT), str(ROOT / "render_scripts")]
 
-from _addon import addon_module, script_argv  # noqa: E402
+import cycles_scanner as sim  # noqa: E402
+from _addon import script_argv  # noqa: E402
 
 from glossscan_core.errors import GlossScanError  # noqa: E402
+from glossscan_core.scanner import ALL_GEOMETRIES, CYCLES_SHEETS  # noqa: E402
 
 
 def main(argv=None):
-    sim = addon_module("simulator")
     argv = script_argv() if argv is None else argv
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--out", required=True, help="session folder to write (must not exist or be empty)")
-    p.add_argument("--sheet", default="print", choices=sim.SHEET_KINDS)
-    p.add_argument("--geometry", default="three-light", choices=sim.ALL_GEOMETRIES)
+    p.add_argument("--sheet", default="print", choices=CYCLES_SHEETS)
+    p.add_argument("--geometry", default="three-light", choices=ALL_GEOMETRIES)
     p.add_argument("--size", type=int, default=256, help="pixels (square sheet)")
     p.add_argument("--dpi", type=float, default=300.0)
     p.add_argument("--samples", type=int, default=16, help="Cycles samples per pixel")

@@ -4,10 +4,10 @@ Run as ``python render_scripts/validate.py [--out out/validate] [--size 256] [--
 (bpy module) or ``blender -b -P render_scripts/validate.py -- [ARGS]``; ``make validate`` runs
 the whole suite.
 
-For every case (a sheet of ``blender_addon.simulator.SHEET_KINDS``) and scanner geometry
-(paper Figure 1 and rotate-and-rescan) the sheet is rendered by Cycles
-(``blender_addon.simulator.render_session``), reconstructed with every normal method that
-``glossscan_core.pipeline`` offers (one that raises is "not available"), and compared with the
+For every case (a sheet of ``glossscan_core.scanner.CYCLES_SHEETS``, by default its
+VALIDATION_SHEETS) and scanner geometry (paper Figure 1 and rotate-and-rescan) the sheet is
+rendered by Cycles (``cycles_scanner.render_session``), reconstructed with every normal method of
+``glossscan_core.normals.METHODS`` (one that raises is "not available"), and compared with the
 true maps: normal error mean/p95/max (°), albedo ΔE2000 (colour-science), σ and k relative error
 (median over the pixels), height RMSE (mm, after removing the free constant). The map set of the
 method ``auto`` picks is then built into a Blender material by ``blender_addon.material.build_sheet``
@@ -36,13 +36,12 @@ from glossscan_core.geometry import angular_error_deg, direction_from_angles  # 
 from glossscan_core.imageio import atomic_write_bytes, atomic_write_text, read_exr, write_png16  # noqa: E402
 from glossscan_core.relight import load_maps, to_display  # noqa: E402
 
+from glossscan_core.cycles_sheets import make_sheet, on_platen  # noqa: E402
+from glossscan_core.scanner import ALL_GEOMETRIES, CYCLES_SHEETS, ROTATE_AND_RESCAN, VALIDATION_SHEETS  # noqa: E402
+
 sys.path.insert(0, str(ROOT / "render_scripts"))
+import cycles_scanner  # noqa: E402
 from _addon import addon_module, script_argv  # noqa: E402
-
-simulator = addon_module("simulator")
-
-CASES = ("bumps", "emboss", "crumple", "print", "gold", "fibre")
-GEOMETRIES = ("one-lamp", "two-lamp", "three-light", "rotate-and-rescan")
 #: novel lightings of the relight comparison: (elevation°, azimuth°), none of them a scanner light.
 NOVEL_LIGHTS = ((60.0, 30.0), (45.0, 135.0), (35.0, -45.0))
 #: the suite's targets at 256 px.
@@ -149,8 +148,8 @@ def relight_sets(case_spec, variant, builds, lights, samples, seed=0):
     pitch_m = 25.4e-3 / case_spec.dpi
     levels = int(math.ceil(math.log2(max(h, w))))
     true_images, built = [], {}
-    with simulator.temporary_scene(samples, seed) as sc:
-        sheet = simulator.add_sheet(sc, case_spec, variant, pitch_m)
+    with cycles_scanner.temporary_scene(samples, seed) as sc:
+        sheet = cycles_scanner.add_sheet(sc, case_spec, variant, pitch_m)
         sc.frame(w, h, pitch_m)
         for elev, az in lights:
             sc.sun(direction_from_angles(elev, az))
@@ -321,15 +320,14 @@ def run_case(case, geometry, work, size, samples, bit_depth, seed, variant, goni
     """Rows of the table for one case and geometry (one per method), relighting the auto choice."""
     from glossscan_core.reconstruct import reconstruct
     # only rotate-and-rescan needs the sheet's edges (registration); elsewhere the sheet fills the frame
-    spec = simulator.on_platen(simulator.make_sheet(case, size, 300.0, seed),
-                               margin if geometry == "rotate-and-rescan" else 0)
+    spec = on_platen(make_sheet(case, size, 300.0, seed), margin if geometry == ROTATE_AND_RESCAN else 0)
     session = work / case / geometry / "session"
     if session.exists():
         shutil.rmtree(session)
     t0 = time.perf_counter()
-    simulator.render_session(session, spec, geometry, size=size, dpi=300, samples=samples, bit_depth=bit_depth,
-                             seed=seed, variant=variant, gonio=gonio, rescan_shift_px=shift if geometry ==
-                             "rotate-and-rescan" else 0.0)
+    cycles_scanner.render_session(session, spec, geometry, size=size, dpi=300, samples=samples, bit_depth=bit_depth,
+                                  seed=seed, variant=variant, gonio=gonio,
+                                  rescan_shift_px=shift if geometry == ROTATE_AND_RESCAN else 0.0)
     for g in json.loads((session / "truth" / "gonio.json").read_text()):
         gonio[g["material"]] = g
     t_render = time.perf_counter() - t0
@@ -477,9 +475,9 @@ def parse_args(argv):
     p.add_argument("--size", type=int, default=256, help="sheet size, pixels")
     p.add_argument("--samples", type=int, default=16, help="Cycles samples per pixel")
     p.add_argument("--bit-depth", type=int, default=16, choices=(8, 16))
-    p.add_argument("--variant", default="glossy", choices=simulator.MATERIAL_VARIANTS)
-    p.add_argument("--cases", default=",".join(CASES), help="comma-separated sheet kinds")
-    p.add_argument("--geometries", default=",".join(GEOMETRIES), help="comma-separated scanner geometries")
+    p.add_argument("--variant", default="glossy", choices=cycles_scanner.MATERIAL_VARIANTS)
+    p.add_argument("--cases", default=",".join(VALIDATION_SHEETS), help="comma-separated sheet kinds")
+    p.add_argument("--geometries", default=",".join(ALL_GEOMETRIES), help="comma-separated scanner geometries")
     p.add_argument("--no-relight", action="store_true", help="skip the Cycles relight comparison")
     p.add_argument("--no-reference", action="store_true",
                    help="relight only the reconstruction, not also the true maps through the same builder")
@@ -496,11 +494,11 @@ def parse_args(argv):
     args.cases = [c for c in args.cases.split(",") if c]
     args.geometries = [g for g in args.geometries.split(",") if g]
     for c in args.cases:
-        if c not in simulator.SHEET_KINDS:
-            p.error(f"unknown case {c!r}; choose from {', '.join(simulator.SHEET_KINDS)}")
+        if c not in CYCLES_SHEETS:
+            p.error(f"unknown case {c!r}; choose from {', '.join(CYCLES_SHEETS)}")
     for g in args.geometries:
-        if g not in simulator.ALL_GEOMETRIES:
-            p.error(f"unknown geometry {g!r}; choose from {', '.join(simulator.ALL_GEOMETRIES)}")
+        if g not in ALL_GEOMETRIES:
+            p.error(f"unknown geometry {g!r}; choose from {', '.join(ALL_GEOMETRIES)}")
     return args
 
 

@@ -344,6 +344,7 @@ def test_zip_validates_installs_enables_and_imports_bundled_wheels(blender):
 def test_scan_reconstruct_build_plane_of_true_size(blender):
     e2e = blender["e2e"]
     assert e2e["scan"] == ["FINISHED"] and e2e["reconstruct"] == ["FINISHED"] and e2e["build"] == ["FINISHED"]
+    assert e2e["scanned_by"].endswith("(Cycles simulated scanner)"), e2e["scanned_by"]   # the zip carries it
     expected = SIZE / DPI * 25.4
     assert e2e["dimensions_mm"][0] == pytest.approx(expected, abs=0.1)
     assert e2e["dimensions_mm"][1] == pytest.approx(expected, abs=0.1)

@@ -13,14 +13,14 @@ import bpy  # noqa: E402,F401  (make setup installs it: a missing bpy is a failu
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "render_scripts"))
-from _addon import addon_module  # noqa: E402
+import cycles_scanner as sim  # noqa: E402
 
+from glossscan_core.cycles_sheets import GlossMaterial, make_sheet  # noqa: E402
 from glossscan_core.imageio import read_image  # noqa: E402
 from glossscan_core.reflectance import render  # noqa: E402
+from glossscan_core.registration import rotate_direction  # noqa: E402
 from glossscan_core.session import load_session  # noqa: E402
 from glossscan_core.synthetic import normals_from_height  # noqa: E402
-
-sim = addon_module("simulator")
 
 
 def _counts():
@@ -31,7 +31,7 @@ def _counts():
 def test_cycles_lambert_matches_the_forward_model_and_leaves_nothing_behind():
     """Without interreflections a matte sheet in Cycles reads ρ·max(0, n·s) (docs/conventions.md) in the
     sheet frame: this pins the orientation, the sun's strength and the black world."""
-    spec = sim.make_sheet("bumps", 64, 300.0, seed=1)
+    spec = make_sheet("bumps", 64, 300.0, seed=1)
     spec.materials[0].k = 0.0
     before = _counts()
     light = np.array([0.6123724, 0.3535534, 0.7071068])
@@ -52,12 +52,12 @@ def test_goniometric_truth_of_the_glossy_beckmann_lobe():
     """The paper's ground truth (§6): −40°…40° in 5° steps, eq. (5). For narrow lobes the closed-form
     Beckmann mapping holds (measured σ 0.0805 for 0.08, 0.1222 for 0.12; k within 0.2 %)."""
     for sigma, k in ((0.08, 0.3), (0.12, 0.25)):
-        g = sim.goniometric_fit(sim.GlossMaterial("m", sigma, k), (0.5, 0.4, 0.3))
+        g = sim.goniometric_fit(GlossMaterial("m", sigma, k), (0.5, 0.4, 0.3))
         assert g["sigma"] == pytest.approx(sigma, rel=0.03)
         assert g["k"] == pytest.approx(k, rel=0.03)
         assert g["albedo_effective"] == pytest.approx([0.5, 0.4, 0.3], abs=2e-3)
     # a broad lobe departs from the closed form (tan α vs α, G): measured σ 0.357 for 0.30
-    g = sim.goniometric_fit(sim.GlossMaterial("broad", 0.30, 0.05))
+    g = sim.goniometric_fit(GlossMaterial("broad", 0.30, 0.05))
     assert 0.32 < g["sigma"] < 0.40
     # and beyond the fitted range falls below eq. (1): measured 0.965 at the scanner lamps' 45°, 0.930
     # at 50°. For a near-matte paper only ≈ 25 % of k shows beside the albedo (see validate.py's
@@ -97,7 +97,7 @@ def test_round_trip_print_three_light(tmp_path):
 
     if (ROOT / "blender_addon" / "material.py").exists():
         before = _counts()
-        spec = sim.make_sheet("print", 128, 300.0, seed=0)
+        spec = make_sheet("print", 128, 300.0, seed=0)
         truth, rec = validate.relight_pair(spec, "glossy", maps, validate.NOVEL_LIGHTS, samples=8)
         assert _counts() == before
         for a, b in zip(truth, rec):
@@ -113,7 +113,7 @@ def test_true_maps_displaced_cast_the_true_sheets_shadows(tmp_path):
     validate = _validate()
     session = sim.render_session(tmp_path / "s", "crumple", "three-light", size=128, samples=8, seed=0)
     truth_maps = validate.truth_map_set(session, tmp_path / "truth_maps")
-    spec = sim.make_sheet("crumple", 128, 300.0, seed=0)
+    spec = make_sheet("crumple", 128, 300.0, seed=0)
     before = _counts()
     truth, built = validate.relight_sets(spec, "glossy", [("plane", truth_maps, False), ("displaced", truth_maps, True)],
                                          validate.NOVEL_LIGHTS, samples=8)
@@ -130,7 +130,7 @@ def test_true_maps_displaced_cast_the_true_sheets_shadows(tmp_path):
 def test_rotate_and_rescan_passes_are_turned_like_the_sheet(tmp_path):
     """Each file shows the sheet turned by rotation_deg; turned back it is the sheet lit by the
     lamp in the sheet frame (R_z(−rot)·s), which the forward model reproduces."""
-    spec = sim.make_sheet("bumps", 64, 300.0, seed=2)
+    spec = make_sheet("bumps", 64, 300.0, seed=2)
     spec.materials[0].k = 0.0
     session = sim.render_session(tmp_path / "s", spec, "rotate-and-rescan", samples=8, bit_depth=16, seed=0,
                                  bounces=0, read_noise=0.0, shot_noise=0.0)
@@ -141,7 +141,7 @@ def test_rotate_and_rescan_passes_are_turned_like_the_sheet(tmp_path):
         rot = p.get("rotation_deg", 0)
         raw = read_image(session / p["file"])
         values = np.rot90(raw.array.astype(np.float64), -rot // 90) / raw.max_code / p["light"]["intensity"]
-        expected = render(spec.albedo, normal, sim.sheet_direction(p["light"]["direction"], rot))
+        expected = render(spec.albedo, normal, rotate_direction(p["light"]["direction"], -rot))
         # measured: mean |difference| 2e-4 (cast shadows aside)
         assert np.median(np.abs(values - expected)) < 2e-3, rot
 
@@ -168,7 +168,7 @@ def test_linear_lamp_moved_like_a_carriage_is_calibrated_by_its_white(tmp_path):
     """A finite linear lamp (300 mm long, 20 mm away) rendered in bands, with a white reference
     scanned the same way: the calibrated lamp passes read ρ·max(0, n·s) like a directional light."""
     from glossscan_core.session import open_pass
-    spec = sim.make_sheet("bumps", 64, 300.0, seed=3)
+    spec = make_sheet("bumps", 64, 300.0, seed=3)
     spec.materials[0].k = 0.0
     session = sim.render_session(tmp_path / "s", spec, "three-light", samples=16, bounces=0, lamp="linear",
                                  band_rows=8, read_noise=0.0, shot_noise=0.0)

@@ -5,6 +5,8 @@ import numpy as np
 import pytest
 
 from glossscan_core import registration as reg
+from glossscan_core.cycles_sheets import make_sheet
+from glossscan_core.cycles_sheets import on_platen as on_platen_cycles
 from glossscan_core.errors import RegistrationError
 from glossscan_core.geometry import angular_error_deg, direction_from_angles
 from glossscan_core.imageio import read_exr
@@ -119,14 +121,12 @@ def test_sheet_interior_on_the_lid_and_none_when_the_sheet_fills_the_scan(platen
 
 
 def _cycles():
-    import importlib
     import sys
     from pathlib import Path
     import bpy  # noqa: F401  (make setup installs it: a missing bpy is a failure, not a skip)
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "render_scripts"))
-    from _addon import addon_module
-    importlib.import_module("glossscan_core")
-    return addon_module("simulator")
+    import cycles_scanner
+    return cycles_scanner
 
 
 def _corner_errors(session_dir, registrations):
@@ -160,7 +160,7 @@ def _turned_views(session_dir):
 def cycles_print_on_lid(tmp_path_factory):
     """Cycles: a print (two materials) on the dark lid, turned four times, each turn put back up to 1.5 px off."""
     sim = _cycles()
-    spec = sim.on_platen(sim.make_sheet("print", 128, 300.0, 0), 12)
+    spec = on_platen_cycles(make_sheet("print", 128, 300.0, 0), 12)
     return sim.render_session(tmp_path_factory.mktemp("cycles") / "s", spec, "rotate-and-rescan", size=128,
                               samples=16, bit_depth=16, seed=0, rescan_shift_px=1.5)
 
@@ -189,7 +189,7 @@ def test_cycles_crumple_unreliable_registration_is_not_applied(tmp_path):
     """Cycles crumple: inside and outside the sheet only shading and shadows move, the fits are
     rejected, and reconstruct turns the passes back without warping them by a fit that followed shading."""
     sim = _cycles()
-    spec = sim.on_platen(sim.make_sheet("crumple", 128, 300.0, 0), 12)
+    spec = on_platen_cycles(make_sheet("crumple", 128, 300.0, 0), 12)
     session_dir = sim.render_session(tmp_path / "s", spec, "rotate-and-rescan", size=128, samples=8, bit_depth=16,
                                      seed=0, rescan_shift_px=0.4)
     report = reconstruct(session_dir, tmp_path / "maps", method="psn", joint_refinement=False)

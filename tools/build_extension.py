@@ -7,8 +7,10 @@
    3.11`` the unmodified wheels of what the core needs inside Blender (its dependencies from
    pyproject.toml, pinned by requirements.txt as constraints) plus pyusb and libusb-package,
    cached under ``--wheels`` — never numpy, which Blender ships;
-3. stages ``blender_addon/*.py``, the top-level ``blender_manifest.toml`` (with the ``wheels``
-   list and the chosen ``platforms`` written in) and ``wheels/`` into ``build/staging/<platforms>/``;
+3. stages ``blender_addon/*.py``, the Cycles scanner ``render_scripts/cycles_scanner.py`` (the
+   Scan panel's simulated scanner; never registered), the top-level ``blender_manifest.toml``
+   (with the ``wheels`` list and the chosen ``platforms`` written in) and ``wheels/`` into
+   ``build/staging/<platforms>/``;
 4. runs Blender's own extension tool from the bpy wheel: ``blender_ext.py build
    --split-platforms`` and ``blender_ext.py validate`` on every zip.
 
@@ -40,6 +42,8 @@ PLATFORM_TAGS = {
 EXTRA_REQUIREMENTS = ["pyusb", "libusb-package"]
 #: never bundled: Blender ships its own numpy.
 EXCLUDED = ("numpy",)
+#: modules outside blender_addon/ that the extension carries beside the add-on's own.
+EXTRA_MODULES = (ROOT / "render_scripts" / "cycles_scanner.py",)
 
 
 class BuildError(Exception):
@@ -105,7 +109,7 @@ def stage(platforms, wheels, staging):
     """Assemble the extension's source folder: add-on code, manifest with wheels, wheels/."""
     shutil.rmtree(staging, ignore_errors=True)
     (staging / "wheels").mkdir(parents=True)
-    for src in sorted((ROOT / "blender_addon").glob("*.py")):
+    for src in [*sorted((ROOT / "blender_addon").glob("*.py")), *EXTRA_MODULES]:
         shutil.copy2(src, staging / src.name)
     names = []
     for wheel in wheels:
