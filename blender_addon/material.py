@@ -12,29 +12,26 @@ Node graph (rebuilt from scratch on every call)::
     specular    (Non-Color) ───────────────────────────────► Specular IOR Level
     height      (Non-Color) ──► Displacement (mm → m) ──────────────────────────► Displacement (optional)
 
-The images are derived from the map set by :mod:`glossscan_core.microfacet` (σ, k → roughness,
-Specular IOR Level; albedo → Base Color that undoes the specular layer's dimming) and the
-normal is encoded 0.5·n + 0.5 (docs/conventions.md), written as float EXR into ``MAPS/principled/`` so
-that Blender's own glTF exporter finds plain image → socket links.
+The images, their files in ``MAPS/principled/`` and the plane's size come from
+:mod:`glossscan_core.principled` (σ, k → roughness, Specular IOR Level; albedo → Base Color that
+undoes the specular layer's dimming; normal encoded 0.5·n + 0.5), float EXR, so that Blender's
+own glTF exporter finds plain image → socket links.
 """
-import json
 import math
+from contextlib import contextmanager
 from pathlib import Path
 
 import bpy
-import numpy as np
 
-#: folder (inside the map set) that receives the derived Principled images.
-DERIVED_DIR = "principled"
 #: custom property on the object and material: the map folder they were built from.
 PROP_MAPS = "glossscan_maps"
-#: per texture: (derived file, colour space, Principled input or None).
+#: per texture (a key of ``glossscan_core.principled.DERIVED_FILES``): (colour space, Principled input or None).
 TEXTURES = {
-    "base_color": ("base_color.exr", "Linear Rec.709", "Base Color"),
-    "normal": ("normal_map.exr", "Non-Color", None),
-    "roughness": ("roughness.exr", "Non-Color", "Roughness"),
-    "specular": ("specular_ior_level.exr", "Non-Color", "Specular IOR Level"),
-    "height": ("height_mm.exr", "Non-Color", None),
+    "base_color": ("Linear Rec.709", "Base Color"),
+    "normal": ("Non-Color", None),
+    "roughness": ("Non-Color", "Roughness"),
+    "specular": ("Non-Color", "Specular IOR Level"),
+    "height": ("Non-Color", None),
 }
 
 
@@ -42,63 +39,19 @@ class SheetError(Exception):
     """A map folder cannot be made into a sheet (the message says why and what to do)."""
 
 
+@contextmanager
 def _core():
+    """glossscan_core.principled, its errors raised as SheetError."""
     try:
-        from glossscan_core import errors, imageio, microfacet, relight
+        from glossscan_core import principled
+        from glossscan_core.errors import GlossScanError
     except ImportError as exc:  # pragma: no cover - only without the bundled wheels
         raise SheetError(f"glossscan_core is not importable ({exc}); install the GlossScan extension "
                          "zip for this platform, which bundles it") from exc
-    return errors, imageio, microfacet, relight
-
-
-def read_report(maps_dir):
-    """(report dict, width px, height px, dpi) of a ``glossscan reconstruct`` output folder."""
-    path = Path(maps_dir) / "report.json"
-    if not path.is_file():
-        raise SheetError(f"{path} not found: choose a folder written by 'glossscan reconstruct'")
     try:
-        report = json.loads(path.read_text(encoding="utf-8"))
-        width, height = (int(v) for v in report["size_px"])
-        dpi = float(report["dpi"])
-    except (ValueError, KeyError, TypeError) as exc:
-        raise SheetError(f"{path}: no valid size_px and dpi ({exc}); reconstruct the session again") from exc
-    if width <= 0 or height <= 0 or not dpi > 0:
-        raise SheetError(f"{path}: size_px {report['size_px']} and dpi {dpi} must be positive")
-    return report, width, height, dpi
-
-
-def sheet_size_m(width_px, height_px, dpi):
-    """Physical size (width, height) in metres: pixels / dpi · 25.4 mm (docs/conventions.md)."""
-    return width_px / dpi * 0.0254, height_px / dpi * 0.0254
-
-
-def derive_images(maps_dir):
-    """Write the Principled images of a map set into ``maps_dir/principled``; returns their paths."""
-    errors, imageio, microfacet, relight = _core()
-    maps_dir = Path(maps_dir)
-    try:
-        albedo, normal, sigma, k = relight.load_maps(maps_dir)
-        height = imageio.read_exr(maps_dir / "height.exr")[0][..., 0] if (maps_dir / "height.exr").exists() else None
-    except errors.GlossScanError as exc:
-        raise SheetError(f"{exc}; reconstruct the session again") from exc
-    albedo = albedo[..., :3] if albedo.shape[-1] >= 3 else np.repeat(albedo[..., :1], 3, -1)
-    if sigma is None:
-        roughness = np.ones(albedo.shape[:2], np.float32)
-        level = np.zeros(albedo.shape[:2], np.float32)
-    else:
-        roughness, level = microfacet.principled_from_torrance_sparrow(sigma, k)
-    out = maps_dir / DERIVED_DIR
-    out.mkdir(exist_ok=True)
-    grey = lambda x: np.repeat(np.asarray(x, np.float32)[..., None], 3, -1)  # noqa: E731
-    arrays = {"base_color": microfacet.base_color_from_albedo(albedo, level),
-              "normal": 0.5 * normal + 0.5, "roughness": grey(roughness), "specular": grey(level)}
-    if height is not None:
-        arrays["height"] = grey(height)
-    paths = {}
-    for key, array in arrays.items():
-        paths[key] = out / TEXTURES[key][0]
-        imageio.write_exr(paths[key], array, attributes={"glossscan:derived_from": str(maps_dir)})
-    return paths
+        yield principled
+    except GlossScanError as exc:
+        raise SheetError(str(exc)) from exc
 
 
 def _plane_mesh(name, width, height):
@@ -143,7 +96,7 @@ def _build_nodes(material, images, displacement):
         tex.extension = "EXTEND"    # a sheet does not tile: REPEAT blends the far edge into the border texels
         tex.location = (-500, y)
         y -= 280
-        socket = TEXTURES[key][2]
+        socket = TEXTURES[key][1]
         if socket:
             links.new(tex.outputs["Color"], bsdf.inputs[socket])
         elif key == "normal":
@@ -192,10 +145,11 @@ def build_sheet(maps_dir, *, scene=None, name=None, pack_images=False, displacem
     """
     maps_dir = Path(maps_dir).resolve()
     scene = scene or bpy.context.scene
-    report, width_px, height_px, dpi = read_report(maps_dir)
+    with _core() as principled:
+        width_px, height_px, dpi = principled.map_set_size(maps_dir)
+        width_m, height_m = principled.sheet_size_m(width_px, height_px, dpi)
+        paths = principled.write_principled_images(maps_dir)
     name = name or f"GlossScan {maps_dir.name}"
-    paths = derive_images(maps_dir)
-    width_m, height_m = sheet_size_m(width_px, height_px, dpi)
 
     obj = bpy.data.objects.get(name)
     if obj is not None and obj.type != "MESH":
@@ -213,7 +167,7 @@ def build_sheet(maps_dir, *, scene=None, name=None, pack_images=False, displacem
         scene.collection.objects.link(obj)
 
     material = bpy.data.materials.get(name) or bpy.data.materials.new(name)
-    images = {key: _load_image(f"{name} {key}", path, TEXTURES[key][1], pack_images)
+    images = {key: _load_image(f"{name} {key}", path, TEXTURES[key][0], pack_images)
               for key, path in paths.items()}
     _build_nodes(material, images, displacement)
     mesh.materials.clear()
@@ -239,36 +193,19 @@ def rebake_base_color(obj, illuminant="", adaptation=None):
     ``illuminant``: "" for the albedo as reconstructed (light white), else a name that
     ``glossscan illuminants`` lists (A, D50, D65, FL11, LED-B3, …) or the path of a CSV spectral
     power distribution; ``adaptation`` a chromatic adaptation transform (e.g. "CAT02") or None.
-    The albedo under the illuminant comes from
-    :func:`glossscan_core.colorimetry.relight.albedo_under_illuminant` (the spectral map when the folder has
-    one, else the characterised RGB albedo), goes through the same Base Color correction as
-    :func:`derive_images`, and replaces the image of the material's ``base_color`` node.
+    The image comes from :func:`glossscan_core.principled.base_color_under` (the spectral map
+    when the folder has one, else the characterised RGB albedo, through the same Base Color
+    correction as the built material) and replaces the image of the material's ``base_color`` node.
     """
-    from glossscan_core import errors, imageio, microfacet
     maps_dir = Path(obj.get(PROP_MAPS, ""))
     material = obj.active_material
     node = material.node_tree.nodes.get("base_color") if material and material.node_tree else None
     if not maps_dir.is_dir() or node is None:
         raise SheetError(f"{obj.name} is not a GlossScan sheet with a base colour node: build the material again")
-    path = maps_dir / DERIVED_DIR / TEXTURES["base_color"][0]
-    light = (1.0, 1.0, 1.0)
-    if illuminant:
-        from glossscan_core.colorimetry.relight import albedo_under_illuminant
-        try:
-            albedo, light_rgb = albedo_under_illuminant(maps_dir, illuminant, adaptation or None)
-            level = imageio.read_exr(maps_dir / DERIVED_DIR / TEXTURES["specular"][0])[0][..., 0]
-        except errors.GlossScanError as exc:
-            raise SheetError(str(exc)) from exc
-        light = tuple(float(v) for v in light_rgb)
-        safe = "".join(c if c.isalnum() or c in "-_." else "_" for c in Path(illuminant).stem)
-        path = path.with_name(f"base_color_{safe}{'_' + adaptation if adaptation else ''}.exr")
-        imageio.write_exr(path, microfacet.base_color_from_albedo(albedo, level),
-                          attributes={"glossscan:illuminant": str(illuminant),
-                                      "glossscan:adaptation": str(adaptation or "none")})
-    elif not path.is_file():
-        derive_images(maps_dir)
+    with _core() as principled:
+        path, light = principled.base_color_under(maps_dir, illuminant, adaptation)
     packed = node.image is not None and node.image.packed_file is not None
     node.image = _load_image(node.image.name if node.image else f"{obj.name} base_color", path,
-                             TEXTURES["base_color"][1], packed)
+                             TEXTURES["base_color"][0], packed)
     obj["glossscan_illuminant"] = illuminant
     return light

@@ -105,3 +105,7 @@ class AlbedoVariesError(GlossScanError):
 
 class SimulatorError(GlossScanError):
     """A simulated scan cannot be made as asked (unknown sheet kind, geometry, variant or option)."""
+
+
+class MapSetError(GlossScanError):
+    """A map set (a ``glossscan reconstruct`` output folder) lacks its report or maps, or they are malformed."""
