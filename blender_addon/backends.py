@@ -30,7 +30,7 @@ class BackendError(Exception):
 CYCLES_SCANNER = "cycles_scanner"
 
 
-def cycles_simulator():
+def cycles_scanner():
     """The Cycles scanner module, or None when it is not part of this build."""
     if importlib.util.find_spec(f"{__package__}.{CYCLES_SCANNER}") is not None:
         return importlib.import_module(f"{__package__}.{CYCLES_SCANNER}")
@@ -48,7 +48,7 @@ def cycles_simulator():
 
 def resolve(backend):
     """The backend that actually runs: SIMULATED without the Cycles simulator is FORWARD_MODEL."""
-    if backend == "SIMULATED" and cycles_simulator() is None:
+    if backend == "SIMULATED" and cycles_scanner() is None:
         return "FORWARD_MODEL"
     return backend
 
@@ -87,8 +87,8 @@ def scan(backend, out_dir, *, sheet="print", geometry="three-light", size=128, d
         raise BackendError(f"{out_dir} exists and is not empty: choose a new session folder")
     backend = resolve(backend)
     if backend == "SIMULATED":
-        cycles_simulator().render_session(out_dir, sheet=sheet, geometry=geometry, size=size, dpi=dpi,
-                                          samples=samples, bit_depth=bit_depth, seed=seed)
+        cycles_scanner().render_session(out_dir, sheet=sheet, geometry=geometry, size=size, dpi=dpi,
+                                        samples=samples, bit_depth=bit_depth, seed=seed)
         return out_dir, "Cycles simulated scanner"
     if backend == "FORWARD_MODEL":
         from glossscan_core.synthetic import synthetic_sheet, write_synthetic_session

@@ -8,6 +8,7 @@ albedo ρ the value ρ·cos θ (docs/conventions.md, Blender facts): renders are
 import math
 
 import bpy
+from glossscan_core.geometry import direction_from_angles
 from mathutils import Vector
 
 SUN = "GlossScan Sun"
@@ -15,12 +16,6 @@ CAMERA = "GlossScan Camera"
 WORLD = "GlossScan World"
 #: sun strength that makes renders read in the pixel units of docs/conventions.md.
 CALIBRATED_SUN = math.pi
-
-
-def direction(elevation_deg, azimuth_deg):
-    """Unit vector toward a light (azimuth from +X toward +Y), as glossscan_core.geometry."""
-    e, a = math.radians(elevation_deg), math.radians(azimuth_deg)
-    return Vector((math.cos(e) * math.cos(a), math.cos(e) * math.sin(a), math.sin(e)))
 
 
 def _object(scene, name, data):
@@ -40,7 +35,8 @@ def set_sun(scene, elevation_deg, azimuth_deg, strength=CALIBRATED_SUN, angle_de
     sun = _object(scene, SUN, data)
     sun.rotation_mode = "QUATERNION"
     # a sun light shines along its local −Z: turn local +Z toward the light
-    sun.rotation_quaternion = Vector((0.0, 0.0, 1.0)).rotation_difference(direction(elevation_deg, azimuth_deg))
+    toward = Vector(direction_from_angles(elevation_deg, azimuth_deg))
+    sun.rotation_quaternion = Vector((0.0, 0.0, 1.0)).rotation_difference(toward)
     sun.location = (0.0, 0.0, 1.0)
     return sun
 
@@ -84,17 +80,3 @@ def setup_relight(scene, obj, elevation_deg=45.0, azimuth_deg=-90.0, sun_strengt
     set_environment(scene, environment)
     set_camera(scene, obj, pixels_long_edge)
     return set_sun(scene, elevation_deg, azimuth_deg, sun_strength)
-
-
-def remove_rig():
-    """Delete the rig's sun, camera and world (their data too)."""
-    for name, coll in ((SUN, bpy.data.lights), (CAMERA, bpy.data.cameras)):
-        obj = bpy.data.objects.get(name)
-        if obj is not None:
-            bpy.data.objects.remove(obj)
-        data = coll.get(name)
-        if data is not None and data.users == 0:
-            coll.remove(data)
-    world = bpy.data.worlds.get(WORLD)
-    if world is not None and world.users == 0:
-        bpy.data.worlds.remove(world)

@@ -54,7 +54,7 @@ def scanner_passes(geometry):
         return out
     if geometry not in GEOMETRIES:
         raise SimulatorError(f"unknown scanner geometry {geometry!r}; choose one of {', '.join(ALL_GEOMETRIES)}")
-    return [(role, direction_from_angles(e, a), name, 0) for role, e, a, name in GEOMETRIES[geometry]]
+    return [(role, direction, name, 0) for role, direction, name in geometry_lights(geometry)]
 
 
 # --------------------------------------------------------------------------- goniometric truth

@@ -80,7 +80,7 @@ def test_round_trip_print_three_light(tmp_path):
     validate = _validate()
     errors = validate.compare_maps(maps, session / "truth")
     # measured: normal mean 0.36°, p95 0.83°; albedo ΔE2000 mean 0.40; height RMSE 0.0010 mm (with the
-    # matte paper's lobe kept out of its albedo; before: 0.84°, 1.78°, 1.00, 0.030 mm)
+    # matte paper's lobe kept out of its albedo; left in, 0.84°, 1.78°, 1.00, 0.030 mm)
     assert errors["normal_mean"] < 0.8
     assert errors["normal_p95"] < 1.6
     assert errors["albedo_de_mean"] < 0.8
@@ -90,20 +90,19 @@ def test_round_trip_print_three_light(tmp_path):
     assert ink["sigma_est_median"] == pytest.approx(ink["sigma_true"], rel=0.08)
     assert ink["k_est_median"] == pytest.approx(ink["k_true"], rel=0.08)
     paper = [m for m in errors["materials"] if m["sigma_true"] > 0.3][0]
-    # measured: matte paper σ 0.382 vs 0.3575 (7.0 %), k 0.0531 vs 0.0502 (5.8 %); before, with a
-    # sheet-wide noise floor above the paper's whole residual, it came out matte-like: k 0.013 (−74 %)
+    # measured: matte paper σ 0.382 vs 0.3575 (7.0 %), k 0.0531 vs 0.0502 (5.8 %); a sheet-wide noise
+    # floor above the paper's whole residual makes it come out matte-like: k 0.013 (−74 %)
     assert paper["sigma_est_median"] == pytest.approx(paper["sigma_true"], rel=0.15)
     assert paper["k_est_median"] == pytest.approx(paper["k_true"], rel=0.15)
 
-    if (ROOT / "blender_addon" / "material.py").exists():
-        before = _counts()
-        spec = make_sheet("print", 128, 300.0, seed=0)
-        truth, rec = validate.relight_pair(spec, "glossy", maps, validate.NOVEL_LIGHTS, samples=8)
-        assert _counts() == before
-        for a, b in zip(truth, rec):
-            # measured: PSNR 35.0–38.8 dB, ΔE2000 mean 0.86 at worst (before: 33.7–35 dB, 0.97)
-            assert validate.psnr(b, a) > 33.0
-            assert validate.delta_e2000(b, a).mean() < 1.3
+    before = _counts()
+    spec = make_sheet("print", 128, 300.0, seed=0)
+    truth, rec = validate.relight_pair(spec, "glossy", maps, validate.NOVEL_LIGHTS, samples=8)
+    assert _counts() == before
+    for a, b in zip(truth, rec):
+        # measured: PSNR 35.0–38.8 dB, ΔE2000 mean 0.86 at worst
+        assert validate.psnr(b, a) > 33.0
+        assert validate.delta_e2000(b, a).mean() < 1.3
 
 
 def test_true_maps_displaced_cast_the_true_sheets_shadows(tmp_path):
