@@ -9,7 +9,7 @@ STAMP  := $(VENV)/.installed
 setup: system-deps $(STAMP)
 
 # Debian packages: SANE's scanimage/libsane (+ headers for python-sane), libusb for
-# pyusb, QEMU, a static busybox and udev for the lamp controller's VM test (tests/qemu/). Idempotent
+# pyusb, QEMU, a static busybox and udev for the lamp controller's VM test (tests/acquisition/qemu/). Idempotent
 # and quiet: apt runs only when one is missing.
 SYSTEM_PKGS := sane-utils libsane1 libsane-dev libusb-1.0-0 python3-dev gcc qemu-system-x86 busybox-static udev
 system-deps:

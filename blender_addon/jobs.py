@@ -9,7 +9,7 @@ synchronously in ``bpy.app.background`` where timers never fire (docs/convention
 import threading
 import traceback
 
-#: progress messages of glossscan_core.pipeline (their first word) and the fraction done after each.
+#: progress messages of glossscan_core.reconstruct (their first word) and the fraction done after each.
 STAGES = {"method": 0.05, "normals": 0.4, "joint": 0.75, "wrote": 1.0}
 
 

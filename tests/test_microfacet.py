@@ -2,7 +2,6 @@
 import json
 import subprocess
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -10,8 +9,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from glossscan_core import microfacet as mf
+from support import ROOT
 
-ROOT = Path(__file__).resolve().parents[1]
 
 
 @settings(max_examples=200, deadline=None)

@@ -2,7 +2,6 @@
 import json
 import subprocess
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -20,8 +19,8 @@ from glossscan_core.principled import (
     write_principled_images,
 )
 from glossscan_core.synthetic import synthetic_sheet, write_truth
+from support import ROOT
 
-ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_the_core_modules_of_the_blender_side_import_without_bpy():

@@ -121,10 +121,7 @@ def test_sheet_interior_on_the_lid_and_none_when_the_sheet_fills_the_scan(platen
 
 
 def _cycles():
-    import sys
-    from pathlib import Path
     import bpy  # noqa: F401  (make setup installs it: a missing bpy is a failure, not a skip)
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "render_scripts"))
     import cycles_scanner
     return cycles_scanner
 

@@ -62,7 +62,7 @@ def wiener_estimator(responses, training=None, noise=5e-4) -> WienerEstimator:
 
     ``noise`` trades bias for noise: on the simulated 9-band chart (16-bit, per-pixel band noise
     ≈ 0.003) σ = 5e-4 gives patch ΔE00 max 1.5 (D65) with a per-pixel reflectance noise of 0.029;
-    σ = 2e-3 gives max 2.8 (the black patch) with 0.014 (measured, tests/test_spectral.py setup)."""
+    σ = 2e-3 gives max 2.8 (the black patch) with 0.014 (measured, tests/colorimetry/test_spectral.py setup)."""
     R = np.asarray(responses, dtype=np.float64)
     T = reflectance_set("training")[1] if training is None else np.asarray(training, dtype=np.float64)
     if T.shape[1] != R.shape[1]:

@@ -60,7 +60,7 @@ from .photometric_stereo import grey
 #:   μ = (1, 1, 3, 3):   bump 4.24°/18.2°,  bumps 5.97°/30.8°   (without S)
 #:   μ = (1, 1, 10, 10): bump 5.10°/19.0°,  bumps 5.98°/33.8°   (without S)
 #: (Zheng–Chellappa's own Jacobi Z-step, μ = (1, 1, 1, ·): bump 5.79°/25.0°, bumps 9.22°/57.0°.)
-#: The flat sheet: 0.91°/4.94° (S ≡ 0). tests/test_sfs.py runs these cases, tolerances ≈ 20 % above.
+#: The flat sheet: 0.91°/4.94° (S ≡ 0). tests/normals/test_sfs.py runs these cases, tolerances ≈ 20 % above.
 DEFAULT_MU = (1.0, 1.0, 1.0, 10.0)
 #: Iteration cap per pyramid level, and the mean |δp|+|δq| below which a level stops early.
 DEFAULT_ITERATIONS = 400

@@ -14,7 +14,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]   # also run as a script, without conftest
 SITE = Path(sys.prefix) / "lib" / f"python{sys.version_info.major}.{sys.version_info.minor}" / "site-packages"
 #: what Blender's own Python ships besides the standard library (and bpy itself).
 BLENDER_SHIPS = ("bpy", "numpy", "numpy.libs", "requests", "urllib3", "idna", "certifi",

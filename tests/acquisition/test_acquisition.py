@@ -24,8 +24,8 @@ from glossscan_core.imageio import read_exr, read_image
 from glossscan_core.reflectance import render
 from glossscan_core.session import load_session, open_pass
 from glossscan_core.synthetic import synthetic_sheet
+from support import ROOT
 
-ROOT = Path(__file__).resolve().parents[1]
 SIZE = 64
 
 

@@ -8,15 +8,15 @@ from glossscan_core.normals.photometric_stereo import least_squares
 from glossscan_core.reconstruct import reconstruct
 from glossscan_core.gloss.refine import lobe_visible, refine_pixels
 from glossscan_core.scanner import geometry_lights
-from glossscan_core.synthetic import simulate_scan, synthetic_sheet, write_synthetic_session
+from glossscan_core.synthetic import synthetic_sheet, write_synthetic_session
+from support import calibrated_passes
 
 
 def test_refinement_recovers_normals_from_noise_free_model_data():
     """Three 45° lamps plus the reflector, σ 0.15: photometric stereo is biased by the highlights."""
     sheet = synthetic_sheet("bumps", (64, 64), 300, sigma=0.15, k=0.3, seed=5)
     lights = np.array([d for _, d, _ in geometry_lights("three-light")])
-    images = np.stack([i.astype(np.float32) / 65535 / 0.5
-                       for i in simulate_scan(sheet, lights, 16, read_noise=0.0, shot_noise=0.0)])
+    images = calibrated_passes(sheet, lights, 16, read_noise=0.0, shot_noise=0.0)
     ps = least_squares(images[:3], lights[:3])
     before = angular_error_deg(ps.normal, sheet.normal)
     assert before.mean() > 2.0                      # measured 4.4°: the bias to remove
@@ -77,8 +77,7 @@ def _two_lamp_model_data():
     from glossscan_core.normals.two_lamp import lamp_plane
     sheet = gaussian_sheet((48, 48), 300, 1.0, 0.4, centres=((0.3, 0.3), (0.7, 0.4), (0.45, 0.75)), sigma=0.25, k=0.4)
     lights = np.array([d for _, d, _ in geometry_lights("two-lamp")])
-    x = np.stack([i.astype(np.float32) / 65535 / 0.5
-                  for i in simulate_scan(sheet, lights, 16, read_noise=0.0, shot_noise=0.0)])
+    x = calibrated_passes(sheet, lights, 16, read_noise=0.0, shot_noise=0.0)
     basis, _ = lamp_plane(lights[:2])
     planar = (lights @ basis, np.stack([half_vector(s) @ basis for s in lights]), np.array([0.0, 0.0, 1.0]) @ basis)
     u_true = (sheet.normal @ basis).reshape(-1, 2).astype(np.float64)
@@ -112,7 +111,7 @@ def test_region_gloss_is_not_steered_by_outlier_pixels(factor, monkeypatch):
         monkeypatch.setattr(refine, "SEARCH_OUTLIER_FACTOR", factor)
     sheet = synthetic_sheet("bumps", (48, 48), 300, sigma=0.35, k=0.05, seed=2)
     lights = np.array([d for _, d, _ in geometry_lights("three-light")])
-    images = np.stack([i.astype(np.float32) / 65535 / 0.5 for i in simulate_scan(sheet, lights, 16, seed=2)])
+    images = calibrated_passes(sheet, lights, 16, seed=2)
     images = images.reshape(len(lights), -1, 3)
     rng = np.random.default_rng(2)
     bad = rng.choice(images.shape[1], images.shape[1] // 50, replace=False)

@@ -6,11 +6,12 @@ GLOSSSCAN_REQUIRE_DATA=1, as CI sets, a missing data set fails them instead.
 """
 import os
 import sys
-from pathlib import Path
 
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+from support import ROOT
+
+sys.path.append(str(ROOT / "benchmarks"))   # appended: its colour.py must not shadow colour-science
 from diligent import DATA_VARIABLE, as_images, data_root, load  # noqa: E402
 
 from glossscan_core.geometry import angular_error_deg  # noqa: E402

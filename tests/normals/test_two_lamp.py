@@ -10,7 +10,8 @@ from glossscan_core.geometry import angular_error_deg, direction_from_angles, un
 from glossscan_core.normals import choose_method
 from glossscan_core.reconstruct import reconstruct
 from glossscan_core.session import load_session
-from glossscan_core.synthetic import gaussian_sheet, simulate_scan, synthetic_sheet, write_synthetic_session
+from glossscan_core.synthetic import gaussian_sheet, synthetic_sheet, write_synthetic_session
+from support import calibrated_passes
 from glossscan_core.scanner import geometry_lights
 from glossscan_core.errors import AlbedoVariesError, TwoLampError
 from glossscan_core.normals.two_lamp import multiple_root_normal, multiple_root_residual, two_lamp
@@ -19,15 +20,10 @@ from glossscan_core.normals.lamp_lobes import remove_lamp_lobes
 SIZE = (128, 128)
 
 
-def scan(sheet, lights, bits=8, seed=0):
-    top = (1 << bits) - 1
-    return np.stack([im.astype(np.float32) / top / 0.5 for im in simulate_scan(sheet, lights, bits, seed=seed)])
-
-
 def scanner_passes(kind, seed=0):
     sheet = synthetic_sheet(kind, SIZE, 300, seed=seed)
     lights = [d for _, d, _ in geometry_lights("two-lamp")]
-    return sheet, scan(sheet, lights, seed=seed), lights
+    return sheet, calibrated_passes(sheet, lights, seed=seed), lights
 
 
 def test_equations_1_and_2_of_section_4_1():
@@ -73,7 +69,7 @@ def test_refinement_and_sign_resolution_beat_the_closed_form():
 def test_non_symmetric_lamp_pair():
     sheet = synthetic_sheet("bump", SIZE, 300)
     lights = [direction_from_angles(45, -90), direction_from_angles(60, 90)]
-    x = scan(sheet, lights, bits=16)
+    x = calibrated_passes(sheet, lights, bits=16)
     res = two_lamp(x, lights, sheet.albedo.mean(axis=(0, 1)))
     err = angular_error_deg(res.normal, sheet.normal)
     assert err.mean() < 2.7                       # measured 2.13°
@@ -85,7 +81,7 @@ def test_varying_albedo_is_detected():
     tex = gaussian_filter(np.random.default_rng(3).standard_normal(SIZE), 3)
     sheet.albedo = (sheet.albedo * np.clip(1 + 0.25 * tex / tex.std(), 0.4, 1.6)[..., None]).astype(np.float32)
     lights = [d for _, d, _ in geometry_lights("two-lamp")]
-    x = scan(sheet, lights)
+    x = calibrated_passes(sheet, lights)
     with pytest.raises(AlbedoVariesError, match="varies from pixel to pixel"):   # measured 36.6 % inconsistent
         two_lamp(x[:2], lights[:2], np.median(sheet.albedo.reshape(-1, 3), axis=0))
     # with the true per-pixel albedo the same passes are well posed
@@ -115,7 +111,7 @@ def test_lamp_lobes_come_off_before_the_solve():
     """The study's glossy sheet (σ 0.2, k 0.3): the 45° passes carry ≈ 10 % lobe even where flat."""
     sheet = gaussian_sheet((96, 96), 300, 2.0, 0.5, sigma=0.2, k=0.3)
     lights = [d for _, d, _ in geometry_lights("two-lamp")]
-    x = scan(sheet, lights)
+    x = calibrated_passes(sheet, lights)
     lobes = remove_lamp_lobes(x[:2], lights[:2], x[2], lights[2])
     assert abs(lobes.sigma[0] / 0.2 - 1) < 0.05 and abs(lobes.k[0] / 0.3 - 1) < 0.05   # measured 0.2009, 0.3050
     assert lobes.report["lobe_at_up"] > 0.05                                          # measured 0.108
@@ -131,7 +127,7 @@ def test_albedo_fitted_with_the_lobes_on_a_sheet_wide_bump():
     """No flat part (a 2 mm bump on a 5.4 mm sheet): the histogram peak misses ρ, the joint fit finds it."""
     sheet = gaussian_sheet((64, 64), 300, 4.0, 0.4, sigma=0.2, k=0.3)
     lights = [d for _, d, _ in geometry_lights("two-lamp")]
-    x = scan(sheet, lights, seed=5)
+    x = calibrated_passes(sheet, lights, seed=5)
     lobes = remove_lamp_lobes(x[:2], lights[:2], x[2], lights[2])
     joint = lobes.report["joint"][0]
     assert np.abs(joint["extra"]).max() > 0.03          # the peak was off by 6 % in one channel (measured 0.062)
@@ -214,7 +210,7 @@ def test_nearly_flat_mottled_sheet_takes_the_papers_model():
     tex = gaussian_filter(np.random.default_rng(6).standard_normal(SIZE), 6)
     sheet.albedo = (sheet.albedo * (1 + 0.03 * tex / tex.std())[..., None]).astype(np.float32)
     lights = [d for _, d, _ in geometry_lights("two-lamp")]
-    x = scan(sheet, lights, bits=16, seed=1)
+    x = calibrated_passes(sheet, lights, bits=16, seed=1)
     lobes = remove_lamp_lobes(x[:2], lights[:2], x[2], lights[2])
     joint = lobes.report["joint"][0]
     assert joint["lamp_lobe_supported"] is False and "paper" in joint["reason"]

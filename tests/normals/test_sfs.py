@@ -10,7 +10,8 @@ from glossscan_core.reconstruct import reconstruct
 from glossscan_core.reflectance import lambert
 from glossscan_core.errors import SFSInputError
 from glossscan_core.normals.sfs import integrate_forward, shape_from_shading, specular_peak_weight
-from glossscan_core.synthetic import gaussian_sheet, simulate_scan, synthetic_sheet, write_synthetic_session
+from glossscan_core.synthetic import gaussian_sheet, synthetic_sheet, write_synthetic_session
+from support import calibrated_passes
 from glossscan_core.scanner import geometry_lights
 
 SIZE = (128, 128)
@@ -19,7 +20,7 @@ LIGHTS = [d for _, d, _ in geometry_lights("one-lamp")]     # lamp 45°, reflect
 
 def one_lamp(kind, seed=0):
     sheet = synthetic_sheet(kind, SIZE, 300, seed=seed)
-    lamp, reflector = (im.astype(np.float32) / 255 / 0.5 for im in simulate_scan(sheet, LIGHTS, 8, seed=seed))
+    lamp, reflector = calibrated_passes(sheet, LIGHTS, 8, seed=seed)
     return sheet, lamp, reflector
 
 

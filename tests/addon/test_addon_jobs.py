@@ -7,14 +7,13 @@ runner does before a pass.
 """
 import importlib.util
 import time
-from pathlib import Path
 
 import pytest
 
 from glossscan_core.errors import SessionError
 from glossscan_core.synthetic import synthetic_sheet, write_synthetic_session
+from support import ROOT
 
-ROOT = Path(__file__).resolve().parents[1]
 _spec = importlib.util.spec_from_file_location("glossscan_addon_jobs", ROOT / "blender_addon" / "jobs.py")
 jobs = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(jobs)

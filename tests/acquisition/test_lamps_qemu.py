@@ -1,6 +1,6 @@
 """The lamp controller against a real Linux USB stack: a Debian kernel under QEMU (TCG) with
 dummy_hcd + libcomposite + usb_f_fs; the firmware model serves FunctionFS (lamp_ffs.py) and the
-host code talks to it through pyusb's libusb 1.0 backend (tests/qemu/). One boot ≈ 65 s here
+host code talks to it through pyusb's libusb 1.0 backend (tests/acquisition/qemu/). One boot ≈ 65 s here
 (measured 64 s: 17 s of it importing glossscan_core under TCG for the session part)."""
 import sys
 from pathlib import Path

@@ -3,16 +3,12 @@
 Tolerances come from measured results (bpy 5.0.1, Cycles CPU, seed 0), quoted beside each.
 """
 import json
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 import bpy  # noqa: E402,F401  (make setup installs it: a missing bpy is a failure, not a skip)
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "render_scripts"))
 import cycles_scanner as sim  # noqa: E402
 
 from glossscan_core.cycles_sheets import GlossMaterial, make_sheet  # noqa: E402

@@ -3,7 +3,7 @@ initramfs loads dummy_hcd + libcomposite + usb_f_fs and 9p, mounts this machine'
 system read-only over virtio-9p, and runs ``guest_lamps.py`` from the repository with the
 project's own Python: the firmware model serves FunctionFS, pyusb's libusb backend talks to it.
 
-    python tests/qemu/vm.py            # prints the guest's JSON result
+    python tests/acquisition/qemu/vm.py            # prints the guest's JSON result
 
 Needs qemu-system-x86, busybox-static and udev (``make setup``) and a Debian kernel package, fetched
 with ``apt-get download`` into ``$GLOSSSCAN_QEMU_CACHE`` (default ~/.cache/glossscan-qemu).
@@ -19,7 +19,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[2]
+REPO = Path(__file__).resolve().parents[3]
 CACHE = Path(os.environ.get("GLOSSSCAN_QEMU_CACHE", Path.home() / ".cache" / "glossscan-qemu"))
 MODULES = ["virtio_pci", "9pnet_virtio", "9p", "configfs", "dummy_hcd", "libcomposite", "usb_f_fs"]
 MARK = "GLOSSSCAN-QEMU-RESULT "
@@ -91,7 +91,7 @@ export TMPDIR=/run/glossscan GLOSSSCAN_GUEST_TMP=/run/glossscan
 chroot /host /lib/systemd/systemd-udevd --daemon --resolve-names=never 2>/dev/null || echo "no udevd"
 REPO=$(sed -n 's/.*glossscan.repo=\\([^ ]*\\).*/\\1/p' /proc/cmdline)
 PY=$(sed -n 's/.*glossscan.python=\\([^ ]*\\).*/\\1/p' /proc/cmdline)
-chroot /host $PY $REPO/tests/qemu/guest_lamps.py $REPO
+chroot /host $PY $REPO/tests/acquisition/qemu/guest_lamps.py $REPO
 poweroff -f
 """
 
