@@ -1,7 +1,7 @@
 """Normal accuracy on real photographs: the DiLiGenT ball and bear objects (Shi et al. 2016/2019).
 
 Mean angular error (°) over the object mask with all 96 lights, for least-squares and robust
-photometric stereo (glossscan_core.photometric_stereo). Images are read at full 16-bit depth,
+photometric stereo (glossscan_core.normals.photometric_stereo). Images are read at full 16-bit depth,
 each divided by its light's RGB intensity; saturated samples are invalid. The "8-bit" rows
 decode the PNGs at 8 bits (value >> 8, as cv2/PIL do by default), which is how the widely
 quoted plain least-squares figures (ball 4.61°, bear 9.14° measured here) arise.

@@ -1,4 +1,4 @@
-"""The ``glossscan`` command line: reconstruct, info, synth, relight and demo."""
+"""The ``glossscan`` command line: one subcommand per task (``glossscan --help`` lists them)."""
 import argparse
 import shutil
 import sys
@@ -247,7 +247,7 @@ def build_parser():
     p.add_argument("--corners", type=_corners, help="x1,y1,...,x4,y4: pixel centres of the corner patches (top left "
                    "'dark skin', top right, bottom right 'black', bottom left 'white'); default: found automatically")
     p.add_argument("--method", default="root-polynomial",
-                   help="matrix, root-polynomial or root-polynomial-3 (colour_calibration.METHODS)")
+                   help="matrix, root-polynomial or root-polynomial-3 (colorimetry.correction.METHODS)")
     p.add_argument("--reference", default="BabelColor Average", help="chart reference data in colour-science")
     p.add_argument("--pass", dest="pass_index", type=int, help="index of the pass to measure (default: first diffuse)")
     p.add_argument("--out", help="correction file to write (default SESSION/colour_correction.json)")

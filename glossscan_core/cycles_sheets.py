@@ -323,7 +323,7 @@ def scanner_codes(values, bit_depth, exposure, read_noise, shot_noise, rng):
     """Scanner codes of rendered ``values``: round(clip(exposure·v + noise)·(2^bits − 1)).
 
     The noise model of ``synthetic.quantise`` (variance read_noise² + shot_noise·exposure·v), with
-    the normal draws made in float64 and cast to float32, as every Cycles session has been made.
+    the normal draws made in float64 and cast to float32 (which the Cycles suite's figures assume).
     """
     top = (1 << bit_depth) - 1
     v = exposure * np.maximum(values, 0.0)

@@ -74,7 +74,7 @@ class RegistrationError(GlossScanError):
     """Passes of a rotate-and-rescan session cannot be registered to each other."""
 
 
-# --- colour and spectra (glossscan_core.colour_calibration, glossscan_core.spectral) --------
+# --- colour and spectra (glossscan_core.colorimetry) -----------------------------------------
 class ColourError(GlossScanError):
     """A colour characterisation, spectral estimation or illuminant request cannot be done."""
 

@@ -197,7 +197,7 @@ def read_image(path) -> RawImage:
     return RawImage(arr, _MAX_CODE.get(arr.dtype), p)
 
 
-def _probe(path) -> tuple[int, int, int, bool]:
+def probe_layout(path) -> tuple[int, int, int, bool]:
     """(height, width, channels, is_float) from the file header, without decoding pixels."""
     p, ext = _check_file(path)
     try:
@@ -230,11 +230,12 @@ def probe_image(path) -> tuple[int, int, int]:
     Raises :class:`ImageError` as :func:`read_image` does (non-finite values are only found
     when the pixels are read).
     """
-    return _probe(path)[:3]
+    return probe_layout(path)[:3]
 
 
 # --------------------------------------------------------------------------- writing
-def _fsync_dir(folder: Path) -> None:
+def fsync_dir(folder: Path) -> None:
+    """Make the entries of ``folder`` durable (fsync of the directory; a no-op where the OS has none)."""
     if os.name == "posix":
         with contextlib.suppress(OSError):
             fd = os.open(folder, os.O_RDONLY)
@@ -265,7 +266,7 @@ def sync_tree(folder) -> None:
     with ThreadPoolExecutor(2) as pool:
         list(pool.map(_fsync_file, files))
     for d in sorted({p.parent for p in files} | {folder}, key=lambda d: -len(d.parts)):
-        _fsync_dir(d)
+        fsync_dir(d)
 
 
 @contextlib.contextmanager
@@ -284,7 +285,7 @@ def _atomic_target(path, suffix: str = ".tmp", durable: bool = True) -> Iterator
             tmp.unlink()
         raise
     if durable:
-        _fsync_dir(path.parent)
+        fsync_dir(path.parent)
 
 
 def atomic_write_bytes(path, data: bytes) -> None:

@@ -64,10 +64,10 @@ GONIO_ANGLES_DEG = tuple(range(-40, 41, 5))
 
 
 # --------------------------------------------------------------------------- the platen lid
-#: Reflectance of the platen lid around a sheet. The two simulators were tuned apart and give
-#: the lid's dark matte backing different albedos; both are kept, so that no result changes.
+#: Reflectance of the platen lid around a sheet. The two simulators give the lid's dark matte
+#: backing different albedos, and each simulator's results are measured with its own.
 #: The forward model's lid (``synthetic.on_platen``: flat, matte, the sheet's edge blurred by
-#: 0.7 px), used by the §5 study's rotate-and-rescan cases and ``glossscan scan --margin``.
+#: 0.7 px), used by the §5 study's rotate-and-rescan cases and ``glossscan scan run --margin``.
 FORWARD_MODEL_LID_ALBEDO = 0.05
 #: The Cycles scanner's lid (``cycles_sheets.on_platen``: a matte material, σ 0.5 rad and k 0,
 #: 0.1 mm below the sheet, whose cut edges show), used by the Cycles validation suite.

@@ -32,7 +32,7 @@ import jsonschema
 import numpy as np
 
 from .errors import GlossScanError, ImageError, ImageMismatchError, LightDirectionError, SessionError
-from .imageio import RawImage, _probe, atomic_write_text, read_image
+from .imageio import RawImage, probe_layout, atomic_write_text, read_image
 
 __all__ = ["Light", "Pass", "Session", "PassReader", "load_session", "open_pass",
            "check_session", "describe_session", "session_document", "write_session",
@@ -250,7 +250,7 @@ def _read_document(root: Path, problems: _Problems) -> tuple[Path, dict | None]:
     return root, doc
 
 
-def _inside(root: Path, rel: str, where: str) -> Path:
+def inside_folder(root: Path, rel: str, where: str) -> Path:
     """Absolute path of ``rel`` inside ``root`` (already resolved), or SessionError."""
     if PurePosixPath(rel).is_absolute() or PureWindowsPath(rel).anchor:
         raise SessionError(f"{where}: {rel!r} is an absolute path; give paths relative to the "
@@ -293,7 +293,7 @@ def _load(root, problems: _Problems) -> Session | None:
 
     def locate(rel, where):
         try:
-            return None if rel is None else _inside(root, rel, where)
+            return None if rel is None else inside_folder(root, rel, where)
         except SessionError as exc:
             problems.add(exc)
             return None
@@ -326,7 +326,7 @@ def _load(root, problems: _Problems) -> Session | None:
     for where, path in images.items():
         if path not in probes:
             try:
-                probes[path] = _probe(path)
+                probes[path] = probe_layout(path)
             except ImageError as exc:
                 problems.add(ImageError(f"{where}: {exc}"))
                 probes[path] = None
@@ -399,7 +399,7 @@ def check_session(root, decode: bool = True) -> list[str]:
         session = _load(root, problems)
         if session is not None and decode:
             doc = session.document
-            files = {_inside(session.root, doc["dark"], "dark")} if "dark" in doc else set()
+            files = {inside_folder(session.root, doc["dark"], "dark")} if "dark" in doc else set()
             for p in session.passes:
                 files |= {f for f in (p.file, p.white, p.dark) if f is not None}
             for f in sorted(files):
@@ -458,7 +458,7 @@ def _meaning_problems(root: Path, doc: dict) -> list[str]:
                        "disagree; give only rotation_deg")
     for rel, where in paths:
         try:
-            _inside(root, rel, where)
+            inside_folder(root, rel, where)
         except SessionError as exc:
             out.append(str(exc))
     return out
@@ -524,7 +524,7 @@ class PassReader:
         self.session, self.pass_ = session, p
         self._turned = False
         if p.rotation in (90, 270) and session.height != session.width:
-            self._turned = _probe(p.file)[:2] == (session.width, session.height)
+            self._turned = probe_layout(p.file)[:2] == (session.width, session.height)
         images = {}
         for which in ("file", "white", "dark"):
             path = getattr(p, which)

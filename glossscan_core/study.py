@@ -56,7 +56,7 @@ MARGIN_PX = 10
 
 @dataclass
 class StudyConfig:
-    """What the study runs. Defaults: a few minutes on 2 cores; :meth:`quick` for tests (< 30 s)."""
+    """What the study runs. Defaults: a few minutes on 2 cores; :func:`quick_config` for tests (< 30 s)."""
 
     size: int = 64
     dpi: float = 300.0

@@ -4,7 +4,8 @@
 ``__init__`` cannot be imported (it registers the add-on's other modules; with bpy present
 importing it is meant to be harmless), the module file is loaded on its own by path instead,
 with a note on stderr, so the render scripts never depend on the add-on's registration code.
-The Cycles scanner is no part of the add-on: scripts import ``cycles_scanner`` from this folder.
+The Cycles scanner is not registered by the add-on (the extension zip ships it as a plain module):
+scripts import ``cycles_scanner`` from this folder.
 """
 import importlib
 import importlib.util

@@ -98,8 +98,8 @@ class Journal:
         finally:
             os.close(fd)
         if event == "begin":  # the journal's own directory entry must survive a crash too
-            from ..imageio import _fsync_dir
-            _fsync_dir(self.folder)
+            from ..imageio import fsync_dir
+            fsync_dir(self.folder)
         return rec
 
     def passes(self) -> dict[int, dict]:

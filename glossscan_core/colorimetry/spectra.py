@@ -258,7 +258,7 @@ def session_band_responses(session, shape=SHAPE) -> tuple[np.ndarray, list[str],
     ``{"response": "file.csv"}`` (columns wavelength_nm then one effective response per channel)
     or ``{"sensor": …, "lamp": …, "filter": …}`` (names or CSV files inside the session folder).
     """
-    from ..session import _inside
+    from ..session import inside_folder
     rows, labels, used = [], [], []
     for p in session.passes:
         band = getattr(p, "band", None)
@@ -268,7 +268,7 @@ def session_band_responses(session, shape=SHAPE) -> tuple[np.ndarray, list[str],
 
         def resolve(value):
             value = str(value)
-            return str(_inside(session.root, value, where)) if value.lower().endswith((".csv", ".txt")) else value
+            return str(inside_folder(session.root, value, where)) if value.lower().endswith((".csv", ".txt")) else value
         try:
             if "response" in band:
                 r = sensor_sensitivities(resolve(band["response"]), shape).T

@@ -1,4 +1,4 @@
-"""σ and k of the simplified Torrance–Sparrow lobe (paper §3.3, eqs. 1–5): every fit in one place.
+"""σ and k of the simplified Torrance–Sparrow lobe (paper §3.3, eqs. 1–5).
 
 * :func:`fit_region` — the paper's least-squares line of eq. (5) per region, then a robust
   nonlinear fit of eq. (1) in the intensity domain; :func:`local_maps` — per-pixel maps from
@@ -6,6 +6,10 @@
 * :func:`search_gloss`, :func:`fit_region_model` — σ, k under the full model (Lambert + lobe) over
   every lamp pass and the reflector pass, jointly with the normals of a sample of pixels.
 * :func:`fit_reflector_lobe` — σ, k from the reflector pass alone with the albedo tied to them.
+
+The coplanar form of the joint fit (every light in the lamps' plane, two-lamp scanner) shares its
+in-plane model with the per-pixel refinement and lives beside it:
+:func:`glossscan_core.gloss.refine.fit_in_plane_model`.
 
 The paper prints eq. (5) as ``Y = −X/σ² + ln k``; with its own ``X = −α²/2`` the slope is
 ``+1/σ²``, which is what is fitted.
@@ -291,7 +295,7 @@ def search_gloss(images, lights, valid, normal, candidates=(), max_pixels=600, s
     (:func:`fit_pixels`, one start), each pixel's cost capped at SEARCH_OUTLIER_FACTOR
     times the matte candidate's median; the best pair starts :func:`fit_region_model`. A region
     where no lobe lowers the cost by MATTE_GAIN is matte: (0.3, 0.0, cost).
-    images (N, P, C), valid (N, P), normal (P, 3) as in :func:`refine_pixels`.
+    images (N, P, C), valid (N, P), normal (P, 3) as in :func:`glossscan_core.gloss.refine.refine_pixels`.
     """
     p = normal.shape[0]
     pick = np.sort(np.random.default_rng(seed).choice(p, min(p, max_pixels), replace=False))
@@ -398,7 +402,7 @@ def _fit_region_once(images, lights, valid, normal, sigma, k, max_iterations, to
     return float(np.exp(g[0])), float(g[1]), p, q, trace
 
 
-#: loss of the σ, k fit in :func:`remove_lamp_lobes` (scipy.optimize.least_squares)
+#: loss of the σ, k fit in :func:`glossscan_core.normals.lamp_lobes.remove_lamp_lobes` (scipy.optimize.least_squares)
 LOBE_LOSS = "linear"
 
 

@@ -237,7 +237,7 @@ def fit_in_plane_model(images, lights_in, half_in, z_in, valid, u, albedo_of, si
                        tolerance=1e-6, step=1e-5, max_norm=None, lobe_weight=None):
     """σ, k of a region and the in-plane normal parts u of its sample pixels, jointly (lights in one plane).
 
-    The coplanar counterpart of :func:`fit_region_model`: one Levenberg–Marquardt over
+    The coplanar counterpart of :func:`glossscan_core.gloss.fit.fit_region_model`: one Levenberg–Marquardt over
     (log σ, k, u_1, …, u_P) on :func:`in_plane_residual` (every pass, lamps and reflector, every
     channel), the region's albedo tied to σ, k by ``albedo_of(σ, k) → (C,)`` (§3.1: the histogram
     peak less the lobe it holds). Block-arrow normal equations, solved by the Schur complement on

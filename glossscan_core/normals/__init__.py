@@ -2,7 +2,7 @@
 
 One estimator per scanner geometry (paper §2, Figure 1): ``psn`` photometric stereo with three or
 more non-coplanar lights (§4.2, :mod:`.photometric_stereo`), ``ps2`` two-lamp photometric stereo
-with symmetric lamps (§4.1, :mod:`.two_lamp`, signs in :mod:`.signs`, lamp lobes in
+(§4.1, symmetric lamps or not, :mod:`.two_lamp`, signs in :mod:`.signs`, lamp lobes in
 :mod:`.lamp_lobes`) and ``sfs`` shape from shading (§3.2, :mod:`.sfs`). :func:`choose_method` says
 which one a session's passes allow, and why; :mod:`.height` integrates the normals to a height map.
 """

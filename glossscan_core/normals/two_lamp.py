@@ -1,9 +1,61 @@
-"""Two-lamp photometric stereo with symmetric lamps (paper §4.1).
+"""Photometric stereo with two lamps whose directions span a plane (paper §4.1), known albedo.
 
-On a flat-bed scanner both lamps are parallel to the scan axis (docs/conventions.md): the light
-vectors lie in the y–z plane, so two passes fix the normal's in-plane part u; |n_x| follows from
-unit length, and its sign is resolved by integrability (:mod:`.signs`). The multiple-root condition
-(§4.1 eq. 1) and eq. (2) give the normal where the two equal-luminance curves touch.
+On a flat-bed scanner both lamps are parallel to the scan axis (docs/conventions.md): the light vectors
+s1, s2 lie in the y–z plane and g = ρn is seen only in that plane. With the albedo ρ known:
+
+1. In-plane part (closed form): g_in = a s1 + b s2 with [x1, x2] = [[1, c], [c, 1]] [a, b],
+   c = s1·s2, i.e. g_in = [(x1 − c x2) s1 + (x2 − c x1) s2] / |s1 × s2|² (least squares in the
+   plane for N > 2 coplanar lamps; any elevations, symmetric or not).
+2. Out-of-plane part from the unit length: n = g_in/ρ ± √(1 − |g_in|²/ρ²) m, m = s1×s2/|s1×s2|
+   (m = ±x for scanner lamps, so the ambiguity is the sign of n_x).
+3. The multiple-root condition (eq. 1), |s1×s2|² ρ² = |x2 s1 − x1 s2|², holds where the root is
+   double (n·m = 0): since x2 s1 − x1 s2 = g × (s1×s2), it says |g_in| = ρ. There the normal is
+   unique, eq. (2) (:func:`multiple_root_normal`). A pixel counts as a multiple root where
+   1 − |g_in|²/ρ², smoothed over ``root_smoothing_px``, is within ``root_sigmas`` noise σ of 0.
+4. Sign of n·m over the whole image (global; :mod:`.signs`): on a smooth sheet n·m changes
+   sign only across multiple-root pixels, so the ambiguous pixels fall into connected
+   components (4-connected, after an ``opening_px``² opening that cuts bridges of noise) bounded by
+   the multiple-root seeds, one sign per component. Each component takes the sign whose gradient
+   field (p, q) is the more integrable: the smaller Σ (∂p/∂y − ∂q/∂x)² over the component's
+   pixels whose stencil lies in it or on seeds; a component with weak evidence is eroded until
+   it falls apart (two merged across a bridge) and its parts decided on their own, or, with no
+   waist to cut, decided pixel by pixel from the curl evidence averaged around them. The noise σ
+   comes from second differences of the passes, apart from the albedo (:func:`_noise_sigma`).
+   Where a reflector pass lies in the lamps' plane,
+   its specular peak (n ≈ h, so n·m ≈ 0: :func:`glossscan_core.normals.sfs.specular_peak_weight`) adds
+   seeds. ``sign_confidence`` = |E₊ − E₋| / (E₊ + E₋) of the component, 1 at seeds.
+5. Refinement (lamps in the y–z plane): q = ∂z/∂y is measured well (a ratio of in-plane
+   components), p = ∂z/∂x poorly near n_x = 0 (√ of a noisy difference). Along every column p is
+   re-estimated by weighted least squares from the signed p and integrability,
+   p[i+1] − p[i] = −½(∂q/∂x[i] + ∂q/∂x[i+1]) (rows run down), with weights from the noise
+   model; one tridiagonal solve per column (LAPACK, all columns in one banded system;
+   :func:`.signs.refine_columns`). Pixels
+   whose refined p clearly (2 σ) disagrees in sign with the signed p flip, and the columns are
+   solved again (up to 4 times): this mends a component merged across a bridge of noise.
+
+Glossy sheets: the 45° passes carry the lamps' own lobes. :func:`glossscan_core.normals.lamp_lobes.remove_lamp_lobes` fits σ, k
+and the albedo per region jointly with the in-plane normals, over the lamp and reflector passes
+under the full model (:func:`glossscan_core.gloss.refine.fit_in_plane_model`: the coplanar form of the
+joint refinement), and takes the lobes off before the solve; it needs no sign of n_x, since
+with every light, half vector and the viewer in one plane the lobes depend on the in-plane part
+of the normal only. Pixels still brighter than ρ allows near a lamp's half vector count as that
+lamp's highlight and keep their in-plane normal. On a nearly flat sheet a flat pixel gives two
+numbers (lamp: ρ cos 45° + lobe at 22.5°; reflector: ρ cos 5° + lobe at 2.5°) for ρ, σ and k, and
+the lobe in the lamp passes cannot be told from ρ; there (in-plane tilt below LAMP_LOBE_MIN_TILT_DEG,
+or lamp lobes that do not lower the cost by LAMP_LOBE_MIN_GAIN) the paper's solution is taken:
+lamp passes diffuse, ρ their histogram peak (which then holds the lamps' lobe at n = +z).
+
+Nearly flat parts (step 4): w2 errs by more than the image noise where the albedo varies within
+its region; where the n_x² to expect (the local ⟨n_y²⟩, by isotropy) is below FLAT_SNR of that
+error, and below sin² FLAT_MAX_TILT_DEG, n_x is taken as 0 (a multiple root) instead of
+√(1 − |u|²), and p follows from q by integrability (step 5). Such pixels do not count as
+inconsistent below. The noise of w2 is scaled with 1/ρ per pixel (dark inks are noisier).
+
+Ill-posed input: if the albedo varies from pixel to pixel and is given as one value per sheet or
+region, |g_in| > ρ at many pixels, which no normal explains. More than ``max_inconsistent`` of
+such pixels (beyond ``inconsistent_sigmas`` σ, away from the lamps' highlights) raises
+:class:`AlbedoVariesError`. reconstruct gives the albedo per colour region (§3.1), so a print of
+a few inks is well posed; it refuses (this error) when that does not explain the data either.
 """
 from dataclasses import dataclass, field
 
@@ -17,7 +69,7 @@ from .signs import curl, refine_columns, resolve_signs
 
 #: two_lamp(): n_x counts as unmeasurable where the n_x² expected (⟨n_y²⟩ over ``flat_px``) is below this
 #: fraction of the error of the smoothed w2. Measured, Cycles suite at 256 px, mean normal error
-#: (before: emboss 6.69°, bumps 2.93°): 0.1, 5°, 16 px → 0.86°, 2.89°; 0.05, 5°, 8 px → 2.30°, 2.94°;
+#: (without the rule: emboss 6.69°, bumps 2.93°): 0.1, 5°, 16 px → 0.86°, 2.89°; 0.05, 5°, 8 px → 2.30°, 2.94°;
 #: 0.1, 5°, 8 px → 1.43°, 3.00°; 0.1, 5°, 4 px → 1.69°, 3.11°; 0.1, 3°, 8 px → 2.37°, 3.00°
 FLAT_SNR = 0.1
 #: … and only where that expected n_x is below this tilt (a nearly flat part of the sheet; a bumpy

@@ -41,7 +41,7 @@ class NormalMaps:
 def estimate_normals(session, readers, clipped_counts, progress=None, method=None, fallback=False):
     """:class:`NormalMaps` by ``method`` (default: what :func:`choose_method` picks).
 
-    psn is local and runs band by band (BAND_ROWS rows): the lamp passes are taken as diffuse, as
+    psn is local and runs band by band (photometric_stereo.BAND_PIXELS pixels a band): the lamp passes are taken as diffuse, as
     in the paper (§2); highlights in them bias the normals of glossy, steep sheets. ps2 and sfs are
     global (sign resolution, SFS iterations) and read their passes whole. Peak memory measured
     with tracemalloc (256–384² px): two_lamp 376 bytes per pixel, remove_lamp_lobes 491,

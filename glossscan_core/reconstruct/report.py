@@ -1,4 +1,5 @@
-"""report.json of a map set: what was done, why, and the measured diagnostics of every stage."""
+"""report.json of a map set: what was done, why, and the measured diagnostics of every stage,
+with the §3.1 histogram-peak albedo per region that it reports."""
 import numpy as np
 
 from .. import __version__

@@ -118,7 +118,7 @@ def test_albedo_under_illuminant_spectral_path(multiband, tmp_path):
     assert np.array_equal(white_light, np.ones(3))
     w, _ = measure_patches(adapted, patch_centres(corners)[18:19], 10)
     assert np.ptp(w) < 0.06
-    # every named illuminant family the issue lists works
+    # every named illuminant family works: daylight, fluorescent, LED
     for name in ("D50", "D65", "FL2", "FL11", "LED-B3", "LED-RGB1"):
         a, lrgb = sp.albedo_under_illuminant(maps, name)
         assert np.isfinite(a).all() and (lrgb > 0).all()

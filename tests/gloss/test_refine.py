@@ -106,9 +106,9 @@ def test_in_plane_model_recovers_gloss_albedo_and_normals():
 def test_region_gloss_is_not_steered_by_outlier_pixels(factor, monkeypatch):
     """Near-matte paper (σ 0.35, k 0.05) with 2 % of its pixels off the model (a misregistered edge):
     the region search and fit cap/trim those pixels; with the cap off (factor ∞) the lobe is lost."""
-    from glossscan_core.gloss import fit as refine
+    from glossscan_core.gloss import fit
     if factor is not None:
-        monkeypatch.setattr(refine, "SEARCH_OUTLIER_FACTOR", factor)
+        monkeypatch.setattr(fit, "SEARCH_OUTLIER_FACTOR", factor)
     sheet = synthetic_sheet("bumps", (48, 48), 300, sigma=0.35, k=0.05, seed=2)
     lights = np.array([d for _, d, _ in geometry_lights("three-light")])
     images = calibrated_passes(sheet, lights, 16, seed=2)
@@ -118,9 +118,9 @@ def test_region_gloss_is_not_steered_by_outlier_pixels(factor, monkeypatch):
     images[rng.integers(0, len(lights), bad.size), bad] += 0.4
     normal = least_squares(images[:3].reshape(3, 48, 48, 3), lights[:3]).normal.reshape(-1, 3)
     valid = np.ones(images.shape[:2], bool)
-    sigma, k, _ = refine.search_gloss(images, lights, valid, normal, max_pixels=1500)
+    sigma, k, _ = fit.search_gloss(images, lights, valid, normal, max_pixels=1500)
     if k > 0:
-        sigma, k, _ = refine.fit_region_model(images, lights, valid, normal, sigma, k)
+        sigma, k, _ = fit.fit_region_model(images, lights, valid, normal, sigma, k)
     print(f"factor {factor}: σ {sigma:.3f} k {k:.4f}")
     if factor is None:
         assert abs(sigma / 0.35 - 1) < 0.15 and abs(k / 0.05 - 1) < 0.15
@@ -130,6 +130,6 @@ def test_region_gloss_is_not_steered_by_outlier_pixels(factor, monkeypatch):
 
 def test_region_gloss_on_noise_free_data_keeps_every_pixel():
     """With no noise most pixel costs are 0 at the truth: the outlier cap must not drop them all."""
-    from glossscan_core.gloss import fit as refine
-    assert refine._outlier_cap(np.zeros(10)) == np.inf
-    assert refine._outlier_cap(np.array([0.0, 1.0, 1.0])) == refine.SEARCH_OUTLIER_FACTOR
+    from glossscan_core.gloss import fit
+    assert fit._outlier_cap(np.zeros(10)) == np.inf
+    assert fit._outlier_cap(np.array([0.0, 1.0, 1.0])) == fit.SEARCH_OUTLIER_FACTOR

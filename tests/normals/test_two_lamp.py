@@ -142,7 +142,7 @@ def test_albedo_fitted_with_the_lobes_on_a_sheet_wide_bump():
 @pytest.mark.parametrize("k", [0.5, 0.9])
 def test_reconstruct_two_lamp_high_gloss(tmp_path, k):
     """k 0.5 and 0.9 (the study's Figure 7): the highlights lift |g_in| by 10 L* on 30 % of the sheet,
-    which used to split it into two "regions" and fit the lifted one at k = 10 (18° mean error)."""
+    which must not split it into two "regions" (a lifted region fitted at k = 10 gives 18° mean error)."""
     sheet = gaussian_sheet((64, 64), 300, 1.2, 0.4, centres=((0.3, 0.3), (0.7, 0.35), (0.5, 0.72), (0.22, 0.75)),
                            sigma=0.2, k=k)
     write_synthetic_session(sheet, tmp_path / "s", "two-lamp", 8, seed=4)
