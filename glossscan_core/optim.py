@@ -64,3 +64,31 @@ def accepted_step(blocks, lam, cost, trial):
         if cost_new < cost or lam > 1e8:
             return params, r_new, cost_new, lam
         lam *= 10.0
+
+
+def block_arrow_levenberg_marquardt(params, residual, blocks_at, trial, max_iterations, tolerance, on_step=None):
+    """Levenberg–Marquardt on a block-arrow problem (per-pixel blocks coupled by a few shared parameters).
+
+    ``params``: the current parameters (any object), ``residual`` (P, m) there; ``blocks_at(params,
+    residual)`` → :func:`normal_blocks`; ``trial(params, du, dg)`` → (parameters, residual, cost)
+    of a step (bounds and projections are the trial's). Each iteration takes the step that
+    :func:`accepted_step` finds from damping 1e-3 (then × 0.3 after each accepted step, at least
+    1e-9) and stops when no step lowers the cost or the relative decrease falls below
+    ``tolerance``. ``on_step(old, new, decrease)`` sees every accepted step.
+    Returns (parameters, residual, cost, iterations: the last iteration started).
+    """
+    cost = float((residual * residual).sum())
+    lam, iterations = 1e-3, 0
+    for iterations in range(1, max_iterations + 1):
+        new, r_new, cost_new, lam = accepted_step(blocks_at(params, residual), lam, cost,
+                                                  lambda du, dg, params=params: trial(params, du, dg))
+        if cost_new >= cost:
+            break
+        decrease = (cost - cost_new) / max(cost, 1e-30)
+        if on_step is not None:
+            on_step(params, new, decrease)
+        params, residual, cost = new, r_new, cost_new
+        lam = max(lam * 0.3, 1e-9)
+        if decrease < tolerance:
+            break
+    return params, residual, cost, iterations

@@ -21,7 +21,7 @@ from scipy.ndimage import uniform_filter
 from scipy.optimize import least_squares
 
 from ..geometry import angular_error_deg, gradients_from_normals, normals_from_gradients
-from ..optim import accepted_step, normal_blocks
+from ..optim import block_arrow_levenberg_marquardt, normal_blocks
 from ..parallel import map_chunks
 from ..reflectance import MIN_COS_THETA
 from .refine import fit_pixels, model_residual
@@ -371,34 +371,30 @@ def _fit_region_once(images, lights, valid, normal, sigma, k, max_iterations, to
     def res(p, q, g):
         return model_residual(p, q, images, lights, valid, np.float32(np.exp(g[0])) * ones, np.float32(g[1]) * ones)[0]
 
-    def trial(du, dg):          # a step from the current p, q, g
-        pq_g = (p + du[:, 0], q + du[:, 1], np.clip(g + dg, [np.log(0.01), 0.0], [np.log(3.0), 10.0]))
-        r_try = res(*pq_g)
-        return pq_g, r_try, float((r_try * r_try).sum())
+    def trial(pq_g, du, dg):    # a step from (p, q, g)
+        p, q, g = pq_g
+        stepped = (p + du[:, 0], q + du[:, 1], np.clip(g + dg, [np.log(0.01), 0.0], [np.log(3.0), 10.0]))
+        r_try = res(*stepped)
+        return stepped, r_try, float((r_try * r_try).sum())
 
-    r = res(p, q, g)
-    cost = float((r * r).sum())
-    lam = 1e-3
     h = 1e-4
+
+    def blocks_at(pq_g, r):     # forward differences: ∂r/∂p, ∂r/∂q per pixel; ∂r/∂log σ, ∂r/∂k shared
+        p, q, g = pq_g
+        a1, a2 = (res(p + h, q, g) - r) / h, (res(p, q + h, g) - r) / h
+        b1, b2 = (res(p, q, g + [h, 0]) - r) / h, (res(p, q, g + [0, h]) - r) / h
+        return normal_blocks(np.stack([a1, a2], -1), np.stack([b1, b2], -1), r)
+
     trace = []
-    for _ in range(max_iterations):
-        a1 = (res(p + h, q, g) - r) / h                          # (P, m) ∂r/∂p
-        a2 = (res(p, q + h, g) - r) / h
-        b1 = (res(p, q, g + [h, 0]) - r) / h                     # ∂r/∂log σ
-        b2 = (res(p, q, g + [0, h]) - r) / h                     # ∂r/∂k
-        blocks = normal_blocks(np.stack([a1, a2], -1), np.stack([b1, b2], -1), r)
-        (p_new, q_new, g_new), r_new, cost_new, lam = accepted_step(blocks, lam, cost, trial)
-        if cost_new >= cost:
-            break
-        decrease = (cost - cost_new) / max(cost, 1e-30)
-        trace.append({"sigma": round(float(np.exp(g_new[0])), 5), "k": round(float(g_new[1]), 5),
-                      "mean_change_deg": round(float(angular_error_deg(normals_from_gradients(p_new, q_new),
-                                                                       normals_from_gradients(p, q)).mean()), 4),
+
+    def record(old, new, decrease):
+        trace.append({"sigma": round(float(np.exp(new[2][0])), 5), "k": round(float(new[2][1]), 5),
+                      "mean_change_deg": round(float(angular_error_deg(normals_from_gradients(new[0], new[1]),
+                                                                       normals_from_gradients(old[0], old[1])).mean()), 4),
                       "cost_decrease": round(decrease, 6)})
-        p, q, g, r, cost = p_new, q_new, g_new, r_new, cost_new
-        lam = max(lam * 0.3, 1e-9)
-        if decrease < tolerance:
-            break
+
+    (p, q, g), _, _, _ = block_arrow_levenberg_marquardt((p, q, g), res(p, q, g), blocks_at, trial,
+                                                         max_iterations, tolerance, record)
     return float(np.exp(g[0])), float(g[1]), p, q, trace
 
 

@@ -27,7 +27,7 @@ from ..geometry import (
     normals_from_gradients,
     unit,
 )
-from ..optim import accepted_step, damped_step_2x2, normal_blocks, update_damping
+from ..optim import block_arrow_levenberg_marquardt, damped_step_2x2, normal_blocks, update_damping
 from ..reflectance import MIN_COS_THETA, torrance_sparrow
 
 #: a pixel is refined where the predicted lobe in some pass exceeds this (pixel units)
@@ -265,32 +265,26 @@ def fit_in_plane_model(images, lights_in, half_in, z_in, valid, u, albedo_of, si
                                  lobe_weight)
 
     r = res(u, g)
-    cost = float((r * r).sum())
-    cost_start = cost
-    lam, iterations = 1e-3, 0
-    def blocks_at(u, g, r):      # forward-difference Jacobians: A (P, m, 2) in u, B (P, m, G) in g
+    cost_start = float((r * r).sum())
+
+    def blocks_at(u_g, r):      # forward-difference Jacobians: A (P, m, 2) in u, B (P, m, G) in g
+        u, g = u_g
         A = np.stack([(res(u + [step, 0.0], g) - r) / step, (res(u + [0.0, step], g) - r) / step], -1)
         B = np.stack([(res(u, g + d) - r) / step for d in steps], -1)
         return normal_blocks(A, B, r)
 
-    def trial(du, dg):          # a step from the current u, g
-        u_g = (_project_in_plane(u + du, max_norm), np.clip(g + dg, lo, hi))
-        r_try = res(*u_g)
-        return u_g, r_try, float((r_try * r_try).sum())
+    def trial(u_g, du, dg):     # a step from (u, g)
+        u, g = u_g
+        stepped = (_project_in_plane(u + du, max_norm), np.clip(g + dg, lo, hi))
+        r_try = res(*stepped)
+        return stepped, r_try, float((r_try * r_try).sum())
 
-    for iterations in range(1, max_iterations + 1):
-        (u_new, g_new), r_new, cost_new, lam = accepted_step(blocks_at(u, g, r), lam, cost, trial)
-        if cost_new >= cost:
-            break
-        decrease = (cost - cost_new) / max(cost, 1e-30)
-        u, g, r, cost = u_new, g_new, r_new, cost_new
-        lam = max(lam * 0.3, 1e-9)
-        if decrease < tolerance:
-            break
+    (u, g), r, cost, iterations = block_arrow_levenberg_marquardt((u, g), r, blocks_at, trial, max_iterations,
+                                                                  tolerance)
     # the Gauss–Newton covariance of the shared parameters with the u marginalised, s²·S⁻¹ (S: the
     # undamped Schur complement at the solution, s² the cost per sample). It holds for noise only: on a
     # misspecified sheet (an albedo mottle) it stays small where the data do not pin the parameters
-    AtA, AtB, BtB, _, _ = blocks_at(u, g, r)
+    AtA, AtB, BtB, _, _ = blocks_at((u, g), r)
     AtA = AtA + 1e-12 * np.eye(2)
     schur = BtB - np.einsum("pki,pkl,plj->ij", AtB, np.linalg.inv(AtA), AtB)
     covariance = np.linalg.pinv(schur, rcond=1e-12) * (cost / samples)
