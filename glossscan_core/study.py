@@ -18,14 +18,14 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
-from scipy import optimize
 
-from .normals import METHODS
-from .reconstruct import reconstruct
 from .errors import GlossScanError, OutputExistsError
 from .geometry import angular_error_deg
+from .gloss.fit import fit_gonio_series
 from .imageio import atomic_write_bytes, atomic_write_text
 from .maps import MapSet
+from .normals import METHODS
+from .reconstruct import reconstruct
 from .synthetic import (
     gaussian_sheet,
     gonio_lights,
@@ -123,16 +123,7 @@ def gonio_truth(sigma, k, albedo, bit_depth=16, seed=0, size=32):
     images = simulate_scan(patch, lights, bit_depth, exposure, seed=seed)
     top = (1 << bit_depth) - 1
     values = np.array([img.reshape(-1, 3).mean(axis=0) / top / exposure for img in images])   # (17, 3)
-    cos_i = lights[:, 2]
-    alpha = np.arccos(np.clip(lights[:, 2], -1, 1)) / 2.0          # n = +z: α = half the incidence angle
-
-    def residual(x):
-        s, kk, *rho = x
-        lobe = kk * np.exp(-alpha**2 / (2 * s * s))
-        return (np.outer(cos_i, rho) + lobe[:, None] - values).ravel()
-
-    fit = optimize.least_squares(residual, [0.3, 0.3, 0.5, 0.5, 0.5], bounds=([1e-3, 0, 0, 0, 0], [3, 5, 2, 2, 2]))
-    return float(fit.x[0]), float(fit.x[1]), [float(v) for v in fit.x[2:]]
+    return fit_gonio_series(values, lights)
 
 
 def run_study(config, work, progress=print):

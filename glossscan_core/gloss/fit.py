@@ -6,6 +6,7 @@
 * :func:`search_gloss`, :func:`fit_region_model` — σ, k under the full model (Lambert + lobe) over
   every lamp pass and the reflector pass, jointly with the normals of a sample of pixels.
 * :func:`fit_reflector_lobe` — σ, k from the reflector pass alone with the albedo tied to them.
+* :func:`fit_gonio_series` — σ, k and ρ of a flat patch from a goniometric series (paper §6).
 
 The coplanar form of the joint fit (every light in the lamps' plane, two-lamp scanner) shares its
 in-plane model with the per-pixel refinement and lives beside it:
@@ -422,3 +423,28 @@ def fit_reflector_lobe(values, diffuse_cos, alpha, cos_theta, rho_of, start=(0.2
     sol = nonlinear_lsq(residual, x0, loss=loss or LOBE_LOSS, f_scale=3.0,
                         bounds=([np.log(0.01), np.log(1e-6)], [np.log(1.5), np.log(10.0)]))
     return float(np.exp(sol.x[0])), float(np.exp(sol.x[1]))
+
+
+def fit_gonio_series(values, lights):
+    """σ, k and ρ per channel of a flat patch (n = +z) from its mean values under a series of lights.
+
+    The paper's ground truth (§6): the patch lit from −40° to 40° in 5° steps and the full model,
+    ρ_c·cos θ_l + k·exp(−α²/(2σ²)) with α = θ_l/2 (eq. 1 at θ = 0), fitted by least squares
+    (scipy.optimize.least_squares; σ in [0.001, 3] rad, k in [0, 5], ρ in [0, 2]).
+    values: (L, C) pixel units; lights: (L, 3) unit vectors. Returns (σ, k, [ρ_c]).
+    """
+    from scipy import optimize
+    values = np.asarray(values, float)
+    lights = np.asarray(lights, float)
+    cos_i = lights[:, 2]
+    alpha = np.arccos(np.clip(lights[:, 2], -1, 1)) / 2.0          # n = +z: α = half the incidence angle
+    channels = values.shape[1]
+
+    def residual(x):
+        s, kk, *rho = x
+        lobe = kk * np.exp(-alpha**2 / (2 * s * s))
+        return (np.outer(cos_i, rho) + lobe[:, None] - values).ravel()
+
+    fit = optimize.least_squares(residual, [0.3, 0.3] + [0.5] * channels,
+                                 bounds=([1e-3, 0] + [0] * channels, [3, 5] + [2] * channels))
+    return float(fit.x[0]), float(fit.x[1]), [float(v) for v in fit.x[2:]]
