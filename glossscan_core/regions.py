@@ -18,7 +18,7 @@ DEFAULT_TOLERANCE = 4.0
 
 #: linear sRGB / Rec. 709 (D65) to CIE XYZ (IEC 61966-2-1) and the D65 white, as colour-science's
 #: RGB_COLOURSPACES["sRGB"] has them. Written out because importing colour-science (which loads
-#: matplotlib when installed) took 1.1 s of every reconstruct; tests/reconstruct/test_stages.py compares with it.
+#: matplotlib when installed) took 1.1 s of every reconstruct; tests/test_regions.py compares with it.
 _RGB_TO_XYZ = np.array([[0.4124, 0.3576, 0.1805], [0.2126, 0.7152, 0.0722], [0.0193, 0.1192, 0.9505]])
 _WHITE_XYZ = np.array([0.9504559270516716, 1.0, 1.0890577507598784])
 

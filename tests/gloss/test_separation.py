@@ -1,9 +1,15 @@
-"""Specular separation's noise floor (paper §3.3) and the near-matte paper it must not lose."""
+"""Specular separation (paper §3.3): the lobe recovered, its noise floor, and the near-matte paper it must not lose."""
 import numpy as np
 
+from glossscan_core.geometry import direction_from_angles
+from glossscan_core.gloss.separation import (
+    estimate_noise,
+    region_noise,
+    separate_specular,
+)
 from glossscan_core.reconstruct import reconstruct
+from glossscan_core.reflectance import lobe_angles, render
 from glossscan_core.relight import load_maps
-from glossscan_core.gloss.separation import estimate_noise, region_noise
 from glossscan_core.synthetic import SheetMaps, synthetic_sheet, write_synthetic_session
 
 
@@ -59,3 +65,13 @@ def test_near_matte_paper_beside_glossy_ink_keeps_its_lobe():
     assert abs(np.median(k[paper]) / 0.05 - 1) < 0.05
     assert np.abs(a[paper].mean(axis=0) - (0.82, 0.80, 0.74)).max() < 0.005
     assert abs(np.median(sigma[ink]) / 0.08 - 1) < 0.08 and abs(np.median(k[ink]) / 0.30 - 1) < 0.05
+
+
+def test_specular_separation_recovers_the_lobe():
+    sheet = synthetic_sheet("bumps", (64, 64), 300)
+    reflector = direction_from_angles(85, -90)
+    image = render(sheet.albedo, sheet.normal, reflector, sheet.sigma, sheet.k)
+    comp = separate_specular(image, sheet.albedo, sheet.normal, reflector)
+    alpha, cos_theta = lobe_angles(sheet.normal, reflector.astype(np.float32))
+    true = sheet.k * np.exp(-alpha**2 / (2 * sheet.sigma**2)) / cos_theta
+    np.testing.assert_allclose(comp.specular, true, atol=1e-5)
