@@ -129,8 +129,8 @@ def test_each_measurement_feeds_a_block(name):
     target = docs_figures.MEASUREMENTS[name].target
     used = {b.source for doc in docs_figures.documents(ROOT)
             for b in docs_figures.parse(doc, (ROOT / doc).read_text(encoding="utf-8").split("\n"))[0]}
-    if not (ROOT / "docs" / "results" / target).is_file():
-        pytest.skip(f"docs/results/{target} is not committed (that measurement was not run)")
+    assert (ROOT / "docs" / "results" / target).is_file(), \
+        f"docs/results/{target} is not committed: measure it (make docs-figures ONLY={name}) and commit it"
     assert target in used, f"docs/results/{target} is committed but no block shows it"
 
 

@@ -277,7 +277,7 @@ def render_validate_methods(data, ctx):
         else:
             text = "n/a: " + r["reason"].split(":")[0]
         cells[key][r["method"]] = text
-    lines = ["Mean normal error (°) of every method. `= psn`: the method fell back to psn's estimator on this "
+    lines = ["Mean normal error (°) of every method. `= psn`: the method fell back to psn's estimator for that "
              "session (its maps are bit-identical to psn's); `n/a`: the method refused the session (the error "
              "it raised). On three-light and rotate-and-rescan sessions every method's normals then go through "
              "the joint refinement, which draws them together.", "",
