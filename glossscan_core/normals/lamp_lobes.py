@@ -72,6 +72,30 @@ def _lobe_fraction_se(albedo_of, alpha_z, s_z, g, covariance, step=1e-6):
     return f0, float(np.sqrt(max(float(grad @ covariance @ grad), 0.0)))
 
 
+def _in_plane_gauss_newton(u, x, ok, rho, l_in, h_in, z_in, sigma, k, steps):
+    """In-plane normal parts u (H, W, 2) refined per pixel by ``steps`` Gauss–Newton steps on
+    ρ·L_in u + lobe_i(u) = x_i (analytic Jacobians, at most 0.2 per step).
+
+    x (N, H, W) grey lamp passes, ok (N, H, W) their valid samples; rho, sigma, k (H, W); l_in,
+    h_in (N, 2) the in-plane lights and half vectors, z_in (2,) the viewer's.
+    """
+    for _ in range(steps):
+        res = rho[None] * np.einsum("nk,hwk->nhw", l_in, u) - x
+        jac = rho[None, ..., None] * l_in[:, None, None, :]
+        for i in range(len(l_in)):
+            value, grad = _lobe_in_plane(u, h_in[i], z_in, sigma, k)
+            res[i] += value
+            jac[i] += grad
+        res *= ok
+        jac *= ok[..., None]
+        jtj = np.einsum("nhwa,nhwb->hwab", jac, jac) + 1e-9 * np.eye(2)
+        jtr = np.einsum("nhwa,nhw->hwa", jac, res)
+        step = np.linalg.solve(jtj, -jtr[..., None])[..., 0]
+        step_norm = np.linalg.norm(step, axis=-1, keepdims=True)
+        u = u + step * np.minimum(1.0, 0.2 / np.maximum(step_norm, 1e-12))   # at most 0.2 per step
+    return u
+
+
 def remove_lamp_lobes(images, lights, specular, specular_light, labels=None, valid=None, rounds=8,
                       newton_steps=8, max_samples=20000, seed=0, specular_valid=None, max_joint_samples=4000):
     """Remove the specular lobes from coplanar lamp passes before two-lamp PS; σ, k, ρ fitted with them.
@@ -168,20 +192,7 @@ def remove_lamp_lobes(images, lights, specular, specular_light, labels=None, val
         rho = rho_r[labels]
         sig_map, k_map = sigma[labels], k[labels]
         u_before = u
-        for _ in range(newton_steps):
-            res = rho[None] * np.einsum("nk,hwk->nhw", l_in, u) - x
-            jac = rho[None, ..., None] * l_in[:, None, None, :]
-            for i in range(n):
-                value, grad = _lobe_in_plane(u, h_in[i], z_in, sig_map, k_map)
-                res[i] += value
-                jac[i] += grad
-            res *= ok
-            jac *= ok[..., None]
-            jtj = np.einsum("nhwa,nhwb->hwab", jac, jac) + 1e-9 * np.eye(2)
-            jtr = np.einsum("nhwa,nhw->hwa", jac, res)
-            step = np.linalg.solve(jtj, -jtr[..., None])[..., 0]
-            step_norm = np.linalg.norm(step, axis=-1, keepdims=True)
-            u = u + step * np.minimum(1.0, 0.2 / np.maximum(step_norm, 1e-12))   # at most 0.2 per step
+        u = _in_plane_gauss_newton(u, x, ok, rho, l_in, h_in, z_in, sig_map, k_map, newton_steps)
         if len(history):
             u = 0.5 * (u + u_before)
         history.append({"sigma": sigma.round(5).tolist(), "k": k.round(5).tolist(), "albedo_grey": rho_r.round(5).tolist()})
