@@ -1,6 +1,11 @@
 """Scene properties (``scene.glossscan``): the session, the reconstruction and the relight rig."""
 import bpy
-from glossscan_core.scanner import CYCLES, FORWARD_MODEL, SHEETS
+
+try:   # the sheet menu comes from the core's catalogue, so the core must be there to register
+    from glossscan_core.scanner import CYCLES, FORWARD_MODEL, SHEETS
+except ImportError as exc:  # pragma: no cover - only without the bundled wheels
+    raise ImportError(f"GlossScan cannot find its bundled glossscan_core ({exc}); install the GlossScan extension "
+                      "zip built for this platform, which bundles it") from exc
 
 from . import backends
 
