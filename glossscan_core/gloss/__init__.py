@@ -7,3 +7,11 @@ fit of a flat patch);
 :mod:`.refine` refines normals and albedo under the full model (Lambert + lobe), and fits σ, k
 jointly with the in-plane normals when every light lies in one plane.
 """
+from .fit import (GlossFit, fit_gonio_series, fit_reflector_lobe, fit_region, fit_region_model, local_maps,
+                  search_gloss)
+from .refine import fit_in_plane_model, refine_in_plane, refine_pixels
+from .separation import separate_specular, specular_from_residual, specular_residual
+
+__all__ = ["GlossFit", "fit_region", "local_maps", "search_gloss", "fit_region_model", "fit_reflector_lobe",
+           "fit_gonio_series", "refine_pixels", "refine_in_plane", "fit_in_plane_model", "separate_specular",
+           "specular_residual", "specular_from_residual"]

@@ -15,10 +15,12 @@ from ..normals.height import height_from_normals
 from ..regions import segment_albedo
 from ..registration import register_passes, sheet_frame_session
 from ..session import load_session, open_pass
-from .gloss import estimate_gloss, refine_jointly, refinement_blocker
-from .normals import estimate_normals
+from .gloss import GlossMaps, estimate_gloss, refine_jointly, refinement_blocker
+from .normals import NormalMaps, estimate_normals
 from .publish import check_output, write_map_set
 from .report import build_report, region_peak_albedo
+
+__all__ = ["reconstruct", "NormalMaps", "GlossMaps"]
 
 
 def reconstruct(session_dir, out_dir, method="auto", force=False, window=31, max_regions=6,
