@@ -8,9 +8,14 @@
 3. A metameric pair (equal under D65 for the CIE observer and for the scanner's RGB, built from
    basis spectra): ΔE2000 between its two patches under D65 and A, truth vs RGB vs spectral path.
 
-Usage: python benchmarks/colour.py [--dpi 40] [--seed 0]
+Usage: python benchmarks/colour.py [--dpi 40] [--seed 0] [--json PATH]
+
+``--json PATH`` also writes the three tables as printed (what ``tools/docs_figures.py`` renders).
 """
 import argparse
+import contextlib
+import io
+import json
 import sys
 import tempfile
 import time
@@ -53,11 +58,21 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--dpi", type=float, default=40.0)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--json", type=Path, metavar="PATH", help="also write the tables as JSON to PATH (atomically)")
     args = ap.parse_args(argv)
     t0 = time.perf_counter()
-    with tempfile.TemporaryDirectory(prefix="glossscan-colour-") as scratch:
+    tables = io.StringIO()
+    with tempfile.TemporaryDirectory(prefix="glossscan-colour-") as scratch, contextlib.redirect_stdout(tables):
         run(args, Path(scratch))
-    print(f"(benchmark took {time.perf_counter() - t0:.1f} s)")
+    print(tables.getvalue(), end="")
+    seconds = time.perf_counter() - t0
+    print(f"(benchmark took {seconds:.1f} s)")
+    if args.json:
+        from glossscan_core.imageio import atomic_write_text
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(args.json, json.dumps({"benchmark": "colour", "dpi": args.dpi, "seed": args.seed,
+                                                 "seconds": round(seconds, 1), "markdown": tables.getvalue()},
+                                                indent=1) + "\n")
     return 0
 
 

@@ -69,6 +69,8 @@ MEASUREMENTS = {m.name: m for m in (
                 note="needs GLOSSSCAN_DILIGENT=DIR, the folder holding ballPNG/ and bearPNG/"),
     Measurement("speed", ["benchmarks/speed.py", "--json", "out/speed.json"],
                 "out/speed.json", "speed.json", "a few minutes, ≈ 4 GB of memory"),
+    Measurement("colour", ["benchmarks/colour.py", "--json", "out/colour.json"],
+                "out/colour.json", "colour.json", "≈ 1–2 min"),
 )}
 
 
@@ -434,7 +436,15 @@ def render_speed(data, ctx):
     return "\n".join(lines)
 
 
+def render_colour(data, ctx):
+    """The colour benchmark's three tables, as the script wrote them (its headings one level down)."""
+    text = data["markdown"].strip().replace("\n### ", "\n#### ")
+    return (f"`python benchmarks/colour.py --dpi {data['dpi']:g} --seed {data['seed']}` ({data['seconds']:.0f} s).\n\n"
+            + ("#" + text if text.startswith("### ") else text))
+
+
 RENDERERS = {
+    "colour": render_colour,
     "relit-picture": render_picture,
     "main-job": render_main_job,
     "validate-suite": render_validate_table,
