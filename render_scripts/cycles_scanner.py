@@ -76,6 +76,8 @@ from glossscan_core.synthetic import write_truth
 MATERIAL_VARIANTS = ("glossy", "principled")
 #: sun strength that makes a Lambertian read ρ·cos θ (docs/conventions.md, Blender facts; exact at a 1-px box filter).
 SUN_STRENGTH = math.pi
+#: CPU threads a render uses (0: as many as the machine has); a caller rendering in parallel lowers it
+RENDER_THREADS = 0
 
 
 # --------------------------------------------------------------------------- temporary scene
@@ -88,6 +90,8 @@ class _Scene:
         s = self.scene
         s.render.engine = "CYCLES"
         s.cycles.device = "CPU"
+        s.render.threads_mode = "FIXED" if RENDER_THREADS else "AUTO"
+        s.render.threads = max(1, RENDER_THREADS)
         s.cycles.samples = int(samples)
         s.cycles.use_adaptive_sampling = False
         s.cycles.use_denoising = False
