@@ -85,6 +85,22 @@ def cached_session(spec, geometry, args):
     return folder, sheet, time.perf_counter() - t0
 
 
+#: a region counts on a sheet where it holds at least this share of the sheet's pixels
+REGION_MIN_SHARE = 0.01
+
+
+def regions_on_sheet(maps, session):
+    """How many regions of the map set cover at least REGION_MIN_SHARE of the sheet (the lid's
+    backing around a rotate-and-rescan sheet is a region of its own, and is left out)."""
+    import validate
+    from glossscan_core.maps import read_map
+    labels = read_map(maps, "labels")
+    labels = np.rint(labels[..., 0] if labels.ndim == 3 else labels).astype(int)
+    on = validate.sheet_mask(Path(session) / "truth", labels.shape)
+    counts = np.bincount(labels[on].ravel())
+    return int((counts >= REGION_MIN_SHARE * on.sum()).sum())
+
+
 def _worker_init(threads):
     import cycles_scanner
     cycles_scanner.RENDER_THREADS = threads
@@ -107,7 +123,7 @@ def run_one(seed, geometry, args):
         t0 = time.perf_counter()
         report = reconstruct(session, maps, method="auto", force=True)
         row.update(status="ok", method=report["method"], reconstruct_s=round(time.perf_counter() - t0, 2),
-                   regions=len(report["regions"]), **validate.compare_maps(maps, session / "truth"))
+                   regions=regions_on_sheet(maps, session), **validate.compare_maps(maps, session / "truth"))
         if args["relight"]:
             truth = validate.truth_map_set(session, Path(args["out"]) / "work" / e.name / geometry / "truth_maps")
             true_imgs, built = validate.relight_sets(sheet, "glossy", [("rec", maps, False), ("truth", truth, False)],

@@ -25,7 +25,7 @@ from ..geometry import angular_error_deg, gradients_from_normals, normals_from_g
 from ..optim import block_arrow_levenberg_marquardt, normal_blocks
 from ..parallel import map_chunks
 from ..reflectance import MIN_COS_THETA
-from .refine import fit_pixels, model_residual
+from .refine import fit_pixels, model_residual, refine_pixels
 
 #: σ reported for a region without any measurable specular lobe (matte), radians; also the
 #: broadest lobe a fit reports: the reflector pass sees α of a few tenths of a radian, so a wider
@@ -134,8 +134,10 @@ def fit_region(residual, alpha, cos_theta, noise_sigma, noise_floor, max_samples
         sigma, k = np.exp(params)
         return (lobe(a, c, sigma, k) - r) / scale
 
+    lower, upper = [np.log(1e-3), np.log(1e-6)], [np.log(MATTE_SIGMA), np.log(1e3)]
+    start = np.clip(start, lower, upper)     # the line's k can lie beyond the bound (a near-flat lobe)
     sol = least_squares(residuals, start, loss="soft_l1", f_scale=2.0, method="trf", x_scale=1.0,
-                        bounds=([np.log(1e-3), np.log(1e-6)], [np.log(MATTE_SIGMA), np.log(1e3)]))
+                        bounds=(lower, upper))
     sigma, k = np.exp(sol.x)
     dof = max(idx.size - 2, 1)
     s2 = float(np.sum(sol.fun**2) / dof)
@@ -319,6 +321,20 @@ def search_gloss(images, lights, valid, normal, candidates=(), max_pixels=600, s
     return best
 
 
+def best_gloss(images, lights, valid, normal, candidates):
+    """Index of the (σ, k) of ``candidates`` under which the full model explains a region's samples
+    best, and the cost per sample of each: every pixel refined from ``normal`` (:func:`refine_pixels`,
+    with its extra starts), its cost capped at SEARCH_OUTLIER_FACTOR × the first candidate's median."""
+    samples = max(int(valid.sum()) * images.shape[2], 1)
+    ones = np.ones(normal.shape[0], np.float32)
+    costs, cap = [], None
+    for s, kk in candidates:
+        res = refine_pixels(images, lights, valid, normal, s * ones, kk * ones, 20, 0.005)
+        cap = _outlier_cap(res.pixel_cost) if cap is None else cap
+        costs.append(float(np.minimum(res.pixel_cost, cap).sum() / samples))
+    return int(np.argmin(costs)), costs
+
+
 def fit_region_model(images, lights, valid, normal, sigma, k, max_iterations=40, tolerance=1e-5):
     """σ, k of a region and the normals of its sample pixels under the full model, jointly.
 
@@ -345,7 +361,7 @@ def fit_region_model(images, lights, valid, normal, sigma, k, max_iterations=40,
     ones = np.ones(P, np.float32)
     history, trace, iterations = [], [], 0
     for _ in range(2):
-        start = fit_pixels(images, lights, valid, normal, sigma * ones, k * ones, 20, 0.005)
+        start = refine_pixels(images, lights, valid, normal, sigma * ones, k * ones, 20, 0.005)
         if not history:
             history.append({"sigma": round(float(sigma), 5), "k": round(float(k), 5),
                             "mean_change_deg": round(float(angular_error_deg(start.normal, normal).mean()), 4)})

@@ -105,9 +105,54 @@ def refine_pixels(images, lights, valid, normal, sigma, k, max_iterations=30, to
             normal_out[redo[take]] = res.normal[take]
             albedo_out[redo[take]] = res.albedo[take]
             cost[redo[take]] = res.pixel_cost[take]
+    if multistart and cost.size:     # what the two starts left: the best normal of a coarse grid
+        per_sample = cost / samples
+        redo = np.flatnonzero(per_sample > 2.0 * np.median(per_sample))
+        if redo.size:
+            start = grid_start(images[:, redo], lights, valid[:, redo], sigma[redo], k[redo])
+            res = fit_pixels(images[:, redo], lights, valid[:, redo], start, sigma[redo], k[redo],
+                             max(max_iterations, GRID_ITERATIONS), tolerance_deg)
+            take = res.pixel_cost < cost[redo]
+            normal_out[redo[take]] = res.normal[take]
+            albedo_out[redo[take]] = res.albedo[take]
+            cost[redo[take]] = res.pixel_cost[take]
     total = max(int(valid.sum()) * images.shape[2], 1)
     return Refinement(normal_out, albedo_out, first.iterations, first.change_deg, first.cost_start,
                       float(cost.sum() / total), cost)
+
+
+#: the coarse grid of :func:`grid_start`: tilts from +z (degrees) and azimuth steps per tilt
+GRID_TILTS_DEG = (0.0, 8.0, 16.0, 24.0, 32.0, 40.0, 48.0)
+GRID_AZIMUTHS = 16
+#: Levenberg–Marquardt steps from a grid start at least (few pixels get one: more steps cost little)
+GRID_ITERATIONS = 30
+
+
+def grid_normals():
+    """(G, 3) unit normals of the coarse grid: GRID_TILTS_DEG × GRID_AZIMUTHS (one at the pole)."""
+    out = [(0.0, 0.0, 1.0)]
+    for tilt in np.radians(GRID_TILTS_DEG[1:]):
+        az = np.arange(GRID_AZIMUTHS) * 2 * np.pi / GRID_AZIMUTHS
+        out += list(zip(np.sin(tilt) * np.cos(az), np.sin(tilt) * np.sin(az), np.full(az.shape, np.cos(tilt))))
+    return np.asarray(out, np.float32)
+
+
+def grid_start(images, lights, valid, sigma, k):
+    """(P, 3) the normal of :func:`grid_normals` under which the full model (albedo eliminated)
+    explains each pixel best: a start for pixels whose local fits all stayed in a wrong minimum.
+    On a forward-model gold sheet (σ 0.11, k 0.95, slopes to 40°) photometric stereo started
+    the highlight pixels 29° off and 6 % of the pixels stayed > 5° off with cost 4·10⁸ times the
+    truth's; the grid's spacing (8°) lies within the reach of the local fit."""
+    best_cost = np.full(images.shape[1], np.inf)
+    best = np.zeros((images.shape[1], 3), np.float32)
+    for n in grid_normals():
+        start = np.broadcast_to(n, best.shape)
+        p, q = gradients_from_normals(start, min_nz=0.2)
+        r, _, _ = model_residual(p, q, images, lights, valid, sigma, k)
+        cost = np.einsum("pj,pj->p", r, r)
+        better = cost < best_cost
+        best_cost[better], best[better] = cost[better], n
+    return best
 
 
 def fit_pixels(images, lights, valid, normal, sigma, k, max_iterations=30, tolerance_deg=1e-3, step=1e-4):

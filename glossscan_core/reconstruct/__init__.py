@@ -12,10 +12,10 @@ from pathlib import Path
 
 from ..normals import choose_method
 from ..normals.height import height_from_normals
-from ..regions import segment_albedo
 from ..registration import register_passes, sheet_frame_session
 from ..session import load_session, open_pass
-from .gloss import GlossMaps, estimate_gloss, refine_jointly, refinement_blocker
+from ..regions import segment_albedo
+from .gloss import GlossMaps, estimate_gloss, refine_and_segment, refinement_blocker
 from .normals import NormalMaps, estimate_normals
 from .publish import check_output, write_map_set
 from .report import build_report, region_peak_albedo
@@ -58,19 +58,16 @@ def reconstruct(session_dir, out_dir, method="auto", force=False, window=31, max
     method, reason = maps.fallback or (method, reason)
     timings["normals"] = time.perf_counter() - clock
     clock = time.perf_counter()
-    labels, centres = segment_albedo(maps.albedo, mask=~maps.unsolved, max_regions=max_regions)
-    timings["regions"] = time.perf_counter() - clock
-    clock = time.perf_counter()
-    gloss = estimate_gloss(session, readers, maps.normal, maps.albedo, labels, len(centres),
-                           ~maps.unsolved, window, clipped_counts)
-    timings["gloss"] = time.perf_counter() - clock
-    clock = time.perf_counter()
-    blocker = refinement_blocker(session, gloss, joint_refinement)
-    if blocker:
+    blocker = refinement_blocker(session, joint_refinement)
+    if blocker:   # the albedo segmented as it is; the ps2 and sfs methods cleaned their passes of lobes
+        labels, centres = segment_albedo(maps.albedo, mask=~maps.unsolved, max_regions=max_regions)
+        segmentation = {"evidence": "the albedo of the normals stage"}
+        gloss = estimate_gloss(session, readers, maps.normal, maps.albedo, labels, len(centres),
+                               ~maps.unsolved, window, clipped_counts)
         refinement = {"applied": False, "reason": blocker}
     else:
-        fits, gloss = gloss.fits, None  # frees the first σ, k maps before the refit makes new ones
-        gloss, refinement = refine_jointly(session, readers, maps, fits, labels, len(centres), window, progress)
+        labels, centres, gloss, refinement, segmentation = refine_and_segment(
+            session, readers, maps, max_regions, window, progress, clipped_counts)
     timings["joint_refinement"] = time.perf_counter() - clock
 
     peak_albedo = region_peak_albedo(session, readers, maps.unsolved, labels)
@@ -82,6 +79,7 @@ def reconstruct(session_dir, out_dir, method="auto", force=False, window=31, max
 
     report = build_report(session, method, reason, maps, gloss, labels, centres, peak_albedo, clipped_counts,
                           registration, refinement)
+    report["segmentation"] = segmentation
     files = write_map_set(out_dir, session, maps, height, gloss, labels, report, timings, t_start)
     progress(f"wrote {len(files)} files to {out_dir}")
     return report

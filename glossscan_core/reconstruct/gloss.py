@@ -6,12 +6,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..geometry import angular_error_deg
-from ..gloss.fit import fit_region, fit_region_model, local_maps, search_gloss
-from ..gloss.refine import lobe_visible, refine_pixels
+from ..gloss.fit import best_gloss, fit_region, fit_region_model, local_maps, search_gloss
+from ..gloss.refine import refine_pixels
 from ..gloss.separation import region_noise, specular_from_residual, specular_residual
 from ..normals.photometric_stereo import COPLANAR_TOLERANCE, light_conditioning
 from ..parallel import map_chunks
-from ..reflectance import lobe_angles
+from ..reflectance import lobe_angles, torrance_sparrow
+from ..regions import albedo_to_lab, label_pixels, segment_albedo
 from .passes import BAND_ROWS
 
 
@@ -80,7 +81,7 @@ REFINE_PIXEL_ITERATIONS = 10
 REFINE_PIXEL_TOLERANCE_DEG = 0.02
 
 
-def refinement_blocker(session, gloss, enabled):
+def refinement_blocker(session, enabled):
     """Why joint refinement cannot run on this session (a sentence), or None when it can.
 
     It needs a reflector pass (σ, k to model the lobe with) and lamp + reflector lights that
@@ -88,7 +89,7 @@ def refinement_blocker(session, gloss, enabled):
     """
     if not enabled:
         return "disabled (joint_refinement=False)"
-    if gloss is None:
+    if not session.specular_passes:
         return "no reflector pass: no σ, k to model the lobe with"
     lights = np.array([p.light.direction for p in (*session.diffuse_passes, session.specular_passes[0])])
     cond = light_conditioning(lights)
@@ -97,6 +98,153 @@ def refinement_blocker(session, gloss, enabled):
                 "cannot fix the normal's third component; with two lamps (ps2) σ, k, the albedo and the "
                 "in-plane normals were fitted jointly under it before the solve (normals.lamp_lobes.joint)")
     return None
+
+
+def region_models(session, readers, maps, fits, labels, n_regions):
+    """Steps 1–2 of :func:`refine_jointly`: per region (σ, k) under the full model over the lamp and
+    reflector passes, with the search's and the joint fit's reports: (gloss, search, history)."""
+    used = (*session.diffuse_passes, session.specular_passes[0])
+    lights = np.array([p.light.direction for p in used])
+    chosen, values, valid_s = _gather_region_samples(session, readers, used, maps, labels, n_regions)
+    normal_flat = maps.normal.reshape(-1, 3)
+    region_gloss, search = [], []
+    for r, (fit, at) in enumerate(zip(fits, chosen)):
+        if at is None:
+            region_gloss.append((fit.sigma, 0.0 if fit.matte else fit.k))
+            continue
+        sig, kk, cost = search_gloss(values[r], lights, valid_s[r], normal_flat[at],
+                                     [] if fit.matte else [(fit.sigma, fit.k)])
+        region_gloss.append((sig, kk))
+        search.append({"region": r, "sigma": sig, "k": kk, "cost": cost, "fit_sigma_k": [fit.sigma, fit.k],
+                       "fit_matte": bool(fit.matte)})
+    history = []
+    for r, at in enumerate(chosen):
+        if at is None or region_gloss[r][1] == 0:
+            history.append(None)
+            continue
+        # σ, k and the normals trade off (a narrower lobe with normals turned toward it): the joint fit
+        # runs from the search's best and from the paper's fit, and the one the data favour is kept
+        # (measured on a forward-model gold sheet, true σ 0.11, k 0.95: from the search's 0.08, 0.8 it
+        # ended at 0.080, 0.85 and 3.9° mean, from the paper's 0.167, 0.91 at 0.110, 0.953 and 0.8°)
+        starts = [region_gloss[r]] + ([(fits[r].sigma, fits[r].k)] if not fits[r].matte
+                                      and (fits[r].sigma, fits[r].k) != region_gloss[r] else [])
+        ends = [fit_region_model(values[r], lights, valid_s[r], normal_flat[at], *g, max_iterations=REFINE_ITERATIONS)
+                for g in starts]
+        pick, costs = best_gloss(values[r], lights, valid_s[r], normal_flat[at], [e[:2] for e in ends])
+        sig, kk, h = ends[pick]
+        if len(ends) > 1:
+            h[-1]["start_costs"] = [round(c, 9) for c in costs]
+            h[-1]["start"] = ["search", "paper fit"][pick]
+        region_gloss[r] = (sig, kk)
+        history.append(h)
+    return region_gloss, search, history
+
+
+#: a lamp with n·s below this leaves the photometric-stereo albedo of a pixel uncertain (attached shadow)
+SHADOW_COS = 0.05
+#: a pixel's albedo is highlight-free evidence of its material where the lamps' predicted lobes would
+#: move its photometric-stereo albedo by less than this (pixel units, 1 = the white reference): a third
+#: of the segmentation's tolerance (4 ΔE*ab ≈ 0.033 in ρ at L* 50). Absolute, not relative to ρ, so
+#: that a dark material's flat parts, where the lamps see no lobe, still count
+LOBE_FREE_LEVEL = 0.01
+#: most rounds of refinement → segmentation in :func:`refine_and_segment`
+SEGMENT_ROUNDS = 3
+#: the labels count as settled when at most this share of the pixels changed region
+SETTLED_SHARE = 0.005
+
+
+def lobe_free(session, maps, labels, region_gloss):
+    """(H, W) bool: solved pixels that no lamp leaves in attached shadow and whose albedo the lamps'
+    predicted lobes (§3.3, eq. 1, each region's σ, k) would move by less than LOBE_FREE_LEVEL."""
+    sigma = np.array([g[0] for g in region_gloss], np.float32)
+    k = np.array([g[1] for g in region_gloss], np.float32)
+    free = np.empty(labels.shape, bool)
+
+    def band(rows):
+        normal, lab = maps.normal[rows], labels[rows]
+        lobe_sum = np.zeros(lab.shape, np.float32)
+        weight = np.zeros(lab.shape, np.float32)
+        lit = ~maps.unsolved[rows]
+        for p in session.diffuse_passes:
+            s = p.light.direction.astype(np.float32)
+            shading = np.einsum("hwi,i->hw", normal, s)
+            lit &= shading > SHADOW_COS
+            lobe_sum += np.maximum(shading, 0.0) * torrance_sparrow(normal, s, sigma[lab], k[lab])
+            weight += shading * shading
+        free[rows] = lit & (lobe_sum <= LOBE_FREE_LEVEL * np.maximum(weight, 1e-8))
+
+    map_chunks(band, labels.shape[0], BAND_ROWS // 4)
+    return free
+
+
+def relabelled_share(old, new):
+    """Share of pixels whose region changed between two label maps, regions matched by overlap."""
+    counts = np.zeros((int(old.max()) + 1, int(new.max()) + 1), np.int64)
+    np.add.at(counts, (old.ravel(), new.ravel()), 1)
+    if counts.shape[0] != counts.shape[1]:
+        return 1.0
+    return 1.0 - counts.max(axis=1).sum() / old.size if len(set(counts.argmax(axis=1))) == len(counts) else 1.0
+
+
+#: a colour cluster is a material only where at least this share of its pixels are lobe-free, relative
+#: to the sheet's share: a cluster made by highlights lies where lobes are predicted, a material anywhere
+SUPPORT_RATIO = 0.5
+
+
+def material_regions(albedo, usable, free, max_regions):
+    """(labels, centres, clusters found) of the refined ``albedo``: colour clusters of every solved
+    pixel (:func:`~glossscan_core.regions.segment_albedo`), each kept only where SUPPORT_RATIO of
+    the sheet's share of ``free`` pixels supports it; the others' pixels go to the nearest kept one."""
+    labels, centres = segment_albedo(albedo, mask=usable, max_regions=max_regions)
+    if len(centres) == 1:
+        return labels, centres, 1
+    sheet_share = free[usable].mean() if usable.any() else 0.0
+    pixels = np.bincount(labels[usable], minlength=len(centres))
+    supported = np.bincount(labels[usable & free], minlength=len(centres))
+    keep = supported >= SUPPORT_RATIO * sheet_share * pixels
+    if keep.all() or not keep.any():
+        return labels, centres, len(centres)
+    return label_pixels(albedo, centres[keep]), centres[keep], len(centres)
+
+
+def refine_and_segment(session, readers, maps, max_regions, window, progress, clipped_counts):
+    """Regions of the sheet's materials from evidence a highlight cannot fake, with the joint refinement.
+
+    Photometric stereo takes the lamp passes as diffuse, so on a glossy, steep sheet their
+    highlights enter its albedo as bright blobs, which a segmentation of that albedo makes regions
+    of their own (whose σ, k then come out absurd). Here the sheet starts as one region; each
+    round fits σ, k per region and refines normals and albedo under the full model
+    (:func:`refine_jointly`), then segments the refined albedo (:func:`material_regions`): a
+    colour cluster found only where the first round's lobe is predicted is a highlight, not a
+    material. Rounds stop when the labels settle (SETTLED_SHARE) or after SEGMENT_ROUNDS. A
+    uniform sheet is one region after one round. Returns (labels, centres, gloss, refinement
+    report, segmentation report); ``maps`` are updated in place.
+    """
+    usable = ~maps.unsolved
+    labels = np.zeros(usable.shape, np.uint8)
+    centres = albedo_to_lab(maps.albedo[usable].mean(axis=0) if usable.any() else maps.albedo[0, 0])[None]
+    rounds, free = [], None
+    for round_ in range(1, SEGMENT_ROUNDS + 1):
+        counts = clipped_counts if round_ == 1 else {p.file.name: 0 for p in session.passes}
+        first = estimate_gloss(session, readers, maps.normal, maps.albedo, labels, len(centres), usable, window,
+                               counts)
+        gloss, refinement = refine_jointly(session, readers, maps, first.fits, labels, len(centres), window,
+                                           progress)
+        del first
+        if free is None:              # where the sheet-wide lobe of the first round shows in no lamp pass
+            free = lobe_free(session, maps, labels, [(r["sigma"], r["k"]) for r in refinement["regions"]])
+        new, new_centres, found = material_regions(maps.albedo, usable, free, max_regions)
+        changed = float(relabelled_share(labels, new))
+        rounds.append({"regions": len(centres), "clusters_found": found, "regions_found": len(new_centres),
+                       "relabelled_share": round(changed, 5)})
+        if changed <= SETTLED_SHARE or round_ == SEGMENT_ROUNDS:
+            break                         # the labels, σ and k of the last refinement stay together
+        labels, centres = new, new_centres
+        progress(f"{len(centres)} material region(s) on the refined albedo: fitting and refining again")
+    segmentation = {"evidence": "the refined albedo; a colour cluster counts where the lamps show no lobe",
+                    "lobe_free_share": round(float(free[usable].mean()) if usable.any() else 0.0, 4),
+                    "rounds": rounds, "settled": bool(changed <= SETTLED_SHARE)}
+    return labels, centres, gloss, refinement, segmentation
 
 
 def refine_jointly(session, readers, maps, fits, labels, n_regions, window, progress):
@@ -122,30 +270,9 @@ def refine_jointly(session, readers, maps, fits, labels, n_regions, window, prog
     ``fits``: the first gloss fit per region. Updates ``maps`` in place; returns (gloss, report
     dict). :func:`refinement_blocker` says first whether it can run.
     """
-    lamps = np.array([p.light.direction for p in session.diffuse_passes])
     used = (*session.diffuse_passes, session.specular_passes[0])
     lights = np.array([p.light.direction for p in used])
-    chosen, values, valid_s = _gather_region_samples(session, readers, used, maps, labels, n_regions)
-    normal_flat = maps.normal.reshape(-1, 3)   # a view: follows the refinement
-    region_gloss, search = [], []
-    for r, (fit, at) in enumerate(zip(fits, chosen)):
-        if at is None:
-            region_gloss.append((fit.sigma, 0.0 if fit.matte else fit.k))
-            continue
-        sig, kk, cost = search_gloss(values[r], lights, valid_s[r], normal_flat[at],
-                                     [] if fit.matte else [(fit.sigma, fit.k)])
-        region_gloss.append((sig, kk))
-        search.append({"region": r, "sigma": sig, "k": kk, "cost": cost, "fit_sigma_k": [fit.sigma, fit.k],
-                       "fit_matte": bool(fit.matte)})
-    history = []
-    for r, at in enumerate(chosen):
-        if at is None or region_gloss[r][1] == 0:
-            history.append(None)
-            continue
-        sig, kk, h = fit_region_model(values[r], lights, valid_s[r], normal_flat[at], *region_gloss[r],
-                                      max_iterations=REFINE_ITERATIONS)
-        region_gloss[r] = (sig, kk)
-        history.append(h)
+    region_gloss, search, history = region_models(session, readers, maps, fits, labels, n_regions)
     region_sigma = np.array([g[0] for g in region_gloss], np.float32)   # looked up per band: no full-size maps
     region_k = np.array([g[1] for g in region_gloss], np.float32)
     totals = {"pixels": 0, "lm_iterations": 0, "change_sum": 0.0, "change_max": 0.0, "cost_start": 0.0,
@@ -156,9 +283,11 @@ def refine_jointly(session, readers, maps, fits, labels, n_regions, window, prog
         images, valid = np.stack(band), ~np.stack(clipped)
         normal = maps.normal[rows]
         sigma, k = region_sigma[labels[rows]], region_k[labels[rows]]
-        select = lobe_visible(normal, lamps, sigma, k)
-        select |= (np.einsum("hwi,ni->hwn", normal, lamps.astype(np.float32)) < 0.05).any(axis=-1)
-        select &= ~maps.unsolved[rows] & (valid.sum(axis=0) >= 3) & (k > 0)
+        # every solved pixel of a glossy region: photometric stereo's normal of a highlight pixel
+        # is pulled off so far that the lobe it predicts there is faint (measured: 0.0025 against
+        # 0.06 at the true normal), so selecting by the predicted lobe left 21 % of a sheet's
+        # pixels, its highlights, at 5.3° (0.67° mean over the sheet refined, 1.57° selected)
+        select = ~maps.unsolved[rows] & (valid.sum(axis=0) >= 3) & (k > 0)
         if not select.any():
             return None
         res = refine_pixels(images[:, select], lights, valid[:, select], normal[select],

@@ -1,0 +1,45 @@
+"""Glossy, steep sheets: a lamp's highlight must never become a material (forward model, 128 px)."""
+import numpy as np
+import pytest
+
+from glossscan_core.geometry import angular_error_deg
+from glossscan_core.maps import MapSet
+from glossscan_core.reconstruct import reconstruct
+from glossscan_core.synthetic import SheetMaps, gaussian_bumps, normals_from_height, write_synthetic_session
+
+
+def gold_sticker(size=128, dpi=300.0, seed=3):
+    """A uniform gold-like sticker (the paper's Table 2 material, σ 0.11, k 0.95) on dense bumps
+    with slopes to 40°: a white lobe over a dark, saturated body."""
+    rng = np.random.default_rng(seed)
+    extent = size * 25.4 / dpi
+    n = 30
+    widths = rng.uniform(0.03, 0.06, n) * extent
+    height = gaussian_bumps((size, size), dpi, rng.uniform(0.05, 0.95, (n, 2)), widths,
+                            0.6 * widths * rng.choice([-1, 1], n))
+    albedo = np.empty((size, size, 3), np.float32)
+    albedo[:] = (0.30, 0.20, 0.05)
+    return SheetMaps(albedo, normals_from_height(height, dpi), height.astype(np.float32),
+                     np.full((size, size), 0.11, np.float32), np.full((size, size), 0.95, np.float32), dpi)
+
+
+@pytest.fixture(scope="module")
+def gold_three_light(tmp_path_factory):
+    sheet = gold_sticker()
+    folder = tmp_path_factory.mktemp("gold")
+    write_synthetic_session(sheet, folder / "session", "three-light", seed=0)
+    report = reconstruct(folder / "session", folder / "maps")
+    return sheet, report, MapSet.read(folder / "maps", ("albedo", "normal", "sigma", "k"))
+
+
+def test_a_uniform_glossy_steep_sheet_is_one_region_with_sub_degree_normals(gold_three_light):
+    # measured: one region, 0.80° mean (p95 1.5°), σ 0.112, k 0.948, albedo within 0.001; with the
+    # highlights left in the albedo it was three regions and 2.5° (p95 15°)
+    sheet, report, maps = gold_three_light
+    assert np.degrees(np.arccos(sheet.normal[..., 2].min())) > 35
+    assert len(report["regions"]) == 1
+    assert report["segmentation"]["settled"]
+    err = angular_error_deg(maps.normal, sheet.normal)
+    assert err.mean() < 1.0 and np.percentile(err, 95) < 2.5
+    assert abs(np.median(maps.sigma) / 0.11 - 1) < 0.05 and abs(np.median(maps.k) / 0.95 - 1) < 0.05
+    assert np.abs(np.median(maps.albedo.reshape(-1, 3), axis=0) - (0.30, 0.20, 0.05)).max() < 0.005
