@@ -14,6 +14,10 @@ import numpy as np
 from .geometry import dot, half_vector
 
 MIN_COS_THETA = 1e-3
+#: a lobe below this (pixel units, 1 = the white reference) leaves a pixel's albedo as evidence of its
+#: material: a third of the colour segmentation's tolerance (4 ΔE*ab ≈ 0.033 in ρ at L* 50).
+#: Absolute, not relative to ρ, so that a dark material's flat parts, where no lobe shows, count
+NEGLIGIBLE_LOBE = 0.01
 
 
 def lambert(albedo, normal, light):

@@ -278,14 +278,17 @@ def _refine_by_columns(normal, a, sigma_eff, sigma_px, solved, highlight):
 
 def two_lamp(images, lights, albedo, specular=None, specular_light=None, valid=None, root_sigmas=3.0,
              inconsistent_sigmas=4.0, max_inconsistent=0.05, refine=True, root_smoothing_px=2.0, opening_px=5,
-             albedo_factors=ALBEDO_FACTORS, flat_px=16.0):
+             albedo_factors=ALBEDO_FACTORS, flat_px=16.0, lobe_free=None):
     """Normals from two (or more coplanar) lamp passes with known albedo (paper §4.1).
 
     images: (N, H, W, C) float32 lamp passes in docs/conventions.md units; lights: (N, 3) unit vectors,
     coplanar; albedo: ρ as a scalar, (C,), (H, W) or (H, W, C) (e.g. the §3.1 histogram-peak
     albedo per region); specular: optional reflector pass (H, W, C) with ``specular_light``;
-    valid: (N, H, W) bool, False for clipped samples. See the module text for the method, its
-    sign resolution and the ill-posed case (raises AlbedoVariesError). Global: the whole image
+    valid: (N, H, W) bool, False for clipped samples; ``lobe_free`` (H, W) bool: where the lamps'
+    lobes, removed from ``images`` beforehand, were negligible (None: everywhere) — only there can
+    |g_in| > ρ say that the albedo varies, since elsewhere it may be what is left of a lobe the
+    model does not fit exactly. See the module text for the method, its sign resolution and the
+    ill-posed case (raises AlbedoVariesError). Global: the whole image
     is needed at once; peak memory ≈ 370 bytes per pixel besides the input (measured with
     tracemalloc at 384² px: float64 work maps for the sign resolution and the banded refinement).
     """
@@ -351,8 +354,10 @@ def two_lamp(images, lights, albedo, specular=None, specular_light=None, valid=N
     expected_limit = min(FLAT_SNR * spread, np.sin(np.radians(FLAT_MAX_TILT_DEG)) ** 2)
     flat = usable & (expected <= expected_limit) & (smooth <= centre + root_sigmas * spread)
     seeds |= flat
-    frac = float((inconsistent & ~highlight & ~flat).sum()) / max(int(solved.sum()), 1)
+    judged = solved if lobe_free is None else solved & lobe_free
+    frac = float((inconsistent & ~highlight & ~flat & judged).sum()) / max(int(judged.sum()), 1)
     report = {"noise_sigma_w2": sigma, "inconsistent_fraction": round(frac, 5), "albedo_factor": albedo_factor,
+              "albedo_judged_pixels": int(judged.sum()),
               "albedo_curl": report_energies if albedo_factors else None,
               "highlight_pixels": int(highlight.sum()), "lamp_plane_normal": m.round(6).tolist(),
               "noise_scale_range": [round(float(scale_px.min()), 4), round(float(scale_px.max()), 4)],
@@ -361,7 +366,7 @@ def two_lamp(images, lights, albedo, specular=None, specular_light=None, valid=N
     # a varying albedo matters where n_x could be measured: pixels taken as flat above do not count
     if frac > max_inconsistent:
         raise AlbedoVariesError(
-            f"{100 * frac:.1f} % of the pixels are brighter than the albedo given allows (|g_in| > ρ; "
+            f"{100 * frac:.1f} % of the pixels{'' if lobe_free is None else ' free of lamp lobes'} are brighter than the albedo given allows (|g_in| > ρ; "
             f"eq. 1 violated beyond {inconsistent_sigmas:g} σ, away from the lamps' highlights; at most "
             f"{100 * max_inconsistent:g} % may be): the albedo varies from pixel to pixel, and two lamps in one plane cannot separate it from "
             "the normal's out-of-plane component. Give a per-region or per-pixel albedo, or scan the sheet "

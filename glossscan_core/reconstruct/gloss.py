@@ -11,7 +11,7 @@ from ..gloss.refine import refine_pixels
 from ..gloss.separation import region_noise, specular_from_residual, specular_residual
 from ..normals.photometric_stereo import COPLANAR_TOLERANCE, light_conditioning
 from ..parallel import map_chunks
-from ..reflectance import lobe_angles, torrance_sparrow
+from ..reflectance import NEGLIGIBLE_LOBE, lobe_angles, torrance_sparrow
 from ..regions import albedo_to_lab, label_pixels, segment_albedo
 from .passes import BAND_ROWS
 
@@ -142,11 +142,6 @@ def region_models(session, readers, maps, fits, labels, n_regions):
 
 #: a lamp with n·s below this leaves the photometric-stereo albedo of a pixel uncertain (attached shadow)
 SHADOW_COS = 0.05
-#: a pixel's albedo is highlight-free evidence of its material where the lamps' predicted lobes would
-#: move its photometric-stereo albedo by less than this (pixel units, 1 = the white reference): a third
-#: of the segmentation's tolerance (4 ΔE*ab ≈ 0.033 in ρ at L* 50). Absolute, not relative to ρ, so
-#: that a dark material's flat parts, where the lamps see no lobe, still count
-LOBE_FREE_LEVEL = 0.01
 #: most rounds of refinement → segmentation in :func:`refine_and_segment`
 SEGMENT_ROUNDS = 3
 #: the labels count as settled when at most this share of the pixels changed region
@@ -155,7 +150,7 @@ SETTLED_SHARE = 0.005
 
 def lobe_free(session, maps, labels, region_gloss):
     """(H, W) bool: solved pixels that no lamp leaves in attached shadow and whose albedo the lamps'
-    predicted lobes (§3.3, eq. 1, each region's σ, k) would move by less than LOBE_FREE_LEVEL."""
+    predicted lobes (§3.3, eq. 1, each region's σ, k) would move by less than NEGLIGIBLE_LOBE."""
     sigma = np.array([g[0] for g in region_gloss], np.float32)
     k = np.array([g[1] for g in region_gloss], np.float32)
     free = np.empty(labels.shape, bool)
@@ -171,7 +166,7 @@ def lobe_free(session, maps, labels, region_gloss):
             lit &= shading > SHADOW_COS
             lobe_sum += np.maximum(shading, 0.0) * torrance_sparrow(normal, s, sigma[lab], k[lab])
             weight += shading * shading
-        free[rows] = lit & (lobe_sum <= LOBE_FREE_LEVEL * np.maximum(weight, 1e-8))
+        free[rows] = lit & (lobe_sum <= NEGLIGIBLE_LOBE * np.maximum(weight, 1e-8))
 
     map_chunks(band, labels.shape[0], BAND_ROWS // 4)
     return free

@@ -4,17 +4,19 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..albedo import histogram_peak_albedo
+from ..albedo import histogram_peak, histogram_peak_albedo
 from ..errors import AlbedoVariesError
 from ..normals import choose_method
 from ..normals.photometric_stereo import BAND_PIXELS as PS_BAND_PIXELS
 from ..normals.photometric_stereo import (
     COPLANAR_TOLERANCE,
+    grey,
     least_squares,
     light_conditioning,
     robust,
 )
 from ..parallel import map_chunks
+from ..reflectance import NEGLIGIBLE_LOBE
 from ..regions import segment_albedo
 from .passes import read_whole
 
@@ -161,15 +163,29 @@ def _normals_two_lamp(session, readers, clipped_counts, progress):
         except TwoLampError:
             lobes = None                      # reflector off the lamps' plane: passes taken as diffuse
         if lobes is not None:
+            # where a lobe came off, |g_in| > ρ may be what the model left of it: not a varying albedo
+            lobe_free = grey(images - lobes.images).max(axis=0) <= NEGLIGIBLE_LOBE
             images = lobes.images
             albedo_map = lobes.albedo[labels].astype(np.float32)
+            # |g_in| = ρ·|n_in| ≤ ρ: where no lobe was removed, the histogram peak of |g_in| (flat parts
+            # and the n_x = 0 line of every bump) is a floor for ρ that a lobe model off the sheet's
+            # true lobe cannot bias (measured, Cycles dense bumps σ 0.10, k 1.35: the joint fit's ρ
+            # 7 % low, the peak 2 % low, and 80 % of the lobe-free pixels then read |g_in| > ρ)
+            g_in = np.linalg.norm(np.einsum("kn,nhw->hwk", pinv, grey(images)), axis=-1)
+            for r in range(int(labels.max()) + 1):
+                inside = lobe_free & mask & (labels == r)
+                floor = histogram_peak(g_in[inside]) if inside.sum() >= 100 else float("nan")
+                current = float(grey(lobes.albedo[r][None])[0])
+                if np.isfinite(floor) and floor > current > 0:
+                    albedo_map[labels == r] *= np.float32(floor / current)
+            del g_in
     # with a lobe in every region, the albedo was fitted jointly with σ, k and the in-plane normals
     # (refine.fit_in_plane_model) and two_lamp() keeps it: its rescaling by the least curl picked
     # ρ·0.9925 on a bump of variance 4 mm², which flattened it (3.9° mean against 1.2°); a matte
     # region leaves ρ and |u| inseparable, and the histogram peak with the curl's factor stays
     joint = lobes is not None and all(lobes.report["albedo_fitted"])
     res = two_lamp(images, lights, albedo_map, specular, specular_light, valid,
-                   **({"albedo_factors": ()} if joint else {}))
+                   lobe_free=lobe_free if lobes is not None else None, **({"albedo_factors": ()} if joint else {}))
     if lobes is not None:
         res.report["lamp_lobes"] = {"sigma": lobes.sigma.round(5).tolist(), "k": lobes.k.round(5).tolist(),
                                     "lobe_max": round(lobes.report["lobe_max"], 5),
