@@ -8,12 +8,56 @@ the paper (§3.3, eq. 1), in the pixel units of docs/conventions.md::
 α: angle between n and the half vector of s and the viewer +z; θ: angle between n and
 +z; σ in radians; k in pixel units. The specular term has the light's colour (white):
 the dichromatic model of the paper's §3.3.
+
+The lobe is evaluated here only (:func:`lobe`, :func:`lobe_from_cos`, :func:`lobe_gradient`),
+and every fit bounds σ and k by the constants below.
 """
 import numpy as np
 
 from .geometry import dot, half_vector
 
-MIN_COS_THETA = 1e-3
+#: cos θ clamp, and the fewest a fitted sample has: viewed from +z, a surface tilted past 80° is not resolved
+MIN_COS_THETA = float(np.cos(np.radians(80.0)))
+#: narrowest σ (rad) fitted or evaluated: 0.6°, finer than the angular spacing of any pass's samples
+SIGMA_MIN = 0.01
+#: broadest σ (rad) fitted: over the reflector's α of a few tenths a broader lobe is flat, i.e. albedo
+#: (measured: a misregistered crumple fitted σ 2.4 and relit at 8 dB; the broadest true lobe is 0.57)
+SIGMA_MAX = 1.0
+#: faintest k (pixel units) a fit returns: below one 16-bit code (1.5e-5); the floor of fits in log k
+K_MIN = 1e-6
+#: brightest k a fit returns: 10× white, far above a scan's full scale (≈ 2× white at exposure 0.5)
+K_MAX = 10.0
+#: σ reported with k = 0, the one meaning of matte (no measurable lobe): the broadest, SIGMA_MAX
+MATTE_SIGMA = SIGMA_MAX
+
+
+def lobe(alpha, cos_theta, sigma, k):
+    """Eq. (1), k·exp(−α²/(2σ²))/cos θ: α (rad), cos θ clamped at MIN_COS_THETA, σ (rad) at SIGMA_MIN.
+
+    Arrays broadcast; the result has their dtype (float32 in, float32 out).
+    """
+    sigma = np.maximum(sigma, SIGMA_MIN)
+    return k * np.exp(-np.square(alpha) / (2 * np.square(sigma))) / np.maximum(cos_theta, MIN_COS_THETA)
+
+
+def lobe_from_cos(cos_alpha, cos_theta, sigma, k):
+    """Eq. (1) from cos α (clipped to [−1, 1]) and cos θ, as :func:`lobe`."""
+    return lobe(np.arccos(np.clip(cos_alpha, -1.0, 1.0)), cos_theta, sigma, k)
+
+
+def lobe_gradient(cos_alpha, cos_theta, sigma, k):
+    """Eq. (1) and its partial derivatives: (I_s, ∂I_s/∂cos α, ∂I_s/∂cos θ), as :func:`lobe_from_cos`.
+
+    ∂I_s/∂cos α = I_s·α/(σ² sin α) (→ I_s/σ² at α = 0); ∂I_s/∂cos θ = −I_s/cos θ, 0 where clamped.
+    """
+    cos_alpha = np.clip(cos_alpha, -1.0, 1.0)
+    alpha = np.arccos(cos_alpha)
+    value = lobe(alpha, cos_theta, sigma, k)
+    sin_a = np.sqrt(1.0 - np.square(cos_alpha))
+    ratio = np.where(sin_a > 1e-6, alpha / np.maximum(sin_a, 1e-12), 1.0)     # α / sin α → 1 at α = 0
+    d_cos_alpha = value * ratio / np.square(np.maximum(sigma, SIGMA_MIN))
+    d_cos_theta = np.where(cos_theta > MIN_COS_THETA, -value / np.maximum(cos_theta, MIN_COS_THETA), 0.0)
+    return value, d_cos_alpha, d_cos_theta
 
 
 def lambert(albedo, normal, light):
@@ -32,15 +76,9 @@ def lobe_angles(normal, light):
 
 
 def torrance_sparrow(normal, light, sigma, k):
-    """Simplified Torrance–Sparrow lobe k·exp(−α²/(2σ²))/cos θ (paper §3.3, eq. 1), float32.
-
-    Zero where the light is behind the surface (n·s ≤ 0); cos θ is clamped at 1e-3.
-    """
+    """The lobe of eq. (1) for unit normals (..., 3) under one light (3,), zero where n·s ≤ 0; float32."""
     alpha, cos_theta = lobe_angles(normal, light)
-    lit = dot(normal, light) > 0
-    sigma = np.maximum(sigma, 1e-6)
-    value = k * np.exp(-(alpha**2) / (2.0 * sigma**2)) / np.maximum(cos_theta, MIN_COS_THETA)
-    return np.where(lit, value, 0.0).astype(np.float32)
+    return np.where(dot(normal, light) > 0, lobe(alpha, cos_theta, sigma, k), 0.0).astype(np.float32)
 
 
 def render(albedo, normal, light, sigma=None, k=None, intensity=1.0):
