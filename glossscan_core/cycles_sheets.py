@@ -17,7 +17,8 @@ import numpy as np
 from scipy.ndimage import gaussian_filter
 
 from .errors import SimulatorError
-from .gloss.fit import MATTE_SIGMA, fit_region
+from .gloss.fit import fit_region
+from .reflectance import MATTE_SIGMA, lobe
 from .scanner import CYCLES_LID_ALBEDO, CYCLES_SHEETS, GONIO_ANGLES_DEG
 from .synthetic import SheetMaps, gaussian_bumps, normals_from_height
 
@@ -277,8 +278,7 @@ def gonio_result(material, variant, albedo, full, black):
             "angles_deg": list(GONIO_ANGLES_DEG),
             "specular": [float(v) for v in specular.mean(axis=1)],
             "check": [{"angle_deg": a, "rendered": float(v), "model": float(m), "ratio": float(v / m) if m > 0 else None}
-                      for a, v, m in ((a, v, 0.0 if fit.matte else
-                                       fit.k * math.exp(-math.radians(a / 2) ** 2 / (2 * fit.sigma**2)))
+                      for a, v, m in ((a, v, 0.0 if fit.matte else lobe(math.radians(a / 2), 1.0, fit.sigma, fit.k))
                                       for a, v in zip(GONIO_CHECK_DEG, check))]}
 
 

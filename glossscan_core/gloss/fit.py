@@ -24,15 +24,9 @@ from scipy.optimize import least_squares
 from ..geometry import angular_error_deg, gradients_from_normals, normals_from_gradients
 from ..optim import block_arrow_levenberg_marquardt, normal_blocks
 from ..parallel import map_chunks
-from ..reflectance import MIN_COS_THETA
+from ..reflectance import K_MAX, K_MIN, MATTE_SIGMA, MIN_COS_THETA, SIGMA_MAX, SIGMA_MIN, lobe
 from .refine import fit_pixels, model_residual
 
-#: σ reported for a region without any measurable specular lobe (matte), radians; also the
-#: broadest lobe a fit reports: the reflector pass sees α of a few tenths of a radian, so a wider
-#: lobe is flat there and indistinguishable from the albedo (measured: a misregistered crumple
-#: fitted σ 2.4, which the Principled mapping turned into Specular IOR Level 7 and a relit PSNR of
-#: 8 dB; the broadest true lobe of the suite is 0.46).
-MATTE_SIGMA = 1.0
 #: fewest above-noise samples for a region fit.
 MIN_SAMPLES = 20
 #: a region fit reads at most about this many pixels (a regular stride): the paper's line over
@@ -83,11 +77,6 @@ def fit_line(X, Y, weights=None):
     return float(1.0 / np.sqrt(slope)), float(np.exp(intercept))
 
 
-def lobe(alpha, cos_theta, sigma, k):
-    """Eq. (1) with cos θ clamped at 1e-3."""
-    return k * np.exp(-np.square(alpha) / (2.0 * sigma**2)) / np.maximum(cos_theta, MIN_COS_THETA)
-
-
 def _confidence(rel_sigma, rel_k):
     return float(1.0 / (1.0 + (np.hypot(rel_sigma, rel_k) / 0.1) ** 2))
 
@@ -108,7 +97,7 @@ def fit_region(residual, alpha, cos_theta, noise_sigma, noise_floor, max_samples
     if residual.size > max_pixels:
         stride = -(-residual.size // max_pixels)
         residual, alpha, cos_theta = residual[::stride], alpha[::stride], cos_theta[::stride]
-    ok = np.isfinite(residual) & np.isfinite(alpha) & (cos_theta > 0.05)
+    ok = np.isfinite(residual) & np.isfinite(alpha) & (cos_theta > MIN_COS_THETA)
     above = ok & (residual > noise_floor)
     n_above = int(above.sum())
     if n_above < MIN_SAMPLES:
@@ -122,11 +111,12 @@ def fit_region(residual, alpha, cos_theta, noise_sigma, noise_floor, max_samples
         # drawn with replacement, then deduplicated: O(max_samples), unlike a permutation of idx
         idx = idx[np.unique(np.random.default_rng(seed).integers(0, idx.size, max_samples))]
     a, c, r = (v[idx].astype(np.float64) for v in (alpha, cos_theta, residual))
-    if np.isfinite(sigma_lin) and 1e-3 < sigma_lin < MATTE_SIGMA and k_lin > 0:
+    lo, hi = np.log([SIGMA_MIN, K_MIN]), np.log([SIGMA_MAX, K_MAX])
+    if np.isfinite(sigma_lin) and SIGMA_MIN < sigma_lin < SIGMA_MAX and k_lin > 0:
         start = np.log([sigma_lin, k_lin])
     else:  # the paper's line failed (noise): start from the spread of the brightest pixels
         top = r > np.percentile(r, 99)
-        start = np.log([min(max(float(np.sqrt(np.mean(a[top] ** 2))), 0.02), 0.9 * MATTE_SIGMA),
+        start = np.log([min(max(float(np.sqrt(np.mean(a[top] ** 2))), 0.02), 0.9 * SIGMA_MAX),
                         max(float(np.max(r)), 1e-4)])
     scale = max(noise_sigma, 1e-6 * float(np.max(np.abs(r))), 1e-9)
 
@@ -134,8 +124,8 @@ def fit_region(residual, alpha, cos_theta, noise_sigma, noise_floor, max_samples
         sigma, k = np.exp(params)
         return (lobe(a, c, sigma, k) - r) / scale
 
-    sol = least_squares(residuals, start, loss="soft_l1", f_scale=2.0, method="trf", x_scale=1.0,
-                        bounds=([np.log(1e-3), np.log(1e-6)], [np.log(MATTE_SIGMA), np.log(1e3)]))
+    sol = least_squares(residuals, np.clip(start, lo, hi), loss="soft_l1", f_scale=2.0, method="trf", x_scale=1.0,
+                        bounds=(lo, hi))
     sigma, k = np.exp(sol.x)
     dof = max(idx.size - 2, 1)
     s2 = float(np.sum(sol.fun**2) / dof)
@@ -177,7 +167,7 @@ def local_maps(specular, usable, alpha, cos_theta, labels, region_fits, noise_si
         first, n = rows.start // f, rows.stop - rows.start
         n_cells = -(-n // f)
         value, cos = specular[rows], cos_theta[rows]
-        safe = usable[rows] & (value > 0) & (cos > 0.05)
+        safe = usable[rows] & (value > 0) & (cos > MIN_COS_THETA)
         value = np.where(safe, value, np.float32(1.0))
         wgt = np.where(safe, value * value, np.float32(0.0))
         X = np.square(alpha[rows], dtype=np.float32)
@@ -224,8 +214,8 @@ def local_maps(specular, usable, alpha, cos_theta, labels, region_fits, noise_si
             np.sqrt(rel, out=rel)
             rel *= slope
             rel = np.divide(0.5 * noise_sigma, rel, out=rel)
-            # a local σ broader than MATTE_SIGMA is no lobe the reflector can measure (see there)
-            ok = (count * window_cells**2 >= 8) & (var_x > 1e-10) & (slope > 1.0 / MATTE_SIGMA**2) & np.isfinite(rel)
+            # a local σ broader than SIGMA_MAX is no lobe the reflector can measure (see there)
+            ok = (count * window_cells**2 >= 8) & (var_x > 1e-10) & (slope > 1.0 / SIGMA_MAX**2) & np.isfinite(rel)
             del count, var_x, mx
             c = np.where(ok, 1.0 / (1.0 + (rel / 0.1) ** 2), 0.0)
             cell_maps[r, ..., 0] = c * np.where(ok, 1.0 / np.sqrt(np.where(ok, slope, 1.0)), fit.sigma) \
@@ -295,14 +285,14 @@ def search_gloss(images, lights, valid, normal, candidates=(), max_pixels=600, s
     cost left after refining the normals and albedo of a random subsample of ``max_pixels`` pixels
     (:func:`fit_pixels`, one start), each pixel's cost capped at SEARCH_OUTLIER_FACTOR
     times the matte candidate's median; the best pair starts :func:`fit_region_model`. A region
-    where no lobe lowers the cost by MATTE_GAIN is matte: (0.3, 0.0, cost).
+    where no lobe lowers the cost by MATTE_GAIN is matte: (MATTE_SIGMA, 0.0, cost).
     images (N, P, C), valid (N, P), normal (P, 3) as in :func:`glossscan_core.gloss.refine.refine_pixels`.
     """
     p = normal.shape[0]
     pick = np.sort(np.random.default_rng(seed).choice(p, min(p, max_pixels), replace=False))
     im, va, no = images[:, pick], valid[:, pick], normal[pick]
     samples = max(int(va.sum()) * images.shape[2], 1)
-    pairs = [(0.3, 0.0)] + [(s, kk) for s in SEARCH_SIGMA for kk in SEARCH_K] + [tuple(c) for c in candidates]
+    pairs = [(MATTE_SIGMA, 0.0)] + [(s, kk) for s in SEARCH_SIGMA for kk in SEARCH_K] + [tuple(c) for c in candidates]
     best, matte_cost, cap = None, None, None
     for s, kk in pairs:
         sig = np.full(pick.size, s, np.float32)
@@ -315,7 +305,7 @@ def search_gloss(images, lights, valid, normal, candidates=(), max_pixels=600, s
         if best is None or cost < best[2]:
             best = (s, kk, cost)
     if best[2] > (1.0 - MATTE_GAIN) * matte_cost:  # a lobe that barely helps is not there
-        return 0.3, 0.0, matte_cost
+        return MATTE_SIGMA, 0.0, matte_cost
     return best
 
 
@@ -367,14 +357,14 @@ def _fit_region_once(images, lights, valid, normal, sigma, k, max_iterations, to
     (σ, k, p, q, accepted steps)."""
     ones = np.ones(normal.shape[0], np.float32)
     p, q = (g.astype(np.float64) for g in gradients_from_normals(normal, min_nz=0.2))
-    g = np.array([np.log(max(sigma, 0.011)), max(k, 1e-4)])
+    g = np.array([np.log(np.clip(sigma, SIGMA_MIN, SIGMA_MAX)), np.clip(k, K_MIN, K_MAX)])
 
     def res(p, q, g):
         return model_residual(p, q, images, lights, valid, np.float32(np.exp(g[0])) * ones, np.float32(g[1]) * ones)[0]
 
     def trial(pq_g, du, dg):    # a step from (p, q, g)
         p, q, g = pq_g
-        stepped = (p + du[:, 0], q + du[:, 1], np.clip(g + dg, [np.log(0.01), 0.0], [np.log(3.0), 10.0]))
+        stepped = (p + du[:, 0], q + du[:, 1], np.clip(g + dg, [np.log(SIGMA_MIN), K_MIN], [np.log(SIGMA_MAX), K_MAX]))
         r_try = res(*stepped)
         return stepped, r_try, float((r_try * r_try).sum())
 
@@ -406,22 +396,21 @@ LOBE_LOSS = "linear"
 def fit_reflector_lobe(values, diffuse_cos, alpha, cos_theta, rho_of, start=(0.2, 0.05), loss=None):
     """σ, k of one region from reflector samples, the albedo tied to them: ρ = rho_of(σ, k).
 
-    Model (paper §3.3, eq. 1): value = ρ(σ, k)·diffuse_cos + k·exp(−α²/(2σ²))/cos θ, fitted by
-    least squares in (log σ, log k). Near the viewer ρ and k trade off (a flat sheet reads ρ + k);
-    tying ρ to the lamp pass's histogram peak (§3.1) less that pass's own lobe at n = +z breaks it.
+    Model (paper §3.3, eq. 1): value = ρ(σ, k)·diffuse_cos + k·exp(−α²/(2σ²))/cos θ (α in rad),
+    fitted by least squares in (log σ, log k) within [SIGMA_MIN, SIGMA_MAX] × [K_MIN, K_MAX]. Near
+    the viewer ρ and k trade off (a flat sheet reads ρ + k); tying ρ to the lamp pass's histogram
+    peak (§3.1) less that pass's own lobe at n = +z breaks it.
     """
-    from scipy.optimize import least_squares as nonlinear_lsq
-    values, diffuse_cos, alpha = (np.asarray(v, float) for v in (values, diffuse_cos, alpha))
-    cos_theta = np.maximum(np.asarray(cos_theta, float), 0.05)
+    values, diffuse_cos, alpha, cos_theta = (np.asarray(v, float) for v in (values, diffuse_cos, alpha, cos_theta))
     scale = max(float(np.std(values)) * 0.05, 1e-4)
 
     def residual(params):
         sg, kk = np.exp(params)
-        return (rho_of(sg, kk) * diffuse_cos + kk * np.exp(-alpha**2 / (2 * sg * sg)) / cos_theta - values) / scale
+        return (rho_of(sg, kk) * diffuse_cos + lobe(alpha, cos_theta, sg, kk) - values) / scale
 
-    x0 = np.log([max(start[0], 0.02), max(start[1], 0.05)])
-    sol = nonlinear_lsq(residual, x0, loss=loss or LOBE_LOSS, f_scale=3.0,
-                        bounds=([np.log(0.01), np.log(1e-6)], [np.log(1.5), np.log(10.0)]))
+    lo, hi = np.log([SIGMA_MIN, K_MIN]), np.log([SIGMA_MAX, K_MAX])
+    x0 = np.clip(np.log([max(start[0], 0.02), max(start[1], 0.05)]), lo, hi)
+    sol = least_squares(residual, x0, loss=loss or LOBE_LOSS, f_scale=3.0, bounds=(lo, hi))
     return float(np.exp(sol.x[0])), float(np.exp(sol.x[1]))
 
 
@@ -430,10 +419,9 @@ def fit_gonio_series(values, lights):
 
     The paper's ground truth (§6): the patch lit from −40° to 40° in 5° steps and the full model,
     ρ_c·cos θ_l + k·exp(−α²/(2σ²)) with α = θ_l/2 (eq. 1 at θ = 0), fitted by least squares
-    (scipy.optimize.least_squares; σ in [0.001, 3] rad, k in [0, 5], ρ in [0, 2]).
+    (scipy.optimize.least_squares; σ in [SIGMA_MIN, SIGMA_MAX] rad, k in [K_MIN, K_MAX], ρ in [0, 2]).
     values: (L, C) pixel units; lights: (L, 3) unit vectors. Returns (σ, k, [ρ_c]).
     """
-    from scipy import optimize
     values = np.asarray(values, float)
     lights = np.asarray(lights, float)
     cos_i = lights[:, 2]
@@ -442,9 +430,8 @@ def fit_gonio_series(values, lights):
 
     def residual(x):
         s, kk, *rho = x
-        lobe = kk * np.exp(-alpha**2 / (2 * s * s))
-        return (np.outer(cos_i, rho) + lobe[:, None] - values).ravel()
+        return (np.outer(cos_i, rho) + lobe(alpha, 1.0, s, kk)[:, None] - values).ravel()
 
-    fit = optimize.least_squares(residual, [0.3, 0.3] + [0.5] * channels,
-                                 bounds=([1e-3, 0] + [0] * channels, [3, 5] + [2] * channels))
+    fit = least_squares(residual, [0.3, 0.3] + [0.5] * channels,
+                        bounds=([SIGMA_MIN, K_MIN] + [0] * channels, [SIGMA_MAX, K_MAX] + [2] * channels))
     return float(fit.x[0]), float(fit.x[1]), [float(v) for v in fit.x[2:]]

@@ -28,7 +28,7 @@ from ..geometry import (
     unit,
 )
 from ..optim import block_arrow_levenberg_marquardt, damped_step_2x2, normal_blocks, update_damping
-from ..reflectance import MIN_COS_THETA, torrance_sparrow
+from ..reflectance import K_MAX, K_MIN, SIGMA_MAX, SIGMA_MIN, lobe_from_cos, torrance_sparrow
 
 #: a pixel is refined where the predicted lobe in some pass exceeds this (pixel units)
 LOBE_THRESHOLD = 2e-3
@@ -159,18 +159,15 @@ def in_plane_residual(u, images, lights_in, half_in, z_in, valid, albedo, sigma,
 
     u: (P, 2) in-plane part of the unit normal; images (N, P, C); lights_in, half_in: (N, 2) the
     in-plane parts of the lights and their half vectors; z_in (2,) of the viewer; valid (N, P);
-    albedo (P, C) or (C,); sigma, k: (P,) or scalars. The lobe k·exp(−α²/2σ²)/cos θ with
-    cos α = u·h', cos θ = max(u·z', MIN_COS_THETA), zero where u·s' ≤ 0, as :func:`reflectance.torrance_sparrow`.
+    albedo (P, C) or (C,); sigma, k: (P,) or scalars. The lobe is :func:`glossscan_core.reflectance.lobe_from_cos`
+    with cos α = u·h', cos θ = u·z', zero where u·s' ≤ 0.
     ``lobe_weight``: (N,) factor on each pass's lobe (None: 1; 0 takes a pass as diffuse, §4.1).
     """
     dots = u @ np.asarray(lights_in, u.dtype).T                                  # (P, N)
     shading = np.maximum(dots, 0.0)
-    cos_a = np.clip(u @ np.asarray(half_in, u.dtype).T, -1.0, 1.0)
-    cos_t = np.maximum(u @ np.asarray(z_in, u.dtype), MIN_COS_THETA)
-    sigma = np.maximum(np.asarray(sigma, u.dtype), 1e-6)
-    lobe = np.where(dots > 0, np.asarray(k, u.dtype)[..., None] * np.exp(-np.arccos(cos_a) ** 2
-                                                                        / (2.0 * sigma[..., None] ** 2))
-                    / cos_t[:, None], 0.0)                                       # (P, N)
+    cos_a, cos_t = u @ np.asarray(half_in, u.dtype).T, (u @ np.asarray(z_in, u.dtype))[:, None]
+    lobe = np.where(dots > 0, lobe_from_cos(cos_a, cos_t, np.asarray(sigma, u.dtype)[..., None],
+                                            np.asarray(k, u.dtype)[..., None]), 0.0)   # (P, N)
     if lobe_weight is not None:
         lobe = lobe * np.asarray(lobe_weight, u.dtype)
     model = shading[..., None] * np.asarray(albedo, u.dtype)[..., None, :] + lobe[..., None]
@@ -253,9 +250,9 @@ def fit_in_plane_model(images, lights_in, half_in, z_in, valid, u, albedo_of, si
     images = np.asarray(images, np.float64)
     u = _project_in_plane(np.asarray(u, np.float64), max_norm)
     extra = [float(e) for e in extra]
-    g = np.array([np.log(np.clip(sigma, 0.011, 2.9)), float(np.clip(k, 1e-4, 9.9)), *extra])
-    lo = np.array([np.log(0.01), 0.0] + [-np.inf] * len(extra))
-    hi = np.array([np.log(3.0), 10.0] + [np.inf] * len(extra))
+    g = np.array([np.log(np.clip(sigma, SIGMA_MIN, SIGMA_MAX)), float(np.clip(k, K_MIN, K_MAX)), *extra])
+    lo = np.array([np.log(SIGMA_MIN), K_MIN] + [-np.inf] * len(extra))
+    hi = np.array([np.log(SIGMA_MAX), K_MAX] + [np.inf] * len(extra))
     steps = np.eye(g.size) * step
     samples = max(int(np.asarray(valid).sum()) * images.shape[2], 1)
 

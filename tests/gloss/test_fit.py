@@ -3,8 +3,8 @@ import numpy as np
 from hypothesis import given, settings, strategies as st
 
 from glossscan_core.geometry import direction_from_angles, half_vector
-from glossscan_core.gloss.fit import fit_line, fit_region, linearise, lobe, local_maps
-from glossscan_core.reflectance import lobe_angles
+from glossscan_core.gloss.fit import fit_line, fit_region, linearise, local_maps
+from glossscan_core.reflectance import lobe, lobe_angles
 
 REFLECTOR = direction_from_angles(85, -90)
 
