@@ -13,6 +13,7 @@ from ..errors import TwoLampError
 from ..geometry import half_vector, unit
 from ..gloss.fit import fit_reflector_lobe
 from ..gloss.refine import fit_in_plane_model, refine_in_plane
+from ..reflectance import lobe, lobe_from_cos, lobe_gradient
 from .photometric_stereo import grey
 from .two_lamp import lamp_plane
 
@@ -46,15 +47,9 @@ class LobeRemoval:
 
 
 def _lobe_in_plane(u, h_in, z_in, sigma, k):
-    """Lobe k·exp(−α²/2σ²)/cos θ and its gradient in u, for cos α = u·h', cos θ = u·z' (in-plane)."""
-    cos_a = np.clip(np.einsum("...k,k->...", u, h_in), -1.0, 1.0)
-    alpha = np.arccos(cos_a)
-    cos_t = np.maximum(np.einsum("...k,k->...", u, z_in), 0.05)
-    value = k * np.exp(-alpha**2 / (2.0 * sigma**2)) / cos_t
-    sin_a = np.sqrt(np.maximum(1.0 - cos_a**2, 0.0))
-    ratio = np.where(sin_a > 1e-6, alpha / np.maximum(sin_a, 1e-12), 1.0)     # α / sin α → 1 at α = 0
-    grad = value[..., None] * ((ratio / sigma**2)[..., None] * h_in - z_in / cos_t[..., None])
-    return value, grad
+    """Lobe of eq. (1) and its gradient in u, for cos α = u·h', cos θ = u·z' (in-plane)."""
+    value, d_cos_alpha, d_cos_theta = lobe_gradient(u @ h_in, u @ z_in, sigma, k)
+    return value, d_cos_alpha[..., None] * h_in + d_cos_theta[..., None] * z_in
 
 
 def _lobe_fraction_se(albedo_of, alpha_z, s_z, g, covariance, step=1e-6):
@@ -64,8 +59,8 @@ def _lobe_fraction_se(albedo_of, alpha_z, s_z, g, covariance, step=1e-6):
     covariance there; albedo_of(g) → (C,). The error is propagated to first order (forward differences).
     """
     def fraction(gg):
-        lobe = gg[1] * np.exp(-alpha_z**2 / (2.0 * np.exp(2.0 * gg[0])))
-        return float(np.mean(lobe) / max(float(np.mean(albedo_of(gg))) * float(np.mean(s_z)), 1e-9))
+        diffuse = float(np.mean(albedo_of(gg))) * float(np.mean(s_z))
+        return float(np.mean(lobe(alpha_z, 1.0, np.exp(gg[0]), gg[1])) / max(diffuse, 1e-9))
 
     f0 = fraction(g)
     grad = np.array([(fraction(g + step * e) - f0) / step for e in np.eye(g.size)])
@@ -162,7 +157,7 @@ def remove_lamp_lobes(images, lights, specular, specular_light, labels=None, val
                      else np.nanmedian(pseudo[usable]) for r in range(regions)])
 
     def rho_of(r, sigma, k):
-        return peak[r] - float(lift @ (k * np.exp(-alpha_z**2 / (2.0 * sigma**2))))
+        return peak[r] - float(lift @ lobe(alpha_z, 1.0, sigma, k))
 
     sigma = np.full(regions, 0.2)
     k = np.zeros(regions)
@@ -205,7 +200,7 @@ def remove_lamp_lobes(images, lights, specular, specular_light, labels=None, val
                 peak_c[r, c] = histogram_peak(pc[sel])
 
     def albedo_of(r, sg, kk, *log_scale):
-        return np.exp(np.asarray(log_scale or 0.0)) * (peak_c[r] - float(lift @ (kk * np.exp(-alpha_z**2 / (2.0 * sg * sg)))))
+        return np.exp(np.asarray(log_scale or 0.0)) * (peak_c[r] - float(lift @ lobe(alpha_z, 1.0, sg, kk)))
 
     # joint stage: σ, k per region together with its sample's u, over every pass (lamps and
     # reflector) and channel (gloss.refine.fit_in_plane_model), then u per pixel (gloss.refine.refine_in_plane)
@@ -275,9 +270,9 @@ def remove_lamp_lobes(images, lights, specular, specular_light, labels=None, val
         u_flat[at], _ = refine_in_plane(all_x[:, at], all_l, all_h, z_in, all_ok[:, at], u_flat[at],
                                         albedo_c[lab], sigma[lab], k[lab], lobe_weight=weight)
     u = u_flat.reshape(h, w, 2)
-    lobes = np.stack([_lobe_in_plane(u, h_in[i], z_in, sigma[labels], k[labels])[0] * (u @ l_in[i] > 0)
+    lobes = np.stack([lobe_from_cos(u @ h_in[i], u @ z_in, sigma[labels], k[labels]) * (u @ l_in[i] > 0)
                       for i in range(n)]) * ok * lamp_weight[labels]
-    lobe_z = lamp_weight * k * np.exp(-alpha_z[:, None] ** 2 / (2.0 * sigma[None, :] ** 2))   # (N, R) at n = +z
+    lobe_z = lamp_weight * lobe(alpha_z[:, None], 1.0, sigma, k)                   # (N, R) at n = +z
     cleaned = np.maximum(images - lobes[..., None].astype(np.float32), 0.0)
     # how much the lobes lift a flat pixel (n = +z), relative to its diffuse value, worst region
     rho_grey = np.maximum(np.nanmean(albedo_c, axis=1), 1e-6)

@@ -50,6 +50,7 @@ from scipy.ndimage import binary_dilation, gaussian_filter, zoom
 
 from ..errors import SFSInputError
 from ..geometry import half_vector, normals_from_gradients
+from ..reflectance import lobe_from_cos
 from .photometric_stereo import grey
 
 #: Default weights (μ1 brightness, μ2 intensity gradient, μ3 integrability, μ4 specular), chosen
@@ -165,16 +166,16 @@ def integrate_forward(p, qr):
 def glossy_reflectance_map(p, qr, light, sigma, c, step=1e-4):
     """R = max(0, n·s) + c·exp(−α²/(2σ²))/cos θ with R_p, R_q (central differences, ``step``).
 
-    The lamp's own lobe (paper §3.3, eq. 1) in the albedo-normalised units of the SFS image:
-    c = k/ρ. α is the angle between n and the half vector of ``light``; zero where n·s ≤ 0.
+    The lamp's own lobe (paper §3.3, eq. 1; :func:`glossscan_core.reflectance.lobe_from_cos`) in the
+    albedo-normalised units of the SFS image: c = k/ρ. α is the angle between n and the half vector
+    of ``light``; zero where n·s ≤ 0.
     """
     hv = half_vector(np.asarray(light, dtype=np.float64))
 
     def value(pp, qq):
         d = np.sqrt(1.0 + pp * pp + qq * qq)
         n_dot_s = (-light[0] * pp + light[1] * qq + light[2]) / d
-        cos_a = np.clip((-hv[0] * pp + hv[1] * qq + hv[2]) / d, -1.0, 1.0)
-        lobe = c * np.exp(-np.arccos(cos_a) ** 2 / (2.0 * sigma * sigma)) * d     # 1/cos θ = d
+        lobe = lobe_from_cos((-hv[0] * pp + hv[1] * qq + hv[2]) / d, 1.0 / d, sigma, c)     # cos θ = 1/d
         return np.where(n_dot_s > 0, n_dot_s + lobe, 0.0)
 
     r = value(p, qr)

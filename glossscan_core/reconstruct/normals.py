@@ -193,7 +193,7 @@ def _normals_sfs(session, readers, clipped_counts, progress):
 
     Without a reflector pass: one SFS run with the histogram-peak albedo of each region. With one,
     SFS_LOBE_ROUNDS rounds: σ, k per region from the reflector pass with the last normals
-    (two_lamp.fit_reflector_lobe; the albedo tied to the lamp pass's histogram peak less its lobe
+    (gloss.fit.fit_reflector_lobe; the albedo tied to the lamp pass's histogram peak less its lobe
     at n = +z; σ, k damped between rounds) → SFS again with the lamp's lobe in R(p, q); then a
     last run with the paper's specular term: the reflector's specular peak pins n to its half
     vector (μ4, sfs.specular_peak_weight), kept if it fits both passes better (full model RMS).
@@ -203,7 +203,7 @@ def _normals_sfs(session, readers, clipped_counts, progress):
     from ..gloss.fit import fit_reflector_lobe
     from ..normals.photometric_stereo import grey
     from ..normals.sfs import shape_from_shading, specular_peak_weight
-    from ..reflectance import torrance_sparrow
+    from ..reflectance import lobe, torrance_sparrow
     first = session.diffuse_passes[0]
     light = first.light.direction
     image, valid = read_whole(first, readers, clipped_counts)
@@ -237,13 +237,13 @@ def _normals_sfs(session, readers, clipped_counts, progress):
                 peak_grey = float(peaks[r].mean())
 
                 def rho_of(sg, kk, peak_grey=peak_grey):
-                    return (peak_grey - kk * np.exp(-alpha_z**2 / (2 * sg * sg))) / light[2]
+                    return (peak_grey - lobe(alpha_z, 1.0, sg, kk)) / light[2]
 
                 fs, fk = fit_reflector_lobe(x_r.ravel()[idx], np.maximum(nr @ s_r, 0.0),
                                             np.arccos(np.clip(nr @ half_vector(s_r), -1.0, 1.0)), nr[:, 2],
                                             rho_of, (sigma[r], k[r]))
                 sigma[r], k[r] = (np.sqrt(sigma[r] * fs), np.sqrt(k[r] * fk)) if round_ else (fs, fk)
-            lobe_z = (k * np.exp(-alpha_z**2 / (2 * sigma**2)))[:, None]
+            lobe_z = lobe(alpha_z, 1.0, sigma, k)[:, None]
             albedo_map = np.maximum((peaks - lobe_z) / light[2], 1e-3)[labels].astype(np.float32)
             res = shape_from_shading(image, light, albedo_map, valid=valid, gloss=(sigma[labels], k[labels]))
             lamp_image = np.maximum(image - torrance_sparrow(res.normal, light.astype(np.float32), sigma[labels],
