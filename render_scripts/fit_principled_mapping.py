@@ -31,7 +31,7 @@ import bpy  # noqa: E402
 
 from glossscan_core.geometry import direction_from_angles, unit  # noqa: E402
 from glossscan_core.imageio import read_exr  # noqa: E402
-from glossscan_core.reflectance import lobe_angles  # noqa: E402
+from glossscan_core.reflectance import SIGMA_MIN, lobe, lobe_angles  # noqa: E402
 from glossscan_core.scanner import REFLECTOR_DELTA_DEG  # noqa: E402
 
 #: light of the fit: the reflector pass of GEOMETRIES (elevation 85°, azimuth −90°).
@@ -150,8 +150,9 @@ def fit_lobe(value, alpha, cos_theta):
     k0 = float(y.max())
     sel = y > 0.02 * k0
     s0 = float(np.sqrt(np.sum(y[sel] * alpha[sel] ** 2) / max(np.sum(y[sel]), 1e-12)))
-    res = least_squares(lambda p: p[1] * np.exp(-alpha**2 / (2 * p[0] ** 2)) / cos_theta - value,
-                        [max(s0, 1e-3), k0], bounds=([1e-4, 0], [2.0, np.inf]))
+    # wider than a scan's SIGMA_MAX, K_MAX: roughness 0.2, level 2 is k ≈ 22 (microfacet.torrance_sparrow_from_principled)
+    res = least_squares(lambda p: lobe(alpha, cos_theta, *p) - value, [max(s0, SIGMA_MIN), k0],
+                        bounds=([SIGMA_MIN, 0], [2.0, np.inf]))
     return float(res.x[0]), float(res.x[1])
 
 
@@ -167,7 +168,7 @@ def measure(roughnesses, levels, size=64, samples=4, workdir=None):
             set_material(plane, normal, (0.0, 0.0, 0.0), r, lv)
             value = render(scene, workdir / f"lobe_{r:.3f}_{lv:.3f}.exr").mean(axis=-1)
             sigma, k = fit_lobe(value.astype(np.float64), alpha, cos_theta)
-            model = k * np.exp(-alpha**2 / (2 * sigma**2)) / cos_theta
+            model = lobe(alpha, cos_theta, sigma, k)
             rel = float(np.sqrt(np.mean((model - value) ** 2)) / max(value.max(), 1e-12))
             rows.append({"roughness": r, "level": lv, "sigma": sigma, "k": k, "rms_rel": rel})
     flat = np.zeros_like(normal)
