@@ -16,7 +16,7 @@ import numpy as np
 
 from .geometry import dot, half_vector
 
-#: cos θ clamp, and the fewest a fitted sample has: viewed from +z, a surface tilted past 80° is not resolved
+#: cos θ clamp and the least a fitted sample has: seen from +z, a facet tilted past 80° is not resolved
 MIN_COS_THETA = float(np.cos(np.radians(80.0)))
 #: narrowest σ (rad) fitted or evaluated: 0.6°, finer than the angular spacing of any pass's samples
 SIGMA_MIN = 0.01
