@@ -115,8 +115,9 @@ def fit_region(residual, alpha, cos_theta, noise_sigma, noise_floor, max_samples
     if np.isfinite(sigma_lin) and SIGMA_MIN < sigma_lin < SIGMA_MAX and k_lin > 0:
         start = np.log([sigma_lin, k_lin])
     else:  # the paper's line failed (noise): start from the spread of the brightest pixels
-        top = r > np.percentile(r, 99)
-        start = np.log([min(max(float(np.sqrt(np.mean(a[top] ** 2))), 0.02), 0.9 * SIGMA_MAX),
+        top = r >= np.percentile(r, 99)        # ≥: a lobe as broad as the samples leaves r nearly equal
+        spread = float(np.sqrt(np.mean(a[top] ** 2)))
+        start = np.log([min(max(spread, 0.02), 0.9 * SIGMA_MAX) if np.isfinite(spread) else 0.1,
                         max(float(np.max(r)), 1e-4)])
     scale = max(noise_sigma, 1e-6 * float(np.max(np.abs(r))), 1e-9)
 
