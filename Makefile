@@ -4,7 +4,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: setup system-deps run test bench-diligent bench-speed simulate validate extension fit-principled docs-figures clean
+.PHONY: setup system-deps run test bench-diligent bench-speed simulate validate corpus extension fit-principled docs-figures clean
 
 setup: system-deps $(STAMP)
 
@@ -49,6 +49,10 @@ simulate: setup
 validate: setup
 	$(BIN)/python render_scripts/validate.py --out out/validate
 
+# Procedural corpus: 48 seeded sheets × four geometries, tuning and checking halves; report in out/corpus/
+corpus: setup
+	$(BIN)/python render_scripts/corpus.py --out out/corpus --jobs 2
+
 # Blender extension: per-platform zips with bundled wheels in dist/, validated
 extension: setup
 	$(BIN)/python tools/build_extension.py --out dist
@@ -59,7 +63,7 @@ fit-principled: setup
 
 # The measured figures of README.md and docs/: run the measuring scripts, copy their results files
 # into docs/results/, then regenerate every marked block from them (tools/docs_figures.py).
-# ONLY=demo,suite,study,diligent,speed,colour runs some of them (the suite renders for tens of minutes);
+# ONLY=demo,suite,study,diligent,speed,colour,corpus runs some of them (the suite renders for tens of minutes);
 # diligent is skipped unless GLOSSSCAN_DILIGENT is set. `tools/docs_figures.py --check` compares.
 docs-figures: setup
 	$(BIN)/python tools/docs_figures.py measure $(if $(ONLY),--only $(ONLY))

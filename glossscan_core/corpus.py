@@ -36,8 +36,8 @@ SIGMA_RANGE = (0.05, 0.5)
 K_RANGE = (0.02, 1.5)
 #: most a Cycles Glossy BSDF colour may be (c = 8σ²k); above it the lobe would not conserve energy
 MAX_GLOSSY_COLOUR = 0.9
-#: every GOLD_EVERY-th seed (from GOLD_EVERY − 1) is a gold-sticker-like sheet
-GOLD_EVERY = 6
+#: every GOLD_EVERY-th seed (from GOLD_EVERY − 1) is a gold-sticker-like sheet (odd: in both halves)
+GOLD_EVERY = 5
 #: the corpus's size by default (seeds 0 … 47), half for tuning, half for checking
 DEFAULT_SHEETS = 48
 SPLITS = ("tune", "check")
@@ -67,8 +67,9 @@ class CorpusEntry:
 
 
 def split(seed):
-    """'tune' or 'check': the seed's half, from a hash of the seed (fixed once, independent of the families)."""
-    return SPLITS[hashlib.sha256(f"glossscan-corpus-{int(seed)}".encode()).digest()[0] & 1]
+    """'tune' (even seeds) or 'check' (odd): fixed once by the seed. The relief families cycle with an odd
+    period (7) and gold with another (5), so both halves hold every family."""
+    return SPLITS[int(seed) & 1]
 
 
 def entry(seed):

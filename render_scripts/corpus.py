@@ -49,16 +49,29 @@ GLOSS_MIN_K = 0.1
 ROTATE_MARGIN_PX, ROTATE_SHIFT_PX = 16, 0.4
 #: the relit comparison's novel light (elevation°, azimuth°): not a scanner light
 RELIGHT_LIGHT = ((60.0, 30.0),)
-#: the sources a render depends on: a change to any of them renders again
-RENDER_SOURCES = ("render_scripts/cycles_scanner.py", "glossscan_core/cycles_sheets.py", "glossscan_core/corpus.py",
-                  "glossscan_core/microfacet.py", "glossscan_core/scanner.py", "glossscan_core/synthetic.py")
+#: the render code: a change to any of it renders again (the sheet itself is keyed by its arrays) …
+RENDER_SOURCES = ("render_scripts/cycles_scanner.py", "glossscan_core/cycles_sheets.py", "glossscan_core/microfacet.py",
+                  "glossscan_core/scanner.py", "glossscan_core/synthetic.py")
+#: … and the functions the goniometric truth is fitted with (module, name)
+TRUTH_FUNCTIONS = (("glossscan_core.gloss.fit", "fit_region"), ("glossscan_core.gloss.fit", "linearise"),
+                   ("glossscan_core.gloss.fit", "fit_line"), ("glossscan_core.reflectance", "lobe"))
+
+
+def render_code_digest():
+    """SHA-256 of RENDER_SOURCES and of the source of TRUTH_FUNCTIONS."""
+    import importlib
+    import inspect
+    d = hashlib.sha256(b"".join((ROOT / s).read_bytes() for s in RENDER_SOURCES))
+    for module, name in TRUTH_FUNCTIONS:
+        d.update(inspect.getsource(getattr(importlib.import_module(module), name)).encode())
+    return d.hexdigest()
 MARKER = ".glossscan-corpus"
 
 
 def render_key(spec, geometry, args):
     """Content key of one render: the sheet, the geometry, the render settings and the render code."""
-    code = hashlib.sha256(b"".join((ROOT / s).read_bytes() for s in RENDER_SOURCES)).hexdigest()
-    return corpus.spec_digest(spec, geometry, args["size"], args["samples"], args["bit_depth"], code)[:20]
+    return corpus.spec_digest(spec, geometry, args["size"], args["samples"], args["bit_depth"],
+                              render_code_digest())[:20]
 
 
 def cached_session(spec, geometry, args):
@@ -255,8 +268,9 @@ def write_report(out, rows, args, elapsed):
                      f"| {r['normal_mean']:.2f} | {r['albedo_de_mean']:.2f} | {gloss} |")
     atomic_write_text(out / "index.md", "\n".join(lines) + "\n")
     atomic_write_text(out / "results.json", json.dumps({"rows": rows, "summary": summary(rows), "targets": TARGETS,
-                                                        "elapsed_s": elapsed, "command": args["command"]},
-                                                       indent=1) + "\n")
+                                                        "target_lines": check_targets(rows), "size": args["size"],
+                                                        "samples": args["samples"], "elapsed_s": elapsed,
+                                                        "command": args["command"]}, indent=1) + "\n")
 
 
 def parse_args(argv):

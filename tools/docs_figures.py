@@ -71,6 +71,8 @@ MEASUREMENTS = {m.name: m for m in (
                 "out/speed.json", "speed.json", "a few minutes, ≈ 4 GB of memory"),
     Measurement("colour", ["benchmarks/colour.py", "--json", "out/colour.json"],
                 "out/colour.json", "colour.json", "≈ 1–2 min"),
+    Measurement("corpus", ["render_scripts/corpus.py", "--out", "out/corpus", "--jobs", "2"],
+                "out/corpus/results.json", "corpus.json", "≈ 1–1.5 h on 2 cores (renders kept in out/corpus-cache)"),
 )}
 
 
@@ -443,7 +445,38 @@ def render_colour(data, ctx):
             + ("#" + text if text.startswith("### ") else text))
 
 
+def _share(v):
+    return "–" if v is None or not math.isfinite(v) else f"{100 * v:.0f} %"
+
+
+def _quantiles(q, fmt=_f):
+    return " / ".join(fmt(v) for v in q)
+
+
+def render_corpus(data, ctx):
+    """Per geometry and half of the corpus: median / 90th percentile / worst of the per-sheet errors."""
+    halves = {"check": "checking", "tune": "tuning"}
+    lines = [f"{len({r['sheet'] for r in data['rows']})} sheets, {data['size']} px, {data['samples']} Cycles "
+             "samples; each cell: median / 90th percentile / worst over the sheets of the per-sheet mean.", "",
+             "| geometry | half | sheets | normal ° | normal °, uniform sheets | albedo ΔE00 | σ rel. (k ≥ 0.1) "
+             "| k rel. (k ≥ 0.1) | uniform sheets split |", "|---|---|---:|---|---|---|---|---|---|"]
+    for s in sorted(data["summary"], key=lambda s: (s["split"] != "check", s["geometry"])):
+        failed = f" ({s['errors']} failed)" if s["errors"] else ""
+        lines.append(f"| {GEOMETRY_LABEL.get(s['geometry'], s['geometry'])} | {halves[s['split']]} | {s['sheets']}{failed} "
+                     f"| {_quantiles(s['normal'])} | {_quantiles(s['normal_uniform'])} | {_quantiles(s['albedo_de'])} "
+                     f"| {_quantiles(s['sigma_rel'], _share)} | {_quantiles(s['k_rel'], _share)} "
+                     f"| {s['uniform_split']} of {s['uniform_sheets']} |")
+    return "\n".join(lines)
+
+
+def render_corpus_targets(data, ctx):
+    """The corpus's targets on its checking half, as render_scripts/corpus.py judged them."""
+    return "\n".join(data["target_lines"])
+
+
 RENDERERS = {
+    "corpus": render_corpus,
+    "corpus-targets": render_corpus_targets,
     "colour": render_colour,
     "relit-picture": render_picture,
     "main-job": render_main_job,
