@@ -51,7 +51,7 @@ validate: setup
 
 # Procedural corpus: 48 seeded sheets × four geometries, tuning and checking halves; report in out/corpus/
 corpus: setup
-	$(BIN)/python render_scripts/corpus.py --out out/corpus --jobs 2
+	$(BIN)/python render_scripts/corpus.py --out out/corpus --jobs 2 --relight three-light
 
 # Blender extension: per-platform zips with bundled wheels in dist/, validated
 extension: setup

@@ -1,13 +1,13 @@
 """The procedural validation corpus in Cycles: seeded sheets → simulated scans → reconstruct → errors.
 
 Run as ``python render_scripts/corpus.py [--split check] [--families gold,ridges]
-[--geometries three-light] [--jobs 2] [--relight]`` (bpy module); ``make corpus`` runs all of it.
+[--geometries three-light] [--jobs 2] [--relight three-light]`` (bpy module); ``make corpus`` runs all of it.
 
 Each sheet of ``glossscan_core.corpus`` (seeds 0 … ``--sheets``−1, split once by seed into a
 tuning and a checking half) is rendered by the Cycles scanner under each geometry, reconstructed
 with ``--method auto`` as a user would, and compared with its true maps
 (``validate.compare_maps``). Renders are cached by content (``--cache``: the sheet's arrays,
-the render settings and the render code's source), so a rerun only reconstructs. ``--relight``
+the render settings and the render code's source), so a rerun only reconstructs. ``--relight GEOMETRIES``
 also relights the built material (normal-mapped plane) and the true maps built the same way
 beside the true sheet (``validate.relight_sets``) and reports the PSNR gap. The report folder
 gets results.json and index.md: per geometry and half, the median, 90th percentile and worst of
@@ -16,6 +16,7 @@ the per-sheet errors, and the targets (:data:`TARGETS`) on the checking half.
 import argparse
 import hashlib
 import json
+import multiprocessing
 import os
 import shutil
 import sys
@@ -137,7 +138,7 @@ def run_one(seed, geometry, args):
         report = reconstruct(session, maps, method="auto", force=True)
         row.update(status="ok", method=report["method"], reconstruct_s=round(time.perf_counter() - t0, 2),
                    regions=regions_on_sheet(maps, session), **validate.compare_maps(maps, session / "truth"))
-        if args["relight"]:
+        if geometry in args["relight"]:
             truth = validate.truth_map_set(session, Path(args["out"]) / "work" / e.name / geometry / "truth_maps")
             true_imgs, built = validate.relight_sets(sheet, "glossy", [("rec", maps, False), ("truth", truth, False)],
                                                      RELIGHT_LIGHT, args["samples"])
@@ -286,7 +287,8 @@ def parse_args(argv):
     p.add_argument("--size", type=int, default=256, help="sheet size, pixels")
     p.add_argument("--samples", type=int, default=16, help="Cycles samples per pixel")
     p.add_argument("--bit-depth", type=int, default=16, choices=(8, 16))
-    p.add_argument("--relight", action="store_true", help="relight the built material and the true maps in Cycles")
+    p.add_argument("--relight", default="", help="comma-separated geometries whose built material and true maps "
+                                                 "are relit in Cycles beside the true sheet (default none)")
     args = p.parse_args(argv)
     halves = [h for h in args.split.split(",") if h]
     for h in halves:
@@ -305,6 +307,10 @@ def parse_args(argv):
             chosen = corpus.entries(args.sheets, halves, families)
     except (ValueError, corpus.SimulatorError) as exc:
         p.error(str(exc))
+    args.relight = [g for g in args.relight.split(",") if g]
+    for g in args.relight:
+        if g not in geometries:
+            p.error(f"--relight {g!r} is not one of the --geometries run")
     if args.jobs < 1:
         p.error("--jobs must be at least 1")
     return args, chosen, geometries
@@ -329,13 +335,23 @@ def main(argv=None):
     t0 = time.perf_counter()
     rows = []
     threads = max(1, (os.cpu_count() or 1) // args.jobs)
-    with ProcessPoolExecutor(args.jobs, initializer=_worker_init, initargs=(threads,)) as pool:
-        for row in pool.map(run_one, *zip(*tasks), [settings] * len(tasks)):
+    if args.jobs == 1:
+        results = (run_one(seed, g, settings) for seed, g in tasks)
+        pool = None
+    else:   # spawned, not forked: a fork of a process that has loaded bpy can hang
+        pool = ProcessPoolExecutor(args.jobs, mp_context=multiprocessing.get_context("spawn"),
+                                   initializer=_worker_init, initargs=(threads,))
+        results = pool.map(run_one, *zip(*tasks), [settings] * len(tasks))
+    try:
+        for row in results:
             rows.append(row)
             tail = (f"{row['method']:5s} normal {row['normal_mean']:5.2f}° ΔE {row['albedo_de_mean']:.2f} "
                     f"regions {row['regions']}" if row["status"] == "ok" else row["error"])
             print(f"[{len(rows)}/{len(tasks)}] {row['sheet']:28s} {row['geometry']:18s} {tail}", file=sys.stderr,
                   flush=True)
+    finally:
+        if pool is not None:
+            pool.shutdown(cancel_futures=True)
     elapsed = time.perf_counter() - t0
     write_report(out, rows, settings, elapsed)
     print("\n".join(check_targets(rows)))

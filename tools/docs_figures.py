@@ -71,8 +71,10 @@ MEASUREMENTS = {m.name: m for m in (
                 "out/speed.json", "speed.json", "a few minutes, ≈ 4 GB of memory"),
     Measurement("colour", ["benchmarks/colour.py", "--json", "out/colour.json"],
                 "out/colour.json", "colour.json", "≈ 1–2 min"),
-    Measurement("corpus", ["render_scripts/corpus.py", "--out", "out/corpus", "--jobs", "2"],
-                "out/corpus/results.json", "corpus.json", "≈ 1–1.5 h on 2 cores (renders kept in out/corpus-cache)"),
+    Measurement("corpus", ["render_scripts/corpus.py", "--out", "out/corpus-check", "--split", "check", "--jobs", "2",
+                           "--relight", "three-light"],
+                "out/corpus-check/results.json", "corpus.json", "≈ 30–45 min on 2 cores (renders kept in out/corpus-cache)",
+                note="the checking half, which nothing was tuned on"),
 )}
 
 
@@ -459,13 +461,15 @@ def render_corpus(data, ctx):
     lines = [f"{len({r['sheet'] for r in data['rows']})} sheets, {data['size']} px, {data['samples']} Cycles "
              "samples; each cell: median / 90th percentile / worst over the sheets of the per-sheet mean.", "",
              "| geometry | half | sheets | normal ° | normal °, uniform sheets | albedo ΔE00 | σ rel. (k ≥ 0.1) "
-             "| k rel. (k ≥ 0.1) | uniform sheets split |", "|---|---|---:|---|---|---|---|---|---|"]
+             "| k rel. (k ≥ 0.1) | uniform sheets split | relit PSNR below the true maps', dB |",
+             "|---|---|---:|---|---|---|---|---|---|---|"]
     for s in sorted(data["summary"], key=lambda s: (s["split"] != "check", s["geometry"])):
         failed = f" ({s['errors']} failed)" if s["errors"] else ""
         lines.append(f"| {GEOMETRY_LABEL.get(s['geometry'], s['geometry'])} | {halves[s['split']]} | {s['sheets']}{failed} "
                      f"| {_quantiles(s['normal'])} | {_quantiles(s['normal_uniform'])} | {_quantiles(s['albedo_de'])} "
                      f"| {_quantiles(s['sigma_rel'], _share)} | {_quantiles(s['k_rel'], _share)} "
-                     f"| {s['uniform_split']} of {s['uniform_sheets']} |")
+                     f"| {s['uniform_split']} of {s['uniform_sheets']} "
+                     f"| {_quantiles(s['psnr_gap']) if 'psnr_gap' in s else '–'} |")
     return "\n".join(lines)
 
 

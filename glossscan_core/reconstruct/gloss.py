@@ -184,16 +184,22 @@ def relabelled_share(old, new):
 #: a colour cluster is a material only where at least this share of its pixels are lobe-free, relative
 #: to the sheet's share: a cluster made by highlights lies where lobes are predicted, a material anywhere
 SUPPORT_RATIO = 0.5
+#: … judged only where at least this share of the sheet is lobe-free (a broad, strong lobe reaches the
+#: 45° lamps everywhere: measured 0.01 % lobe-free on a print of σ 0.15, k 0.58, whose ink then lost)
+MIN_FREE_SHARE = 0.05
 
 
 def material_regions(albedo, usable, free, max_regions):
     """(labels, centres, clusters found) of the refined ``albedo``: colour clusters of every solved
     pixel (:func:`~glossscan_core.regions.segment_albedo`), each kept only where SUPPORT_RATIO of
-    the sheet's share of ``free`` pixels supports it; the others' pixels go to the nearest kept one."""
+    the sheet's share of ``free`` pixels supports it (where MIN_FREE_SHARE of the sheet is free); the
+    others' pixels go to the nearest kept one."""
     labels, centres = segment_albedo(albedo, mask=usable, max_regions=max_regions)
     if len(centres) == 1:
         return labels, centres, 1
     sheet_share = free[usable].mean() if usable.any() else 0.0
+    if sheet_share < MIN_FREE_SHARE:        # a lobe everywhere: nothing to tell a highlight by
+        return labels, centres, len(centres)
     pixels = np.bincount(labels[usable], minlength=len(centres))
     supported = np.bincount(labels[usable & free], minlength=len(centres))
     keep = supported >= SUPPORT_RATIO * sheet_share * pixels

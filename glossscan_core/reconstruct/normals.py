@@ -241,6 +241,12 @@ def _normals_sfs(session, readers, clipped_counts, progress):
                           for r in range(regions)])                       # (R, C), ρ·s_z + lobe at n = +z
         sigma, k = np.full(regions, 0.2), np.full(regions, 0.05)
         rng = np.random.default_rng(0)
+
+        def misfit(normal, rho_grey, sig_map, k_map):   # RMS of both passes under the full model, pixel units
+            model = [rho_grey * np.maximum(normal @ d.astype(np.float32), 0.0)
+                     + torrance_sparrow(normal, d.astype(np.float32), sig_map, k_map) for d in (light, s_r)]
+            return float(np.sqrt(np.mean(((model[0] - g) ** 2 + (model[1] - x_r) ** 2)[valid]) / 2))
+
         history = []
         for round_ in range(SFS_LOBE_ROUNDS):
             normal = res.normal
@@ -260,17 +266,19 @@ def _normals_sfs(session, readers, clipped_counts, progress):
                                             rho_of, (sigma[r], k[r]))
                 sigma[r], k[r] = (np.sqrt(sigma[r] * fs), np.sqrt(k[r] * fk)) if round_ else (fs, fk)
             lobe_z = lobe(alpha_z, 1.0, sigma, k)[:, None]
-            albedo_map = np.maximum((peaks - lobe_z) / light[2], 1e-3)[labels].astype(np.float32)
-            res = shape_from_shading(image, light, albedo_map, valid=valid, gloss=(sigma[labels], k[labels]))
+            round_albedo = np.maximum((peaks - lobe_z) / light[2], 1e-3)[labels].astype(np.float32)
+            trial = shape_from_shading(image, light, round_albedo, valid=valid, gloss=(sigma[labels], k[labels]))
+            model = (grey(round_albedo), sigma[labels], k[labels])
+            # SFS under a lobe can run away (measured: a crumpled gold foil ended at n_z ≈ 0.09): a round
+            # is kept only where it explains both passes better than the normals it started from
+            kept = misfit(trial.normal, *model) <= misfit(res.normal, *model)
+            history.append({"sigma": sigma.round(5).tolist(), "k": k.round(5).tolist(), "kept": bool(kept)})
+            if not kept:
+                break
+            res, albedo_map = trial, round_albedo
             lamp_image = np.maximum(image - torrance_sparrow(res.normal, light.astype(np.float32), sigma[labels],
                                                              k[labels])[..., None], 0.0)
-            history.append({"sigma": sigma.round(5).tolist(), "k": k.round(5).tolist()})
         rho_grey, sig_map, k_map = grey(albedo_map), sigma[labels], k[labels]
-
-        def misfit(normal):   # RMS of both passes against the full model (Lambert + lobe), pixel units
-            model = [rho_grey * np.maximum(normal @ d.astype(np.float32), 0.0)
-                     + torrance_sparrow(normal, d.astype(np.float32), sig_map, k_map) for d in (light, s_r)]
-            return float(np.sqrt(np.mean(((model[0] - g) ** 2 + (model[1] - x_r) ** 2)[valid]) / 2))
 
         weight = specular_peak_weight(x_r - rho_grey * np.maximum(res.normal @ s_r.astype(np.float32), 0.0))
         del reflector
@@ -279,7 +287,7 @@ def _normals_sfs(session, readers, clipped_counts, progress):
             # the paper's μ4 term; kept only where it explains the two passes better than without it
             pinned = shape_from_shading(image, light, albedo_map, specular_mask=weight, specular_light=s_r,
                                         valid=valid, gloss=(sig_map, k_map))
-            before, after = misfit(res.normal), misfit(pinned.normal)
+            before, after = misfit(res.normal, rho_grey, sig_map, k_map), misfit(pinned.normal, rho_grey, sig_map, k_map)
             used = after < before
             if used:
                 res = pinned
