@@ -3,8 +3,8 @@
 Photometric stereo (paper §4.2) takes the lamp passes as purely diffuse; on glossy, bumpy sheets
 the 45° lamp passes carry highlights and bias the normals toward the lamps (measured: σ = 0.15
 raised three-light error from 0.02° to 3.55°). Subtracting the predicted lobe and re-solving is a
-fixed point that oscillates undamped and converges slowly damped. Here, instead, every pixel whose
-predicted lobe is visible in some pass is fitted directly to the full model of
+fixed point that oscillates undamped and converges slowly damped. Here, instead, every pixel of a
+glossy region is fitted directly to the full model of
 :mod:`glossscan_core.reflectance` (paper §3.3, eq. 1)::
 
     I_ic = ρ_c·max(0, n·s_i) + k·exp(−α_i²/(2σ²)) / cos θ
@@ -30,9 +30,6 @@ from ..geometry import (
 from ..optim import block_arrow_levenberg_marquardt, damped_step_2x2, normal_blocks, update_damping
 from ..reflectance import K_MAX, K_MIN, SIGMA_MAX, SIGMA_MIN, lobe_from_cos, torrance_sparrow
 
-#: a pixel is refined where the predicted lobe in some pass exceeds this (pixel units)
-LOBE_THRESHOLD = 2e-3
-
 
 @dataclass
 class Refinement:
@@ -45,14 +42,6 @@ class Refinement:
     cost_start: float         # mean squared residual per sample before, pixel units²
     cost_end: float
     pixel_cost: np.ndarray    # (P,) sum of squared residuals per pixel at the end
-
-
-def lobe_visible(normal, lights, sigma, k, threshold=LOBE_THRESHOLD):
-    """(…) bool: the predicted lobe k·exp(−α²/2σ²)/cos θ exceeds ``threshold`` in some light of (N, 3)."""
-    visible = np.zeros(normal.shape[:-1], bool)
-    for s in lights:
-        visible |= torrance_sparrow(normal, s, sigma, k) > threshold
-    return visible
 
 
 def model_residual(p, q, images, lights, valid, sigma, k):

@@ -258,9 +258,8 @@ def refine_jointly(session, readers, maps, fits, labels, n_regions, window, prog
        first gloss fit on highlight-biased albedo can come out matte or too broad;
     2. per region, on a random sample of its pixels, σ, k and the sample's normals (albedo
        eliminated) by one Levenberg–Marquardt (:func:`glossscan_core.gloss.fit.fit_region_model`);
-    3. per pixel of the image, normal and albedo by Levenberg–Marquardt with the region's σ, k
-       (:func:`glossscan_core.gloss.refine.refine_pixels`), for pixels whose predicted lobe is visible in some lamp pass
-       or that lie in attached shadow of a lamp;
+    3. per pixel of every glossy region, normal and albedo by Levenberg–Marquardt with the region's
+       σ, k (:func:`glossscan_core.gloss.refine.refine_pixels`, with its extra starts);
     4. the paper's gloss fit (:func:`estimate_gloss`) once more on the refined normals and albedo,
        for the σ, k maps and the report.
 

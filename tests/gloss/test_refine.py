@@ -6,7 +6,7 @@ from glossscan_core.geometry import angular_error_deg
 from glossscan_core.imageio import read_exr
 from glossscan_core.normals.photometric_stereo import least_squares
 from glossscan_core.reconstruct import reconstruct
-from glossscan_core.gloss.refine import lobe_visible, refine_pixels
+from glossscan_core.gloss.refine import refine_pixels
 from glossscan_core.scanner import geometry_lights
 from glossscan_core.synthetic import synthetic_sheet, write_synthetic_session
 from support import calibrated_passes
@@ -20,13 +20,12 @@ def test_refinement_recovers_normals_from_noise_free_model_data():
     ps = least_squares(images[:3], lights[:3])
     before = angular_error_deg(ps.normal, sheet.normal)
     assert before.mean() > 2.0                      # measured 4.4°: the bias to remove
-    select = lobe_visible(ps.normal, lights[:3], sheet.sigma, sheet.k) | ((ps.normal @ lights[:3].T) < 0.05).any(-1)
-    res = refine_pixels(images[:, select], lights, np.ones((4, int(select.sum())), bool), ps.normal[select],
-                        sheet.sigma[select], sheet.k[select])
-    after = angular_error_deg(res.normal, sheet.normal[select])
+    res = refine_pixels(images.reshape(4, -1, 3), lights, np.ones((4, sheet.k.size), bool), ps.normal.reshape(-1, 3),
+                        sheet.sigma.ravel(), sheet.k.ravel())
+    after = angular_error_deg(res.normal, sheet.normal.reshape(-1, 3))
     # measured: mean 0.0005°, max 0.003° (16-bit quantisation only)
     assert after.mean() < 0.01 and after.max() < 0.05
-    np.testing.assert_allclose(res.albedo, sheet.albedo[select], atol=0.01)
+    np.testing.assert_allclose(res.albedo, sheet.albedo.reshape(-1, 3), atol=0.01)
     assert res.cost_end < res.cost_start and res.change_deg[0] > res.change_deg[-1]
 
 
