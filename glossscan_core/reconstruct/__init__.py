@@ -62,13 +62,16 @@ def reconstruct(session_dir, out_dir, method="auto", force=False, window=31, max
     if blocker:   # the albedo segmented as it is; the ps2 and sfs methods cleaned their passes of lobes
         labels, centres = segment_albedo(maps.albedo, mask=~maps.unsolved, max_regions=max_regions)
         segmentation = {"evidence": "the albedo of the normals stage"}
+        timings["regions"] = time.perf_counter() - clock
+        clock = time.perf_counter()
         gloss = estimate_gloss(session, readers, maps.normal, maps.albedo, labels, len(centres),
                                ~maps.unsolved, window, clipped_counts)
+        timings["gloss"] = time.perf_counter() - clock
         refinement = {"applied": False, "reason": blocker}
-    else:
+    else:         # regions, gloss fits and the refinement in rounds: one stage
         labels, centres, gloss, refinement, segmentation = refine_and_segment(
             session, readers, maps, max_regions, window, progress, clipped_counts)
-    timings["joint_refinement"] = time.perf_counter() - clock
+        timings["joint_refinement"] = time.perf_counter() - clock
 
     peak_albedo = region_peak_albedo(session, readers, maps.unsolved, labels)
     del readers

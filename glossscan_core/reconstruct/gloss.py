@@ -192,8 +192,9 @@ MIN_FREE_SHARE = 0.05
 def material_regions(albedo, usable, free, max_regions):
     """(labels, centres, clusters found) of the refined ``albedo``: colour clusters of every solved
     pixel (:func:`~glossscan_core.regions.segment_albedo`), each kept only where SUPPORT_RATIO of
-    the sheet's share of ``free`` pixels supports it (where MIN_FREE_SHARE of the sheet is free); the
-    others' pixels go to the nearest kept one."""
+    the sheet's share of ``free`` pixels supports it (where MIN_FREE_SHARE of the sheet is free) or
+    it is no lighter (L*) or smaller than the nearest supported one; the others' pixels go to the
+    nearest kept one."""
     labels, centres = segment_albedo(albedo, mask=usable, max_regions=max_regions)
     if len(centres) == 1:
         return labels, centres, 1
@@ -205,6 +206,12 @@ def material_regions(albedo, usable, free, max_regions):
     keep = supported >= SUPPORT_RATIO * sheet_share * pixels
     if keep.all() or not keep.any():
         return labels, centres, len(centres)
+    # a highlight only adds light to part of its material: a cluster darker than, or as large as, the
+    # nearest supported one is a material (measured: a bumpy sheet on the platen lid, whose lobe was
+    # predicted over all the sheet, lost its region to the lid's)
+    kept = np.flatnonzero(keep)
+    nearest = kept[np.argmin(((centres[:, None, :] - centres[kept][None]) ** 2).sum(axis=-1), axis=1)]
+    keep |= (centres[:, 0] <= centres[nearest, 0]) | (pixels >= pixels[nearest])
     return label_pixels(albedo, centres[keep]), centres[keep], len(centres)
 
 
