@@ -104,6 +104,17 @@ def _scale_to_slope(height, pitch, slope_deg):
     return height * (math.tan(math.radians(slope_deg)) / steepest) if steepest > 0 else height
 
 
+def _random_blocks(rng, shape, count, largest):
+    """(H, W) bool union of ``count`` = (low, high) random rectangles, each side H/12 … H/``largest``."""
+    h, w = shape
+    mask = np.zeros(shape, bool)
+    for _ in range(int(rng.integers(*count))):
+        bh, bw = rng.integers(h // 12, h // largest, 2)
+        y0, x0 = rng.integers(0, h - bh), rng.integers(0, w - bw)
+        mask[y0:y0 + bh, x0:x0 + bw] = True
+    return mask
+
+
 def _relief(family, rng, shape, dpi):
     h, w = shape
     pitch = 25.4 / dpi
@@ -125,11 +136,7 @@ def _relief(family, rng, shape, dpi):
             d = np.hypot(xx - rng.uniform(0, w), yy - rng.uniform(0, h))
         height = np.sin(2 * np.pi * d / period) ** 2
     elif family == "emboss":
-        mask = np.zeros(shape, bool)
-        for _ in range(int(rng.integers(5, 12))):
-            bh, bw = rng.integers(h // 12, h // 4, 2)
-            y0, x0 = rng.integers(0, h - bh), rng.integers(0, w - bw)
-            mask[y0:y0 + bh, x0:x0 + bw] = True
+        mask = _random_blocks(rng, shape, (5, 12), 4)
         r = np.hypot(xx - rng.uniform(0.3, 0.7) * w, yy - rng.uniform(0.3, 0.7) * h)
         mask ^= np.abs(r - rng.uniform(0.2, 0.35) * w) < rng.uniform(2.0, 5.0)   # one embossed ring
         height = gaussian_filter(mask.astype(np.float64), rng.uniform(1.5, 3.0))
@@ -191,12 +198,7 @@ def _pattern(family, rng, shape):
         labels = d.argmin(axis=-1).astype(np.int32)
         return np.searchsorted(np.unique(labels), labels).astype(np.int32), len(np.unique(labels))
     if family == "print":
-        ink = np.zeros(shape, bool)
-        for _ in range(int(rng.integers(6, 12))):
-            bh, bw = rng.integers(h // 12, h // 3, 2)
-            y0, x0 = rng.integers(0, h - bh), rng.integers(0, w - bw)
-            ink[y0:y0 + bh, x0:x0 + bw] = True
-        return ink.astype(np.int32), 2
+        return _random_blocks(rng, shape, (6, 12), 3).astype(np.int32), 2
     raise SimulatorError(f"unknown colour family {family!r}; choose one of {', '.join(COLOUR_FAMILIES)}")
 
 
