@@ -77,6 +77,13 @@ def refine_pixels(images, lights, valid, normal, sigma, k, max_iterations=30, to
     k = np.asarray(k, np.float32)
     first = fit_pixels(images, lights, valid, normal, sigma, k, max_iterations, tolerance_deg)
     normal_out, albedo_out, cost = first.normal, first.albedo, first.pixel_cost
+
+    def keep_better(redo, res):      # a restart's result where it explains a pixel better
+        take = res.pixel_cost < cost[redo]
+        normal_out[redo[take]] = res.normal[take]
+        albedo_out[redo[take]] = res.albedo[take]
+        cost[redo[take]] = res.pixel_cost[take]
+
     samples = np.maximum(valid.sum(axis=0), 1)
     per_sample = cost / samples
     redo = np.flatnonzero(per_sample > 2.0 * np.median(per_sample)) if multistart and cost.size else np.zeros(0, int)
@@ -88,23 +95,15 @@ def refine_pixels(images, lights, valid, normal, sigma, k, max_iterations=30, to
         mirror[:, 2] = np.maximum(mirror[:, 2], 0.2)
         mirror = unit(mirror)
         for start in (mirror, unit(n0 + mirror)):
-            res = fit_pixels(images[:, redo], lights, valid[:, redo], start, sigma[redo], k[redo],
-                                       max_iterations, tolerance_deg)
-            take = res.pixel_cost < cost[redo]
-            normal_out[redo[take]] = res.normal[take]
-            albedo_out[redo[take]] = res.albedo[take]
-            cost[redo[take]] = res.pixel_cost[take]
+            keep_better(redo, fit_pixels(images[:, redo], lights, valid[:, redo], start, sigma[redo], k[redo],
+                                         max_iterations, tolerance_deg))
     if multistart and cost.size:     # what the two starts left: the best normal of a coarse grid
         per_sample = cost / samples
         redo = np.flatnonzero(per_sample > 2.0 * np.median(per_sample))
         if redo.size:
             start = grid_start(images[:, redo], lights, valid[:, redo], sigma[redo], k[redo])
-            res = fit_pixels(images[:, redo], lights, valid[:, redo], start, sigma[redo], k[redo],
-                             max(max_iterations, GRID_ITERATIONS), tolerance_deg)
-            take = res.pixel_cost < cost[redo]
-            normal_out[redo[take]] = res.normal[take]
-            albedo_out[redo[take]] = res.albedo[take]
-            cost[redo[take]] = res.pixel_cost[take]
+            keep_better(redo, fit_pixels(images[:, redo], lights, valid[:, redo], start, sigma[redo], k[redo],
+                                         max(max_iterations, GRID_ITERATIONS), tolerance_deg))
     total = max(int(valid.sum()) * images.shape[2], 1)
     return Refinement(normal_out, albedo_out, first.iterations, first.change_deg, first.cost_start,
                       float(cost.sum() / total), cost)
