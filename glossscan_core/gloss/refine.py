@@ -12,23 +12,20 @@ glossy region is fitted directly to the full model of
 over all its passes i and channels c, with σ, k held. The unknowns are the normal (two degrees of
 freedom: the height gradients p, q with n ∝ (−p, −q, 1)) and the albedo ρ_c, which for a given
 normal is linear and is eliminated in closed form (variable projection). The two remaining
-parameters are found per pixel by Levenberg–Marquardt (:mod:`glossscan_core.optim`), vectorised
-over pixels, with forward-difference Jacobians. Samples that are clipped are left out. The
-coplanar form (every light in one plane, two-lamp scanner) fits the in-plane normal part instead.
+parameters are found per pixel by Levenberg–Marquardt with the exact Jacobian, compiled
+(:mod:`glossscan_core.gloss.pixel_lm`). Samples that are clipped are left out. The coplanar form
+(every light in one plane, two-lamp scanner) fits the in-plane normal part instead, vectorised
+over pixels with forward differences (:mod:`glossscan_core.optim`).
 """
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.stats import chi2
 
-from ..geometry import (
-    angular_error_deg,
-    gradients_from_normals,
-    half_vector,
-    normals_from_gradients,
-    unit,
-)
+from ..geometry import gradients_from_normals, half_vector, normals_from_gradients, unit
 from ..optim import block_arrow_levenberg_marquardt, damped_step_2x2, normal_blocks, update_damping
 from ..reflectance import K_MAX, K_MIN, SIGMA_MAX, SIGMA_MIN, lobe_from_cos, torrance_sparrow
+from . import pixel_lm
 
 
 @dataclass
@@ -66,9 +63,11 @@ def refine_pixels(images, lights, valid, normal, sigma, k, max_iterations=30, to
     The lobe is symmetric about the half vector h of each light, so the cost has a second
     minimum on the far side of h, where photometric stereo's pull toward the highlight puts
     the start (measured: 34 of 16 055 pixels of a σ = 0.15 bump sheet stayed 12–18° off). With
-    ``multistart`` the pixels whose cost stays above twice the median are solved again from two
-    more starts — the mirror of the start about h of the light with the largest predicted lobe, and
-    the midpoint of the two — and keep the lowest cost. Returns a :class:`Refinement`
+    ``multistart`` the pixels whose cost per sample exceeds MIRROR_COST_FACTOR × the median are
+    solved again from two more starts — the mirror of the start about h of the light with the
+    largest predicted lobe, and the midpoint of the two — then those the noise still does not
+    explain (:func:`misfit_pixels`) from the best normal of a coarse grid (:func:`grid_start`);
+    each keeps its lowest cost. Returns a :class:`Refinement`
     (iterations and changes of the first start).
     """
     lights = np.asarray(lights, np.float64)
@@ -86,7 +85,8 @@ def refine_pixels(images, lights, valid, normal, sigma, k, max_iterations=30, to
 
     samples = np.maximum(valid.sum(axis=0), 1)
     per_sample = cost / samples
-    redo = np.flatnonzero(per_sample > 2.0 * np.median(per_sample)) if multistart and cost.size else np.zeros(0, int)
+    redo = np.flatnonzero(per_sample > MIRROR_COST_FACTOR * np.median(per_sample)) if multistart and cost.size \
+        else np.zeros(0, int)
     if redo.size:
         n0 = normal[redo]
         lobes = np.stack([torrance_sparrow(n0, s, sigma[redo], k[redo]) for s in lights])
@@ -97,9 +97,8 @@ def refine_pixels(images, lights, valid, normal, sigma, k, max_iterations=30, to
         for start in (mirror, unit(n0 + mirror)):
             keep_better(redo, fit_pixels(images[:, redo], lights, valid[:, redo], start, sigma[redo], k[redo],
                                          max_iterations, tolerance_deg))
-    if multistart and cost.size:     # what the two starts left: the best normal of a coarse grid
-        per_sample = cost / samples
-        redo = np.flatnonzero(per_sample > 2.0 * np.median(per_sample))
+    if redo.size:                    # what the two starts left unexplained: the best normal of a coarse grid
+        redo = misfit_pixels(cost, valid, images.shape[2])
         if redo.size:
             start = grid_start(images[:, redo], lights, valid[:, redo], sigma[redo], k[redo])
             keep_better(redo, fit_pixels(images[:, redo], lights, valid[:, redo], start, sigma[redo], k[redo],
@@ -107,6 +106,26 @@ def refine_pixels(images, lights, valid, normal, sigma, k, max_iterations=30, to
     total = max(int(valid.sum()) * images.shape[2], 1)
     return Refinement(normal_out, albedo_out, first.iterations, first.change_deg, first.cost_start,
                       float(cost.sum() / total), cost)
+
+
+#: a pixel is solved again from the mirrored starts when its cost per sample exceeds this × the median:
+#: a shallow wrong minimum costs only 2–4 × the median (forward-model gold bumps, 16 bits)
+MIRROR_COST_FACTOR = 2.0
+#: a pixel is solved again from the grid when its cost is this improbable under the noise
+RESTART_P_VALUE = 1e-3
+
+
+def misfit_pixels(cost, valid, channels):
+    """Indices of the pixels whose cost (P,) the noise does not explain: above the 1 − RESTART_P_VALUE
+    quantile of σ²·χ²(ν), ν = the pixel's samples − 2 (normal) − ``channels`` (albedo), with the
+    noise variance σ² from the median pixel. A fixed multiple of the median would send a noise
+    tail to the grid's 97 evaluations (8 % of the pixels of a noisy sheet at twice the median,
+    four lights of three channels); a start far from the truth costs orders of magnitude more."""
+    if not cost.size:
+        return np.zeros(0, int)
+    dof, index = np.unique(np.maximum(valid.sum(axis=0) * channels - 2 - channels, 1), return_inverse=True)
+    variance = np.median(cost / chi2.median(dof)[index])
+    return np.flatnonzero(cost > variance * chi2.isf(RESTART_P_VALUE, dof)[index])
 
 
 #: the coarse grid of :func:`grid_start`: tilts from +z (degrees) and azimuth steps per tilt
@@ -131,53 +150,37 @@ def grid_start(images, lights, valid, sigma, k):
     On a forward-model gold sheet (σ 0.11, k 0.95, slopes to 40°) photometric stereo started
     the highlight pixels 29° off and 6 % of the pixels stayed > 5° off with cost 4·10⁸ times the
     truth's; the grid's spacing (8°) lies within the reach of the local fit."""
-    best_cost = np.full(images.shape[1], np.inf)
-    best = np.zeros((images.shape[1], 3), np.float32)
-    for n in grid_normals():
-        start = np.broadcast_to(n, best.shape)
-        p, q = gradients_from_normals(start, min_nz=0.2)
-        r, _, _ = model_residual(p, q, images, lights, valid, sigma, k)
-        cost = np.einsum("pj,pj->p", r, r)
-        better = cost < best_cost
-        best_cost[better], best[better] = cost[better], n
-    return best
+    grid = grid_normals()
+    images, valid, lights, halves = pixel_lm.as_kernel_inputs(images, valid, lights)
+    best = np.zeros(images.shape[1], np.int32)
+    pixel_lm.best_of_normals_kernel(images, valid, lights, halves, grid.astype(np.float64),
+                                    np.asarray(sigma, np.float64), np.asarray(k, np.float64), best)
+    return grid[best]
 
 
-def fit_pixels(images, lights, valid, normal, sigma, k, max_iterations=30, tolerance_deg=1e-3, step=1e-4):
-    """Levenberg–Marquardt per pixel of the gradients (p, q) from the start ``normal``, vectorised.
+def fit_pixels(images, lights, valid, normal, sigma, k, max_iterations=30, tolerance_deg=1e-3):
+    """Levenberg–Marquardt per pixel of the gradients (p, q) from the start ``normal``
+    (:func:`glossscan_core.gloss.pixel_lm.fit_pixels_kernel`: compiled, exact Jacobians).
 
-    Pixels leave the active set once a step moves them less than ``tolerance_deg`` or their
-    damping runs away, so the cost falls with the pixels still moving.
+    Each pixel stops once a step moves its normal less than ``tolerance_deg`` or its damping runs
+    away. ``iterations``: the most any pixel took; ``change_deg``: per step, the mean change of the
+    normal over all pixels (°).
     """
-    p, q = (g.astype(np.float64) for g in gradients_from_normals(normal, min_nz=0.2))
-    r, albedo, current = model_residual(p, q, images, lights, valid, sigma, k)
-    cost = np.einsum("pj,pj->p", r, r)
-    cost_start = float(cost.sum() / max(valid.sum() * images.shape[2], 1))
-    lam = np.full(p.shape, 1e-3)
-    active = np.arange(p.size)
-    changes = []
-    iterations = 0
-    for iterations in range(1, max_iterations + 1):
-        if not active.size:
-            break
-        a = active
-        args = (images[:, a], lights, valid[:, a], sigma[a], k[a])
-        ra = r[a]
-        rp, _, _ = model_residual(p[a] + step, q[a], *args)
-        rq, _, _ = model_residual(p[a], q[a] + step, *args)
-        dp, dq = damped_step_2x2((rp - ra) / step, (rq - ra) / step, ra, lam[a])
-        r_new, albedo_new, n_new = model_residual(p[a] + dp, q[a] + dq, *args)
-        cost_new = np.einsum("pj,pj->p", r_new, r_new)
-        better = cost_new < cost[a]
-        moved = np.where(better, angular_error_deg(n_new, current[a]), 0.0)
-        changes.append(float(moved.sum() / p.size))
-        ok = a[better]
-        p[ok], q[ok] = p[ok] + dp[better], q[ok] + dq[better]
-        r[ok], albedo[ok], current[ok], cost[ok] = r_new[better], albedo_new[better], n_new[better], cost_new[better]
-        lam[a], done = update_damping(lam[a], better, moved, tolerance_deg)
-        active = a[~done]
-    return Refinement(current.astype(np.float32), albedo.astype(np.float32), iterations, changes, cost_start,
-                      float(cost.sum() / max(valid.sum() * images.shape[2], 1)), cost)
+    images, valid, lights, halves = pixel_lm.as_kernel_inputs(images, valid, lights)
+    p, q = (np.array(g, np.float64) for g in gradients_from_normals(normal, min_nz=0.2))
+    n_pixels, channels = images.shape[1], images.shape[2]
+    albedo = np.zeros((n_pixels, channels), np.float32)
+    cost_start, cost = np.zeros(n_pixels), np.zeros(n_pixels)
+    iterations = np.zeros(n_pixels, np.int32)
+    moved = np.zeros((n_pixels, max_iterations))
+    pixel_lm.fit_pixels_kernel(images, valid, lights, halves, p, q, np.asarray(sigma, np.float64),
+                               np.asarray(k, np.float64), max_iterations, tolerance_deg,
+                               albedo, cost_start, cost, iterations, moved)
+    steps = int(iterations.max()) if n_pixels else 0
+    samples = max(int(valid.sum()) * channels, 1)
+    return Refinement(normals_from_gradients(p, q), albedo, steps,
+                      (moved[:, :steps].sum(axis=0) / max(n_pixels, 1)).tolist(),
+                      float(cost_start.sum() / samples), float(cost.sum() / samples), cost)
 
 
 # --------------------------------------------------------------------------- lights in one plane
