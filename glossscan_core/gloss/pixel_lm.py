@@ -182,53 +182,57 @@ def fit_pixels_kernel(images, valid, lights, halves, p, q, sigma, k, max_iterati
 
 
 @njit(cache=True, nogil=True, fastmath=FASTMATH, inline="always")
-def _cost(nx, ny, nz, images, valid, j, lights, halves, sigma, k, scratch):
-    """Cost Σ r² of pixel j at the unit normal n (n_z > 0), albedo eliminated: Σ_c (Σ w y² − (Σ w s y)²/Σ w s²)."""
-    n_lights, _, channels = images.shape
+def _shading_and_lobes(nx, ny, nz, lights, halves, sigma, k, shading, lobes):
+    """Fill shading (N,) = max(0, n·s_i) and lobes (N,) = eq. (1)'s lobe at the unit normal n (n_z > 0)."""
     sigma = max(sigma, SIGMA_MIN)
     two_s2 = 2.0 * sigma * sigma
     cos_cut = math.cos(min(LOBE_CUT_SIGMAS * sigma, math.pi))
-    energy = 0.0
-    for i in range(n_lights):
+    for i in range(lights.shape[0]):
         shade = nx * lights[i, 0] + ny * lights[i, 1] + nz * lights[i, 2]
-        s = lobe = 0.0
+        shading[i] = lobes[i] = 0.0
         if shade > 0.0:
-            s = shade
+            shading[i] = shade
             cos_a = min(max(nx * halves[i, 0] + ny * halves[i, 1] + nz * halves[i, 2], -1.0), 1.0)
             if cos_a > cos_cut:
                 alpha = math.acos(cos_a)
-                lobe = k * math.exp(-alpha * alpha / two_s2) / max(nz, MIN_COS_THETA)
-        if valid[i, j]:
-            energy += s * s
-        scratch[i, 0] = 1.0 if valid[i, j] else 0.0
-        scratch[i, 1] = s
-        scratch[i, 2] = lobe
-    energy = max(energy, MIN_SHADING_ENERGY)
-    cost = 0.0
-    for c in range(channels):
-        yy = sy = 0.0
-        for i in range(n_lights):
-            if scratch[i, 0] > 0.0:
-                y = images[i, j, c] - scratch[i, 2]
-                yy += y * y
-                sy += scratch[i, 1] * y
-        cost += yy - sy * sy / energy
-    return cost
+                lobes[i] = k * math.exp(-alpha * alpha / two_s2) / max(nz, MIN_COS_THETA)
 
 
 @njit(cache=True, nogil=True, fastmath=FASTMATH)
 def best_of_normals_kernel(images, valid, lights, halves, candidates, sigma, k, best):
     """best (P,) int32: per pixel, the index of the candidate normal (G, 3) under which the full model
-    (albedo eliminated) has the least cost. Candidates need n_z > 0."""
-    n_lights, n_pixels, _ = images.shape
-    scratch = np.empty((n_lights, 3))
+    (albedo eliminated) has the least cost, Σ_c (Σ_i w y² − (Σ_i w s y)² / Σ_i w s²). Candidates need
+    n_z > 0. The shading and lobes of every candidate depend on the pixel only through σ, k (a
+    region's, shared by runs of pixels): they are tabulated once per run."""
+    n_lights, n_pixels, channels = images.shape
+    n_candidates = candidates.shape[0]
+    shading = np.zeros((n_candidates, n_lights))
+    lobes = np.zeros((n_candidates, n_lights))
+    tabulated_sigma, tabulated_k = np.nan, np.nan
     for j in range(n_pixels):
+        if sigma[j] != tabulated_sigma or k[j] != tabulated_k:
+            tabulated_sigma, tabulated_k = sigma[j], k[j]
+            for g in range(n_candidates):
+                _shading_and_lobes(candidates[g, 0], candidates[g, 1], candidates[g, 2], lights, halves,
+                                   sigma[j], k[j], shading[g], lobes[g])
         lowest = np.inf
-        for g in range(candidates.shape[0]):
-            c = _cost(candidates[g, 0], candidates[g, 1], candidates[g, 2], images, valid, j, lights, halves,
-                      sigma[j], k[j], scratch)
-            if c < lowest:
-                lowest = c
+        for g in range(n_candidates):
+            energy = 0.0
+            for i in range(n_lights):
+                if valid[i, j]:
+                    energy += shading[g, i] * shading[g, i]
+            energy = max(energy, MIN_SHADING_ENERGY)
+            cost = 0.0
+            for c in range(channels):
+                yy = sy = 0.0
+                for i in range(n_lights):
+                    if valid[i, j]:
+                        y = images[i, j, c] - lobes[g, i]
+                        yy += y * y
+                        sy += shading[g, i] * y
+                cost += yy - sy * sy / energy
+            if cost < lowest:
+                lowest = cost
                 best[j] = g
 
 

@@ -20,7 +20,6 @@ over pixels with forward differences (:mod:`glossscan_core.optim`).
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.stats import chi2
 
 from ..geometry import gradients_from_normals, half_vector, normals_from_gradients, unit
 from ..optim import block_arrow_levenberg_marquardt, damped_step_2x2, normal_blocks, update_damping
@@ -63,11 +62,10 @@ def refine_pixels(images, lights, valid, normal, sigma, k, max_iterations=30, to
     The lobe is symmetric about the half vector h of each light, so the cost has a second
     minimum on the far side of h, where photometric stereo's pull toward the highlight puts
     the start (measured: 34 of 16 055 pixels of a σ = 0.15 bump sheet stayed 12–18° off). With
-    ``multistart`` the pixels whose cost per sample exceeds MIRROR_COST_FACTOR × the median are
+    ``multistart`` the pixels whose cost per sample exceeds RESTART_COST_FACTOR × the median are
     solved again from two more starts — the mirror of the start about h of the light with the
-    largest predicted lobe, and the midpoint of the two — then those the noise still does not
-    explain (:func:`misfit_pixels`) from the best normal of a coarse grid (:func:`grid_start`);
-    each keeps its lowest cost. Returns a :class:`Refinement`
+    largest predicted lobe, and the midpoint of the two — then, where still above, from the best
+    normal of a coarse grid (:func:`grid_start`); each keeps its lowest cost. Returns a :class:`Refinement`
     (iterations and changes of the first start).
     """
     lights = np.asarray(lights, np.float64)
@@ -85,7 +83,7 @@ def refine_pixels(images, lights, valid, normal, sigma, k, max_iterations=30, to
 
     samples = np.maximum(valid.sum(axis=0), 1)
     per_sample = cost / samples
-    redo = np.flatnonzero(per_sample > MIRROR_COST_FACTOR * np.median(per_sample)) if multistart and cost.size \
+    redo = np.flatnonzero(per_sample > RESTART_COST_FACTOR * np.median(per_sample)) if multistart and cost.size \
         else np.zeros(0, int)
     if redo.size:
         n0 = normal[redo]
@@ -97,8 +95,9 @@ def refine_pixels(images, lights, valid, normal, sigma, k, max_iterations=30, to
         for start in (mirror, unit(n0 + mirror)):
             keep_better(redo, fit_pixels(images[:, redo], lights, valid[:, redo], start, sigma[redo], k[redo],
                                          max_iterations, tolerance_deg))
-    if redo.size:                    # what the two starts left unexplained: the best normal of a coarse grid
-        redo = misfit_pixels(cost, valid, images.shape[2])
+    if multistart and cost.size:     # what the two starts left: the best normal of a coarse grid
+        per_sample = cost / samples
+        redo = np.flatnonzero(per_sample > RESTART_COST_FACTOR * np.median(per_sample))
         if redo.size:
             start = grid_start(images[:, redo], lights, valid[:, redo], sigma[redo], k[redo])
             keep_better(redo, fit_pixels(images[:, redo], lights, valid[:, redo], start, sigma[redo], k[redo],
@@ -108,24 +107,9 @@ def refine_pixels(images, lights, valid, normal, sigma, k, max_iterations=30, to
                       float(cost.sum() / total), cost)
 
 
-#: a pixel is solved again from the mirrored starts when its cost per sample exceeds this × the median:
+#: a pixel is solved again from other starts when its cost per sample exceeds this × the median:
 #: a shallow wrong minimum costs only 2–4 × the median (forward-model gold bumps, 16 bits)
-MIRROR_COST_FACTOR = 2.0
-#: a pixel is solved again from the grid when its cost is this improbable under the noise
-RESTART_P_VALUE = 1e-3
-
-
-def misfit_pixels(cost, valid, channels):
-    """Indices of the pixels whose cost (P,) the noise does not explain: above the 1 − RESTART_P_VALUE
-    quantile of σ²·χ²(ν), ν = the pixel's samples − 2 (normal) − ``channels`` (albedo), with the
-    noise variance σ² from the median pixel. A fixed multiple of the median would send a noise
-    tail to the grid's 97 evaluations (8 % of the pixels of a noisy sheet at twice the median,
-    four lights of three channels); a start far from the truth costs orders of magnitude more."""
-    if not cost.size:
-        return np.zeros(0, int)
-    dof, index = np.unique(np.maximum(valid.sum(axis=0) * channels - 2 - channels, 1), return_inverse=True)
-    variance = np.median(cost / chi2.median(dof)[index])
-    return np.flatnonzero(cost > variance * chi2.isf(RESTART_P_VALUE, dof)[index])
+RESTART_COST_FACTOR = 2.0
 
 
 #: the coarse grid of :func:`grid_start`: tilts from +z (degrees) and azimuth steps per tilt
