@@ -303,24 +303,24 @@ def refine_jointly(session, readers, maps, fits, labels, n_regions, window, prog
         moved = angular_error_deg(res.normal, normal[select])
         maps.normal[rows][select] = res.normal
         maps.albedo[rows][select] = res.albedo
-        return res, moved, int(valid[:, select].sum()) * images.shape[-1]
+        samples = int(valid[:, select].sum()) * images.shape[-1]
+        # only sums go back: the bands' results held together would cost 40 bytes a pixel of the sheet
+        return {"pixels": moved.size, "lm_iterations": res.iterations, "change_sum": float(moved.sum()),
+                "change_max": float(moved.max()), "cost_start": res.cost_start * samples,
+                "cost_end": res.cost_end * samples, "samples": samples,
+                "change_per_iteration": [c * moved.size for c in res.change_deg]}
 
     for part in map_chunks(refine_band, session.height, BAND_ROWS // 4):
         if part is None:
             continue
-        res, moved, samples = part
-        n = moved.size
-        totals["pixels"] += n
-        totals["lm_iterations"] = max(totals["lm_iterations"], res.iterations)
-        totals["change_sum"] += float(moved.sum())
-        totals["change_max"] = max(totals["change_max"], float(moved.max()))
-        totals["cost_start"] += res.cost_start * samples
-        totals["cost_end"] += res.cost_end * samples
-        totals["samples"] += samples
+        for key in ("pixels", "change_sum", "cost_start", "cost_end", "samples"):
+            totals[key] += part[key]
+        totals["lm_iterations"] = max(totals["lm_iterations"], part["lm_iterations"])
+        totals["change_max"] = max(totals["change_max"], part["change_max"])
         per = totals["change_per_iteration"]
-        per.extend([0.0] * (len(res.change_deg) - len(per)))
-        for i, c in enumerate(res.change_deg):
-            per[i] += c * n
+        per.extend([0.0] * (len(part["change_per_iteration"]) - len(per)))
+        for i, c in enumerate(part["change_per_iteration"]):
+            per[i] += c
     pixels = max(totals["pixels"], 1)
     scratch = {p.file.name: 0 for p in session.passes}  # clipped pixels are already counted
     gloss = estimate_gloss(session, readers, maps.normal, maps.albedo, labels, n_regions,
