@@ -425,18 +425,33 @@ def render_speed(data, ctx):
     runs = {r["joint_refinement"]: r for r in data["runs"]}
     plain, full = runs.get(False), runs.get(True)
     w, h = data["size_px"]
+    floors = data.get("floors")
     lines = [f"{w} × {h} px ({data['megapixels']:.1f} Mpx, {data['dpi']:g} dpi), {plain['passes']} passes, "
-             f"{data['cpu_count']} cores; `reconstruct` in a fresh process.", "",
-             "| stage | seconds, `--no-joint-refinement` | seconds, default |", "|---|---:|---:|"]
-    stages = [s for s in full["timings_s"] if s != "total"]
-    for s in stages:
+             f"{data['cpu_count']} cores; `reconstruct` in a fresh process."]
+    if floors:
+        lines[0] += (f" Floors of this machine: copy {floors['copy_gb_s']:.1f} GB/s, the passes decoded in "
+                     f"{floors['decode_s']:.2f} s, OpenEXR writing {floors['exr_gb_s']:.2f} GB/s uncompressed.")
+    lines += ["", "| stage | seconds, `--no-joint-refinement` | × floor | seconds, default | × floor |",
+              "|---|---:|---:|---:|---:|"]
+
+    def ratio(run, stage):
+        floor, seconds = run.get("floors_s", {}).get(stage), run["timings_s"].get(stage)
+        return f"{seconds / floor:.0f}×" if floor and seconds else "–"
+
+    for s in (s for s in full["timings_s"] if s != "total"):
         a = "–" if s == "joint_refinement" else _f(plain["timings_s"].get(s))
-        lines.append(f"| {SPEED_STAGE.get(s, s)} | {a} | {_f(full['timings_s'].get(s))} |")
+        lines.append(f"| {SPEED_STAGE.get(s, s)} | {a} | {ratio(plain, s)} | {_f(full['timings_s'].get(s))} | "
+                     f"{ratio(full, s)} |")
     pt, ft = plain["timings_s"]["total"], full["timings_s"]["total"]
-    lines += [f"| **total in process** | **{pt:.2f}** ({data['megapixels'] / pt:.1f} Mpx/s) | "
-              f"**{ft:.2f}** ({data['megapixels'] / ft:.1f} Mpx/s) |",
-              f"| wall, with Python's start-up | {plain['wall_s']:.2f} | {full['wall_s']:.2f} |",
-              f"| peak resident memory | {plain['peak_rss_gb']:.2f} GB | {full['peak_rss_gb']:.2f} GB |"]
+
+    def total_ratio(run, total):
+        floor = sum(run.get("floors_s", {}).values())
+        return f"{total / floor:.0f}×" if floor else "–"
+
+    lines += [f"| **total in process** | **{pt:.2f}** ({data['megapixels'] / pt:.1f} Mpx/s) | {total_ratio(plain, pt)} | "
+              f"**{ft:.2f}** ({data['megapixels'] / ft:.1f} Mpx/s) | {total_ratio(full, ft)} |",
+              f"| wall, with Python's start-up | {plain['wall_s']:.2f} | | {full['wall_s']:.2f} | |",
+              f"| peak resident memory | {plain['peak_rss_gb']:.2f} GB | | {full['peak_rss_gb']:.2f} GB | |"]
     return "\n".join(lines)
 
 
