@@ -115,7 +115,8 @@ def floors_of_stages(floors, pixels, files, channels=3):
 
     normals: decode the passes, write normal and albedo; regions: read the albedo, write labels;
     gloss: decode the passes, read normal and albedo, write σ, k; joint refinement: decode the
-    passes, read and write normal and albedo; height: read the normal, write the height; write_exr:
+    passes, read and write normal and albedo; report: read the albedo and labels; height: read the
+    normal, write the height; write_exr:
     the bytes of the EXR files written (``files``, stored as :data:`glossscan_core.maps.MAP_FILES`
     says) at OpenEXR's uncompressed rate; write_previews: read the maps once.
     """
@@ -127,6 +128,7 @@ def floors_of_stages(floors, pixels, files, channels=3):
             "regions": move * (channels + 0.25),
             "gloss": floors["decode_s"] + move * (3 + channels + 2),
             "joint_refinement": floors["decode_s"] + move * 2 * (3 + channels),
+            "report": move * (channels + 0.25),
             "height": move * (3 + 1),
             "write_exr": exr_bytes / (floors["exr_gb_s"] * 1e9),
             "write_previews": move * (3 + channels + 3)}

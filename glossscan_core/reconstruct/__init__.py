@@ -73,16 +73,17 @@ def reconstruct(session_dir, out_dir, method="auto", force=False, window=31, max
             session, readers, maps, max_regions, window, progress, clipped_counts)
         timings["joint_refinement"] = time.perf_counter() - clock
 
+    clock = time.perf_counter()
     peak_albedo = region_peak_albedo(session, readers, maps.unsolved, labels)
     del readers
+    report = build_report(session, method, reason, maps, gloss, labels, centres, peak_albedo, clipped_counts,
+                          registration, refinement)
+    report["segmentation"] = segmentation
+    timings["report"] = time.perf_counter() - clock
 
     clock = time.perf_counter()
     height = height_from_normals(maps.normal, session.pixel_pitch_mm)
     timings["height"] = time.perf_counter() - clock
-
-    report = build_report(session, method, reason, maps, gloss, labels, centres, peak_albedo, clipped_counts,
-                          registration, refinement)
-    report["segmentation"] = segmentation
     files = write_map_set(out_dir, session, maps, height, gloss, labels, report, timings, t_start)
     progress(f"wrote {len(files)} files to {out_dir}")
     return report

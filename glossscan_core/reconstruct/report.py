@@ -4,6 +4,8 @@ import numpy as np
 
 from .. import __version__
 from ..albedo import histogram_peak_albedo
+from ..parallel import map_chunks
+from .passes import BAND_ROWS
 
 
 def region_peak_albedo(session, readers, unsolved, labels):
@@ -36,12 +38,25 @@ def build_report(session, method, reason, maps, gloss, labels, centres, peak_alb
         "normals": maps.method_report,
         "registration": registration or None, "joint_refinement": refinement,
     }
+    pixels, albedo_sums = region_sums(labels, maps.albedo, len(centres))
     for r, lab in enumerate(centres):
-        in_region = labels == r
-        entry = {"label": r, "lab": [round(float(v), 2) for v in lab], "pixels": int(in_region.sum()),
+        entry = {"label": r, "lab": [round(float(v), 2) for v in lab], "pixels": int(pixels[r]),
                  "albedo_histogram_peak": [round(float(v), 5) for v in peak_albedo[r]],
-                 "albedo_mean": [round(float(v), 5) for v in maps.albedo[in_region].mean(axis=0)]}
+                 "albedo_mean": [round(float(v), 5) for v in albedo_sums[r] / max(pixels[r], 1)]}
         if gloss:
             entry.update(gloss.fits[r].as_dict())
         report["regions"].append(entry)
     return report
+
+
+def region_sums(labels, values, regions):
+    """(pixels (R,), sums of ``values`` (H, W, C) per region (R, C)) by bands, in float64; selecting
+    each region's pixels instead copied the whole map per region (1.4 s on an A4 page)."""
+    def band(rows):
+        lab = labels[rows].ravel()
+        flat = values[rows].reshape(lab.size, -1)
+        return np.stack([np.bincount(lab, minlength=regions)]
+                        + [np.bincount(lab, flat[:, c], minlength=regions) for c in range(flat.shape[1])], axis=1)
+
+    total = sum(map_chunks(band, labels.shape[0], BAND_ROWS))
+    return total[:, 0], total[:, 1:]
