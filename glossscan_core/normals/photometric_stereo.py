@@ -10,8 +10,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import CoplanarLightsError, TooFewPassesError
-from ..geometry import unit
-from ..parallel import map_chunks
+from ..parallel import map_chunks, thread_count
+from .robust_irls import robust_pixels
 
 #: pixels per band that the solvers hand to one thread.
 BAND_PIXELS = 1 << 17
@@ -180,42 +180,6 @@ def _finish(images, x, lights, valid, g, conditioning, ok, shape):
     )
 
 
-def _weighted_solve(x, lights, weights, min_samples):
-    """Batched weighted least squares for g = ρn: x, weights (N, P) float64, lights (N, 3).
-
-    Returns g (P, 3), conditioning (P,) = sqrt(λ_min/λ_max) of Σ w s sᵀ (the σ_min/σ_max of
-    the weighted light matrix), ok (P,).
-    """
-    outer = (lights[:, :, None] * lights[:, None, :]).reshape(-1, 9)
-    gram = (weights.T @ outer).reshape(-1, 3, 3)
-    rhs = (weights * x).T @ lights
-    ev = np.linalg.eigvalsh(gram)
-    conditioning = np.sqrt(np.clip(ev[:, 0], 0, None) / np.maximum(ev[:, 2], 1e-300))
-    ok = ((weights > 0).sum(axis=0) >= min_samples) & (conditioning >= COPLANAR_TOLERANCE)
-    gram[~ok] = np.eye(3)
-    g = np.linalg.solve(gram, rhs[..., None])[..., 0]
-    g[~ok] = 0.0
-    return g, conditioning, ok
-
-
-def _rank_trim(x, valid, dark_fraction, bright_fraction):
-    """Per pixel, the valid samples left after dropping the darkest and brightest fractions by rank."""
-    order = np.argsort(np.where(valid, x, np.inf), axis=0, kind="stable")
-    rank = np.empty(x.shape, np.int64)
-    np.put_along_axis(rank, order, np.arange(x.shape[0])[:, None], axis=0)
-    count = valid.sum(axis=0)
-    return valid & (rank >= np.floor(dark_fraction * count)) & (rank < count - np.floor(bright_fraction * count))
-
-
-def _masked_median(x, mask):
-    """Median along axis 0 of ``x`` over ``mask`` (NaN where the mask is empty)."""
-    count = mask.sum(axis=0)
-    ordered = np.sort(np.where(mask, x, np.inf), axis=0)
-    lo = np.take_along_axis(ordered, np.maximum((count - 1) // 2, 0)[None], 0)[0]
-    hi = np.take_along_axis(ordered, np.maximum(count // 2, 0)[None], 0)[0]
-    return np.where(count > 0, 0.5 * (lo + hi), np.nan)
-
-
 def robust(images, lights, valid=None, dark_fraction=0.2, bright_fraction=0.2, shadow_cos=0.1, cutoff=3.0,
            max_iterations=20, tolerance_deg=1e-3, chunk=32768):
     """Photometric stereo that rejects shadowed and specular samples per pixel (N ≥ 4 lights).
@@ -232,48 +196,38 @@ def robust(images, lights, valid=None, dark_fraction=0.2, bright_fraction=0.2, s
        ``max_iterations``. A pixel whose reweighted system turns degenerate keeps its last fit.
 
     Same arguments and result as :func:`least_squares`; ``samples`` counts the inliers. On
-    DiLiGenT (all 96 lights) it gives ball 2.0°, bear 6.0° (benchmarks/diligent.py).
+    DiLiGenT (all 96 lights) it gives ball 2.0°, bear 6.0° (benchmarks/diligent.py). Each pixel is
+    fitted by compiled code (:mod:`.robust_irls`), each one until its own normal settles; the pixels
+    go to the threads in chunks of at most ``chunk``.
     """
-    lights = np.asarray(lights, dtype=np.float64)
+    lights = np.ascontiguousarray(lights, dtype=np.float64)
     check_lights(lights)
+    shape = np.shape(images)
+    # an image that _by_bands cuts into row bands is already spread over the threads, band by band;
+    # a smaller one is spread over them in pixel chunks here
+    threads = len(shape) == 4 and shape[1] * shape[2] <= BAND_PIXELS
     return _by_bands(_robust, images, lights, valid, dark_fraction=dark_fraction,
                      bright_fraction=bright_fraction, shadow_cos=shadow_cos, cutoff=cutoff,
-                     max_iterations=max_iterations, tolerance_deg=tolerance_deg, chunk=chunk)
+                     max_iterations=max_iterations, tolerance_deg=tolerance_deg, chunk=chunk, threads=threads)
 
 
 def _robust(images, lights, valid, dark_fraction, bright_fraction, shadow_cos, cutoff, max_iterations,
-            tolerance_deg, chunk):
+            tolerance_deg, chunk, threads):
     n, h, w, ch = images.shape
-    min_samples = 3 if n < 7 else 6
-    x_all = grey(images).reshape(n, -1)
-    v_all = np.ones((n, h * w), bool) if valid is None else valid.reshape(n, -1)
-    g_all = np.zeros((h * w, 3), np.float32)
-    cond_all = np.zeros(h * w, np.float32)
-    ok_all = np.zeros(h * w, bool)
-    inlier = np.zeros((n, h * w), bool)
-    cos_tolerance = np.cos(np.radians(tolerance_deg))
-    for start in range(0, h * w, chunk):
-        cols = slice(start, min(start + chunk, h * w))
-        v = v_all[:, cols] & np.isfinite(x_all[:, cols])
-        x = np.where(v, x_all[:, cols], 0.0).astype(np.float64)
-        weights = _rank_trim(x, v, dark_fraction, bright_fraction).astype(np.float64)
-        g, cond, ok = _weighted_solve(x, lights, weights, min_samples)
-        for _ in range(max_iterations):
-            predicted = lights @ g.T
-            lit = v & (predicted > shadow_cos * np.linalg.norm(g, axis=1))
-            r = x - predicted
-            scale = 1.4826 * _masked_median(np.abs(r), lit)
-            scale = np.where(np.isfinite(scale) & (scale > 0), scale, np.inf)
-            u = r / (cutoff * scale)
-            new_weights = np.where(lit, np.clip(1.0 - u * u, 0.0, None) ** 2, 0.0)
-            g_new, cond_new, ok_new = _weighted_solve(x, lights, new_weights, min_samples)
-            update = ok & ok_new
-            moved = np.sum(unit(g) * unit(g_new), axis=1)
-            g = np.where(update[:, None], g_new, g)
-            cond = np.where(update, cond_new, cond)
-            weights = np.where(update[None, :], new_weights, weights)
-            if not update.any() or moved[update].min() >= cos_tolerance:
-                break
-        g_all[cols], cond_all[cols], ok_all[cols] = g, cond, ok
-        inlier[:, cols] = (weights > 0) & ok[None, :]
-    return _finish(images, x_all, lights, inlier, g_all, cond_all, ok_all, (h, w))
+    p = h * w
+    x = grey(images).reshape(n, -1)
+    v = np.ones((n, p), bool) if valid is None else valid.reshape(n, -1)
+    g = np.empty((p, 3), np.float32)
+    conditioning = np.empty(p, np.float32)
+    ok = np.empty(p, bool)
+    inlier = np.empty((n, p), bool)
+    options = (float(dark_fraction), float(bright_fraction), float(shadow_cos), float(cutoff), int(max_iterations),
+               float(np.cos(np.radians(tolerance_deg))), 3 if n < 7 else 6, COPLANAR_TOLERANCE)
+
+    def pixels(span):
+        robust_pixels(x, v, lights, span.start, span.stop, *options, g, conditioning, ok, inlier)
+
+    # a few chunks per thread, so that one slow chunk (many iterations) does not hold up the rest
+    size = max(256, min(int(chunk), -(-p // (4 * thread_count())))) if threads else p
+    map_chunks(pixels, p, max(size, 1))
+    return _finish(images, x, lights, inlier, g, conditioning, ok, (h, w))

@@ -97,3 +97,100 @@ def test_robust_rejects_shadows_and_highlights():
     err = angular_error_deg(res.normal, normal)
     assert plain > 1.0 and err.mean() < 0.1 * plain
     assert np.percentile(err, 95) < 0.5
+
+
+def _reference_robust(x, lights, v, dark=0.2, bright=0.2, shadow_cos=0.1, cutoff=3.0, iterations=20, tol_deg=1e-3):
+    """The robust estimator written with whole-array numpy, one pixel per column of x (N, P):
+    what the compiled per-pixel version must reproduce. A pixel stops when its own normal moves less
+    than the tolerance (or its reweighted system turns degenerate). Returns g (P, 3), ok (P,),
+    inliers (N, P)."""
+    n = len(lights)
+    min_samples = 3 if n < 7 else 6
+    v = v & np.isfinite(x)
+    x = np.where(v, x, 0.0).astype(np.float64)
+
+    def solve(weights):
+        gram = np.einsum("np,ni,nj->pij", weights, lights, lights)
+        rhs = (weights * x).T @ lights
+        ev = np.linalg.eigvalsh(gram)
+        cond = np.sqrt(np.clip(ev[:, 0], 0, None) / np.maximum(ev[:, 2], 1e-300))
+        ok = ((weights > 0).sum(axis=0) >= min_samples) & (cond >= 0.02)
+        gram[~ok] = np.eye(3)
+        g = np.linalg.solve(gram, rhs[..., None])[..., 0]
+        g[~ok] = 0.0
+        return g, ok
+
+    order = np.argsort(np.where(v, x, np.inf), axis=0, kind="stable")
+    rank = np.empty(x.shape, np.int64)
+    np.put_along_axis(rank, order, np.arange(n)[:, None], axis=0)
+    count = v.sum(axis=0)
+    weights = (v & (rank >= np.floor(dark * count)) & (rank < count - np.floor(bright * count))).astype(float)
+    g, ok = solve(weights)
+    active = ok.copy()
+    for _ in range(iterations):
+        predicted = lights @ g.T
+        lit = v & (predicted > shadow_cos * np.linalg.norm(g, axis=1))
+        r = x - predicted
+        ordered = np.sort(np.where(lit, np.abs(r), np.inf), axis=0)
+        c = lit.sum(axis=0)
+        lo = np.take_along_axis(ordered, np.maximum((c - 1) // 2, 0)[None], 0)[0]
+        hi = np.take_along_axis(ordered, np.maximum(c // 2, 0)[None], 0)[0]
+        scale = 1.4826 * np.where(c > 0, 0.5 * (lo + hi), np.nan)
+        scale = np.where(np.isfinite(scale) & (scale > 0), scale, np.inf)
+        u = r / (cutoff * scale)
+        new_weights = np.where(lit, np.clip(1.0 - u * u, 0.0, None) ** 2, 0.0)
+        g_new, ok_new = solve(new_weights)
+        update = active & ok_new
+        moved = np.sum(unit(g) * unit(g_new), axis=1)
+        g = np.where(update[:, None], g_new, g)
+        weights = np.where(update[None, :], new_weights, weights)
+        active = update & (moved < np.cos(np.radians(tol_deg)))
+        if not active.any():
+            break
+    return g, ok, (weights > 0) & ok
+
+
+@pytest.mark.parametrize("n_lights", [6, 8, 12, 40])
+def test_robust_matches_the_whole_array_reference(n_lights):
+    """The compiled per-pixel IRLS is the whole-array algorithm: same normals, inliers and unsolved
+    pixels on glossy, shadowed, quantised (tied) samples with invalid ones among them. Under 7 lights
+    a 3-sample start fits exactly and its MAD is rounding noise, so a few pixels follow rounding."""
+    from glossscan_core.normals.photometric_stereo import robust
+    rng = np.random.default_rng(n_lights)
+    el = rng.uniform(20, 80, n_lights)
+    az = rng.uniform(-180, 180, n_lights)
+    lights = np.array([direction_from_angles(e, a) for e, a in zip(el, az)])
+    tilt = np.radians(rng.uniform(0, 60, 900))
+    phi = rng.uniform(0, 2 * np.pi, 900)
+    normal = np.stack([np.sin(tilt) * np.cos(phi), np.sin(tilt) * np.sin(phi), np.cos(tilt)], 1)
+    normal = normal.reshape(30, 30, 3).astype(np.float32)
+    albedo = rng.uniform(0.2, 0.9, (30, 30, 1)).astype(np.float32)
+    images = np.stack([render(albedo, normal, s, 0.1, 0.3) for s in lights])
+    images += rng.normal(0, 0.004, images.shape).astype(np.float32)
+    images = np.round(np.clip(images, 0, 1) * 255) / np.float32(255)        # 8-bit codes: many ties
+    valid = rng.random(images.shape[:3]) > 0.1
+    valid[:, 0, :3] = False                                                   # three pixels with nothing
+    images[2, 1, 1] = np.nan                                                  # a non-finite sample
+    res = robust(images, lights, valid)
+    g, ok, inliers = _reference_robust(images[..., 0].reshape(n_lights, -1), lights, valid.reshape(n_lights, -1))
+    assert np.array_equal(~ok, res.unsolved.ravel())
+    err = angular_error_deg(res.normal.reshape(-1, 3)[ok], unit(g[ok]))
+    same = res.samples.ravel() == inliers.sum(axis=0)
+    if n_lights >= 7:
+        assert err.max() < 1e-4 and same.all()            # measured 4e-6° (float32 normals)
+    else:
+        assert np.percentile(err, 95) < 1e-4 and same.mean() > 0.95
+
+
+def test_robust_is_the_same_in_row_bands(monkeypatch):
+    """A scan cut into row bands (each band's pixels in one thread) gives what one band does."""
+    from glossscan_core.normals import photometric_stereo as ps
+    rng = np.random.default_rng(3)
+    lights = np.array([direction_from_angles(40, a) for a in np.arange(0, 360, 30)])
+    normal = lit_normals(rng, lights, 24 * 20).reshape(24, 20, 3).astype(np.float32)
+    images = np.stack([render(np.full((24, 20, 2), 0.5, np.float32), normal, s, 0.08, 0.5) for s in lights])
+    whole = ps.robust(images, lights)
+    monkeypatch.setattr(ps, "BAND_PIXELS", 100)
+    banded = ps.robust(images, lights)
+    for field in vars(whole):
+        assert np.array_equal(getattr(whole, field), getattr(banded, field), equal_nan=True), field
