@@ -26,38 +26,49 @@ from numba import njit
 MAD_TO_SIGMA = 1.4826
 
 
+#: ranges this short are finished by insertion sort
+SMALL = 12
+
+
 @njit(cache=True, nogil=True, inline="always")
 def _select(buf, count, k):
-    """The k-th smallest (0-based) of buf[:count], found by quickselect; reorders buf[:count]
-    so that buf[:k] ≤ buf[k] ≤ buf[k+1:count]."""
+    """The k-th smallest (0-based) of buf[:count]; reorders buf[:count] so that
+    buf[:k] ≤ buf[k] ≤ buf[k+1:count]. Quickselect with branch-free partitions (a pixel's residuals
+    come in no order the branch predictor could learn): first the values under the pivot to the
+    front, then those equal to it after them, so that ties cost one pass, not one round each."""
     lo, hi = 0, count - 1
-    while hi > lo:
-        mid = (lo + hi) >> 1
-        # median of three as the pivot, moved to buf[hi]
-        a, b, c = buf[lo], buf[mid], buf[hi]
+    while hi - lo >= SMALL:
+        a, b, c = buf[lo], buf[(lo + hi) >> 1], buf[hi]
         if a > b:
             a, b = b, a
         if b > c:
             b = c if a <= c else a
-        pivot = b
-        i, j = lo, hi
-        while i <= j:
-            while buf[i] < pivot:
-                i += 1
-            while buf[j] > pivot:
-                j -= 1
-            if i <= j:
-                t = buf[i]
-                buf[i] = buf[j]
-                buf[j] = t
-                i += 1
-                j -= 1
-        if k <= j:
-            hi = j
-        elif k >= i:
-            lo = i
-        else:
-            return buf[k]
+        pivot = b                            # median of three: a value in the range
+        store = lo
+        for j in range(lo, hi + 1):
+            t = buf[j]
+            buf[j] = buf[store]
+            buf[store] = t
+            store += t < pivot
+        if k < store:
+            hi = store - 1
+            continue
+        equal = store
+        for j in range(store, hi + 1):
+            t = buf[j]
+            buf[j] = buf[equal]
+            buf[equal] = t
+            equal += t == pivot
+        if k < equal:
+            return pivot
+        lo = equal
+    for i in range(lo + 1, hi + 1):          # insertion sort of the rest
+        t = buf[i]
+        j = i - 1
+        while j >= lo and buf[j] > t:
+            buf[j + 1] = buf[j]
+            j -= 1
+        buf[j + 1] = t
     return buf[k]
 
 
@@ -99,6 +110,12 @@ def _solve(x, lights, w, n, min_samples, tolerance, out):
             b0 += wsx * xi
             b1 += wsy * xi
             b2 += wsz * xi
+    return _solve_sums(a00, a01, a02, a11, a12, a22, b0, b1, b2, used, min_samples, tolerance, out)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _solve_sums(a00, a01, a02, a11, a12, a22, b0, b1, b2, used, min_samples, tolerance, out):
+    """:func:`_solve` from its sums: the normal equations A g = b (A's upper triangle) of ``used`` samples."""
     # eigenvalues of the symmetric 3 × 3 (trigonometric form; Smith 1961)
     q = (a00 + a11 + a22) / 3.0
     off = a01 * a01 + a02 * a02 + a12 * a12
@@ -226,15 +243,31 @@ def robust_pixels(x, valid, lights, start, stop, dark_fraction, bright_fraction,
                     if math.isfinite(s) and s > 0.0:
                         scale = s
                 inv = 1.0 / (cutoff * scale)
+                # the biweights, and the normal equations they weight, in one pass
+                a00 = a01 = a02 = a11 = a12 = a22 = 0.0
+                b0 = b1 = b2 = 0.0
+                used = 0
                 for i in range(n):
-                    ri = r[i]
-                    if math.isnan(ri):
-                        w_new[i] = 0.0
-                    else:
-                        u = ri * inv
-                        t = 1.0 - u * u
-                        w_new[i] = t * t if t > 0.0 else 0.0
-                if not _solve(xs, lights, w_new, n, min_samples, coplanar_tolerance, fit):
+                    u = r[i] * inv
+                    t = 1.0 - u * u
+                    wi = t * t if t > 0.0 else 0.0   # NaN (not lit) gives 0 too
+                    w_new[i] = wi
+                    if wi > 0.0:
+                        used += 1
+                        sx, sy, sz = lights[i, 0], lights[i, 1], lights[i, 2]
+                        wsx, wsy, wsz = wi * sx, wi * sy, wi * sz
+                        a00 += wsx * sx
+                        a01 += wsx * sy
+                        a02 += wsx * sz
+                        a11 += wsy * sy
+                        a12 += wsy * sz
+                        a22 += wsz * sz
+                        xi = xs[i]
+                        b0 += wsx * xi
+                        b1 += wsy * xi
+                        b2 += wsz * xi
+                if not _solve_sums(a00, a01, a02, a11, a12, a22, b0, b1, b2, used, min_samples, coplanar_tolerance,
+                                   fit):
                     break                    # degenerate: the pixel keeps its last fit (and would again)
                 hx, hy, hz = fit[0], fit[1], fit[2]
                 norm_new = math.sqrt(hx * hx + hy * hy + hz * hz)
