@@ -4,7 +4,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: setup system-deps run test bench-diligent bench-speed simulate validate corpus extension fit-principled docs-figures clean
+.PHONY: setup system-deps run test bench-diligent bench-peer bench-speed simulate validate corpus extension fit-principled docs-figures clean
 
 setup: system-deps $(STAMP)
 
@@ -37,6 +37,11 @@ test: setup
 
 bench-diligent: setup
 	$(BIN)/python benchmarks/diligent.py
+
+# GlossScan's photometric stereo beside the RobustPhotometricStereo code on DiLiGenT (needs
+# GLOSSSCAN_DILIGENT and GLOSSSCAN_PEER_RPS; makes the peer's own venv in out/peer-venv once).
+bench-peer: setup
+	$(BIN)/python benchmarks/peer.py
 
 bench-speed: setup
 	$(BIN)/python benchmarks/speed.py

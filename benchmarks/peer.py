@@ -10,14 +10,15 @@ solve alone and the pixels per second. GlossScan's ``robust`` is given the satur
 invalid, as ``benchmarks/diligent.py`` does; the peer and ``least_squares`` see every sample.
 
     python benchmarks/peer.py [--root DILIGENT_DIR] [--peer PEER_DIR] [--peer-venv DIR]
-                              [--peer-pixels N] [--objects ball,bear] [--json PATH]
+                              [--peer-pixels N] [--objects ball,bear] [--peer-solvers L2,L1] [--json PATH]
 
 ``--root`` (default ``$GLOSSSCAN_DILIGENT``): the folder holding ``ballPNG/`` and ``bearPNG/``.
 ``--peer`` (default ``$GLOSSSCAN_PEER_RPS``): the peer's folder as it is published (``rps.py``,
 ``rpsnumerics.py`` and its own ``psutil.py``); its files are imported from there, unchanged.
 The peer runs in a virtual environment of its own (``--peer-venv``, default ``out/peer-venv``),
 made once with ``pip install scikit-learn opencv-python-headless numpy`` and reused, in a
-subprocess that is handed the measurement matrix and the lights as ``.npy`` files. GlossScan
+subprocess that is handed the measurement matrix and the lights as ``.npy`` files
+(``--peer-solvers L2,L1,SBL`` adds its sparse Bayesian learning, as slow as L1). GlossScan
 uses every core this process may use (``GLOSSSCAN_THREADS``); the peer's solvers are its
 single-process ones. ``--json PATH`` also writes every row as JSON (what ``tools/docs_figures.py``
 renders into the docs). Other scripts call :func:`run`.
@@ -51,30 +52,40 @@ PEER_PACKAGES = ("scikit-learn", "opencv-python-headless", "numpy")
 #: written into the peer's venv once its packages are installed
 STAMP = ".glossscan-peer-installed"
 OBJECTS = ("ball", "bear")
-#: the peer's L1 solves ≈ 0.13 kpx/s: 1500 pixels keep both objects within about 3 minutes on 2 cores
-PEER_PIXELS = 1500
+#: the peer's L1 solves 0.13–0.4 kpx/s: 5000 pixels keep both objects within about 3 minutes on 2 cores
+PEER_PIXELS = 5000
 SEED = 0
 #: GlossScan's solves are timed this many times (after one warm-up call): the fastest counts
 REPEATS = 3
-PEER_SOLVERS = {"L2": "L2_SOLVER", "L1": "L1_SOLVER"}
+#: the peer's solvers by the names the rows use (its RPS.… constants); L2 and L1 unless told otherwise
+PEER_SOLVERS = {"L2": "L2_SOLVER", "L1": "L1_SOLVER", "SBL": "SBL_SOLVER"}
+DEFAULT_SOLVERS = ("L2", "L1")
 
-#: run in the peer's venv: python worker.py PEER_DIR FOLDER SOLVER… → FOLDER/normal-SOLVER.npy, seconds on stdout
+#: run in the peer's venv: python worker.py PEER_DIR FOLDER REPEATS SOLVER… → FOLDER/normal-SOLVER.npy, seconds on
+#: stdout. Each solver is warmed up on a few pixels first; L2 (milliseconds) is timed as GlossScan's are.
 WORKER = r'''
 import json, sys, time
 import numpy as np
-peer, folder, solvers = sys.argv[1], sys.argv[2], sys.argv[3:]
+peer, folder, solvers = sys.argv[1], sys.argv[2], sys.argv[3:]        # solvers[0]: the repeats
 sys.path.insert(0, peer)
 import rps                                    # the peer's files as published (its psutil.py included)
 M = np.load(folder + "/M.npy")                # (P, N) float64
 L = np.load(folder + "/L.npy")                # (3, N) float64
+repeats = int(sys.argv[3])
 seconds = {}
-for name in solvers:
-    solver = rps.RPS()
-    solver.M, solver.L = M, L
+for name in solvers[1:]:
     method = getattr(rps.RPS, name)
-    t = time.perf_counter()
-    solver.solve(method)
-    seconds[name] = time.perf_counter() - t
+    warm = rps.RPS()
+    warm.M, warm.L = M[:16], L
+    warm.solve(method)                        # a warm-up on 16 pixels: first calls into BLAS, sklearn
+    best = float("inf")
+    for _ in range(repeats if name == "L2_SOLVER" else 1):     # the fast one: fastest of a few, as GlossScan's
+        solver = rps.RPS()
+        solver.M, solver.L = M, L
+        t = time.perf_counter()
+        solver.solve(method)
+        best = min(best, time.perf_counter() - t)
+    seconds[name] = best
     np.save(folder + "/normal-" + name + ".npy", np.asarray(solver.N, dtype=np.float64))
 import sklearn
 print(json.dumps({"seconds": seconds, "numpy": np.__version__, "scikit-learn": sklearn.__version__}))
@@ -136,7 +147,7 @@ def solve_peer(python, peer, grey, lights, solvers):
         (Path(folder) / "worker.py").write_text(WORKER)
         env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "PYTHONHOME")}
         done = subprocess.run([str(python), "-s", str(Path(folder) / "worker.py"), str(Path(peer).resolve()), folder,
-                               *[PEER_SOLVERS[s] for s in solvers]], capture_output=True, text=True, env=env)
+                               str(REPEATS), *[PEER_SOLVERS[s] for s in solvers]], capture_output=True, text=True, env=env)
         if done.returncode != 0:
             why = (done.stderr.strip().splitlines() or ["no message"])[-1]
             raise BenchmarkError(f"the peer's solvers failed in {python} (exit status {done.returncode}): {why}")
@@ -177,7 +188,7 @@ def label(r):
     return f"{who} {r['method']}" + (", whole mask" if r["sample"] == "mask" else "")
 
 
-def run(root, peer, peer_venv=PEER_VENV, peer_pixels=PEER_PIXELS, objects=OBJECTS, solvers=tuple(PEER_SOLVERS),
+def run(root, peer, peer_venv=PEER_VENV, peer_pixels=PEER_PIXELS, objects=OBJECTS, solvers=DEFAULT_SOLVERS,
         seed=SEED):
     """Measure every object; print a markdown table per object and return the rows (dicts).
 
@@ -221,15 +232,21 @@ def main():
                         help=f"pixels of each mask that every method solves side by side (default {PEER_PIXELS}; "
                              "0: the whole mask, slow for the peer's L1)")
     parser.add_argument("--objects", default=",".join(OBJECTS), help="comma-separated, of " + ", ".join(OBJECTS))
+    parser.add_argument("--peer-solvers", default=",".join(DEFAULT_SOLVERS),
+                        help="the peer's solvers, comma-separated, of " + ", ".join(PEER_SOLVERS)
+                        + " (SBL is as slow as L1)")
     parser.add_argument("--json", type=Path, metavar="PATH", help="also write the rows as JSON to PATH (atomically)")
     args = parser.parse_args()
     objects = [o for o in args.objects.split(",") if o]
     unknown = [o for o in objects if o not in OBJECTS]
     if unknown or not objects:
         parser.error(f"unknown object {', '.join(unknown) or '(none given)'}; choose from {', '.join(OBJECTS)}")
+    solvers = [s for s in args.peer_solvers.upper().split(",") if s]
+    if not solvers or any(s not in PEER_SOLVERS for s in solvers):
+        parser.error(f"unknown peer solver in {args.peer_solvers!r}; choose from {', '.join(PEER_SOLVERS)}")
     started = time.perf_counter()
     try:
-        rows = run(args.root, args.peer, args.peer_venv, args.peer_pixels, objects)
+        rows = run(args.root, args.peer, args.peer_venv, args.peer_pixels, objects, solvers)
     except BenchmarkError as exc:
         print(f"peer.py: {exc}", file=sys.stderr)
         sys.exit(2)
@@ -239,6 +256,7 @@ def main():
         args.json.parent.mkdir(parents=True, exist_ok=True)
         atomic_write_text(args.json, json.dumps({
             "benchmark": "peer", "objects": objects, "rows": rows, "peer_pixels": args.peer_pixels, "seed": SEED,
+            "peer_solvers": solvers,
             "threads": thread_count(), "peer_source": source.read_text().strip() if source.is_file() else None,
             "seconds": round(time.perf_counter() - started, 1),
             "command": ["python", "benchmarks/peer.py", *sys.argv[1:]]}, indent=1) + "\n")

@@ -50,7 +50,7 @@ class Measurement:
     results: str             # what the script writes, relative to the repository root
     target: str              # file name under docs/results/
     minutes: str             # how long it takes, for the message
-    needs_env: str = ""      # an environment variable without which the measurement is skipped
+    needs_env: str | tuple = ""   # environment variable(s) without which the measurement is skipped
     note: str = ""
 
 
@@ -67,6 +67,10 @@ MEASUREMENTS = {m.name: m for m in (
     Measurement("diligent", ["benchmarks/diligent.py", "--json", "out/diligent.json"],
                 "out/diligent.json", "diligent.json", "≈ 15 s", needs_env="GLOSSSCAN_DILIGENT",
                 note="needs GLOSSSCAN_DILIGENT=DIR, the folder holding ballPNG/ and bearPNG/"),
+    Measurement("peer", ["benchmarks/peer.py", "--json", "out/peer.json"],
+                "out/peer.json", "peer.json", "≈ 1–3 min (once more to make the peer's venv)",
+                needs_env=("GLOSSSCAN_DILIGENT", "GLOSSSCAN_PEER_RPS"),
+                note="needs GLOSSSCAN_DILIGENT=DIR and GLOSSSCAN_PEER_RPS=DIR, the RobustPhotometricStereo folder"),
     Measurement("speed", ["benchmarks/speed.py", "--json", "out/speed.json"],
                 "out/speed.json", "speed.json", "a few minutes, ≈ 4 GB of memory"),
     Measurement("colour", ["benchmarks/colour.py", "--json", "out/colour.json"],
@@ -141,8 +145,10 @@ def measure(names, root=ROOT):
     done = []
     for name in names:
         m = MEASUREMENTS[name]
-        if m.needs_env and not os.environ.get(m.needs_env, "").strip():
-            print(f"{name}: skipped — {m.note or m.needs_env + ' is not set'}; docs/results/{m.target} is kept",
+        needs = (m.needs_env,) if isinstance(m.needs_env, str) else m.needs_env
+        missing = [v for v in needs if v and not os.environ.get(v, "").strip()]
+        if missing:
+            print(f"{name}: skipped — {m.note or ', '.join(missing) + ' is not set'}; docs/results/{m.target} is kept",
                   flush=True)
             continue
         command = [sys.executable, *m.command]
@@ -417,6 +423,33 @@ def render_diligent(data, ctx):
     return "\n".join(lines)
 
 
+def render_peer(data, ctx):
+    """Per object: every method on the same subsample, then GlossScan's on the whole mask."""
+    rows = data["rows"]
+    first = rows[0]
+    source = (data.get("peer_source") or "").split(" at commit ")
+    peer = f"RobustPhotometricStereo at commit {source[1].split()[0][:10]}" if len(source) == 2 else "RobustPhotometricStereo"
+    lines = [f"{first['lights']} lights, 16-bit; {peer} (its single-process solvers) beside GlossScan on "
+             f"{data['threads']} threads; the same {first['pixels']} pixels of each mask (seed {data['seed']}) for "
+             "every method, then GlossScan's on the whole mask. Seconds: the solve alone, fastest of 3 for GlossScan."]
+    for name in data["objects"]:
+        mine = [r for r in rows if r["object"] == name]
+        lines += ["", f"**{name}**", "", "| method | pixels | mean ° | seconds | kpx/s |", "|---|---:|---:|---:|---:|"]
+        for r in mine:
+            who = "peer" if r["implementation"] == "peer" else "GlossScan"
+            where = ", whole mask" if r["sample"] == "mask" else ""
+            lines.append(f"| {who} {r['method']}{where} | {r['pixels']} | {r['mean_deg']:.2f} | {r['seconds']:.3f} "
+                         f"| {r['kpx_per_s']:.2f} |")
+        by = {(r["implementation"], r["method"], r["sample"]): r for r in mine}
+        l1, rob = by.get(("peer", "L1", "subsample")), by.get(("glossscan", "robust", "subsample"))
+        whole = by.get(("glossscan", "robust", "mask"))
+        if l1 and rob and whole:
+            lines += ["", f"GlossScan robust against the peer's L1 on the same pixels: "
+                          f"{rob['mean_deg'] - l1['mean_deg']:+.2f}°, {rob['kpx_per_s'] / l1['kpx_per_s']:.0f}× the "
+                          f"pixels per second ({whole['kpx_per_s'] / l1['kpx_per_s']:.0f}× on the whole mask)."]
+    return "\n".join(lines)
+
+
 SPEED_STAGE = {"sync": "sync (every map fsynced before the folder is published)", "write_exr": "write EXR",
                "write_previews": "write previews", "joint_refinement": "joint refinement"}
 
@@ -492,6 +525,7 @@ RENDERERS = {
     "study-gloss": render_study_gloss,
     "study-table2": render_study_table2,
     "diligent": render_diligent,
+    "peer": render_peer,
     "speed": render_speed,
 }
 
