@@ -4,9 +4,12 @@ numpy releases the GIL inside its large array loops, so splitting an image into 
 handing them to a small thread pool uses every core without copying data between processes.
 ``GLOSSSCAN_THREADS`` sets the number of threads (default: the cores this process may use).
 While the bands run, BLAS is held to one thread of its own (threadpoolctl): otherwise its threads
-and the band threads oversubscribe the cores (measured 3× slower on two cores).
+and the band threads oversubscribe the cores (measured 3× slower on two cores). For the same
+reason a ``map_chunks`` called inside a band shares out only that band's threads (on two cores:
+it runs its parts in the band's own thread).
 """
 import os
+import threading
 from concurrent.futures import ThreadPoolExecutor
 
 from threadpoolctl import threadpool_limits
@@ -26,6 +29,15 @@ def thread_count():
     return max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1)
 
 
+_local = threading.local()
+
+
+def available_threads():
+    """Threads that work started here may use: :func:`thread_count`, or inside a worker of
+    :func:`map_chunks` that worker's share of them."""
+    return getattr(_local, "threads", None) or thread_count()
+
+
 def chunks(total, size):
     """Slices that cover range(total) in steps of ``size``."""
     size = max(1, int(size))
@@ -35,8 +47,18 @@ def chunks(total, size):
 def map_chunks(function, total, size):
     """[function(s) for s in chunks(total, size)], computed in parallel, in order."""
     parts = chunks(total, size)
-    workers = min(thread_count(), len(parts))
+    available = available_threads()
+    workers = min(available, len(parts))
     if workers <= 1:
         return [function(s) for s in parts]
+    share = max(1, available // workers)
+
+    def work(part):
+        _local.threads = share
+        try:
+            return function(part)
+        finally:
+            _local.threads = None
+
     with threadpool_limits(limits=1, user_api="blas"), ThreadPoolExecutor(workers) as pool:
-        return list(pool.map(function, parts))
+        return list(pool.map(work, parts))

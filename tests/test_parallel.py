@@ -24,3 +24,22 @@ def test_bad_thread_count_is_refused(monkeypatch):
         thread_count()
     monkeypatch.setenv("GLOSSSCAN_THREADS", "2")
     assert thread_count() == 2
+
+
+@pytest.mark.parametrize("threads, inner", [("2", 1), ("4", 2), ("5", 2)])
+def test_map_chunks_inside_a_band_shares_out_only_that_bands_threads(monkeypatch, threads, inner):
+    """Two bands on T threads: the map_chunks inside each band has T // 2 of them (1: its own thread)."""
+    import threading
+    from glossscan_core.parallel import available_threads
+    monkeypatch.setenv("GLOSSSCAN_THREADS", threads)
+    seen = []
+
+    def band(rows):
+        outer = threading.get_ident()
+        parts = map_chunks(lambda s: (threading.get_ident(), available_threads()), 8, 1)
+        seen.append((available_threads(), len({t for t, _ in parts}), outer in {t for t, _ in parts} or inner > 1))
+        return rows
+
+    assert map_chunks(band, 2, 1) == [slice(0, 1), slice(1, 2)]
+    assert all(share == inner and used <= inner and ok for share, used, ok in seen)
+    assert available_threads() == int(threads)        # outside any band: every thread again

@@ -10,11 +10,14 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import CoplanarLightsError, TooFewPassesError
-from ..parallel import map_chunks, thread_count
+from ..parallel import available_threads, map_chunks
+from .lambert_pixels import least_squares_pixels
 from .robust_irls import robust_pixels
 
 #: pixels per band that the solvers hand to one thread.
 BAND_PIXELS = 1 << 17
+#: at most this many pixels of a band go to one thread at a time (least squares)
+CHUNK_PIXELS = 16384
 
 #: Ratio of the smallest to the largest singular value of the light matrix below which the
 #: directions count as coplanar (one normal component cannot be seen).
@@ -66,68 +69,40 @@ def grey(images):
     return total / np.float32(images.shape[-1]) if images.shape[-1] > 1 else total
 
 
-def _solve_by_pattern(intensity, lights, valid):
-    """Least-squares g = ρn per pixel, grouping pixels that share a validity pattern.
-
-    intensity (N, P), lights (N, 3), valid (N, P) → g (P, 3), conditioning (P,), ok (P,).
-    Exact per pixel; cost is one pseudo-inverse per distinct pattern. Pixels with every
-    sample valid (nearly all of a scan) take one matrix product; the rest are grouped by
-    their pattern of valid samples.
-    """
-    n, p = intensity.shape
-    g = np.zeros((p, 3), np.float32)
-    conditioning = np.zeros(p, np.float32)
-    every = valid.all(axis=0)
-    patterns = [(np.ones(n, bool), np.flatnonzero(every) if not every.all() else slice(None))]
-    rest = np.flatnonzero(~every)
-    if rest.size:
-        codes, inverse = np.unique(np.packbits(valid[:, rest], axis=0), axis=1, return_inverse=True)
-        inverse = inverse.ravel()
-        order = np.argsort(inverse, kind="stable")
-        bounds = np.searchsorted(inverse[order], np.arange(codes.shape[1] + 1))
-        for c in range(codes.shape[1]):
-            used = np.unpackbits(codes[:, c], count=n).astype(bool)
-            patterns.append((used, rest[order[bounds[c]:bounds[c + 1]]]))
-    for used, pix in patterns:
-        if used.sum() < 3:
-            continue
-        cond = light_conditioning(lights[used])
-        if cond < COPLANAR_TOLERANCE:
-            continue
-        pinv = np.linalg.pinv(lights[used]).astype(np.float32)   # (3, n_used)
-        x = intensity if used.all() else intensity[used]
-        g[pix] = (pinv @ x[:, pix]).T
-        conditioning[pix] = cond
-    return g, conditioning, conditioning > 0
-
-
 def least_squares(images, lights, valid=None):
-    """Least-squares photometric stereo (paper §4.2 eq. 4, N ≥ 3 lights), vectorised.
+    """Least-squares photometric stereo (paper §4.2 eq. 4, N ≥ 3 lights), compiled per pixel.
 
     images: (N, H, W, C) float32 in the pixel units of docs/conventions.md; lights: (N, 3) unit
     vectors toward the lights; valid: (N, H, W) bool, False for samples to leave out
     (clipped, shadowed). Raises CoplanarLightsError / TooFewPassesError for an unusable
-    light set. Pixels with fewer than three non-coplanar valid samples are ``unsolved``.
+    light set. Pixels with fewer than three non-coplanar valid samples are ``unsolved``. Each
+    pixel's g = ρn solves the normal equations of its valid samples (:mod:`.lambert_pixels`), in
+    pixel chunks on every core.
     """
-    lights = np.asarray(lights, dtype=np.float64)
+    lights = np.ascontiguousarray(lights, dtype=np.float64)
     check_lights(lights)
     return _by_bands(_least_squares, images, lights, valid)
 
 
 def _least_squares(images, lights, valid):
     n, h, w, ch = images.shape
-    x = grey(images).reshape(n, -1)
-    v = valid.reshape(n, -1)
-    g, conditioning, ok = _solve_by_pattern(x, lights, v)
-    return _finish(images, x, lights, v, g, conditioning, ok, (h, w))
+    pixels = images.reshape(n, -1, ch)
+    has_valid = valid is not None
+    v = valid.reshape(n, -1) if has_valid else np.ones((1, 1), bool)      # every sample valid: not read
+    out = _outputs(h * w, ch)
+
+    def part(span):
+        least_squares_pixels(pixels, v, has_valid, lights, span.start, span.stop, COPLANAR_TOLERANCE, *out)
+
+    map_chunks(part, h * w, _chunk_size(h * w, CHUNK_PIXELS))
+    return _result(out, h, w)
 
 
 def _by_bands(solve, images, lights, valid, **options):
-    """Run ``solve(images, lights, valid, **options)`` on row bands in parallel; one result."""
+    """Run ``solve(images, lights, valid, **options)`` on row bands in parallel; one result.
+    ``valid`` None (every sample valid) is handed on as None."""
     images = np.asarray(images, dtype=np.float32)
     n, h, w, ch = images.shape
-    if valid is None:
-        valid = np.ones((n, h, w), bool)
     if h * w <= BAND_PIXELS:
         return solve(images, lights, valid, **options)
     out = PhotometricStereoResult(
@@ -136,7 +111,7 @@ def _by_bands(solve, images, lights, valid, **options):
         samples=np.empty((h, w), np.int32), unsolved=np.empty((h, w), bool))
 
     def band(rows):
-        part = solve(images[:, rows], lights, valid[:, rows], **options)
+        part = solve(images[:, rows], lights, None if valid is None else valid[:, rows], **options)
         for field in vars(out):
             getattr(out, field)[rows] = getattr(part, field)
 
@@ -144,40 +119,23 @@ def _by_bands(solve, images, lights, valid, **options):
     return out
 
 
-def _finish(images, x, lights, valid, g, conditioning, ok, shape):
-    """Normals, colour albedo, residual and confidence from g = ρn; x (N, P) is the grey stack."""
-    n, h, w, ch = images.shape
-    g = g.astype(np.float32, copy=False)
-    rho = np.sqrt(np.einsum("pi,pi->p", g, g))
-    ok = ok & (rho > 1e-8)
-    # plain divisions, then the few bad pixels fixed: 3–4× faster than divide(where=) broadcast
-    with np.errstate(divide="ignore", invalid="ignore"):
-        normal = g / rho[:, None]
-    normal[~ok] = (0.0, 0.0, 1.0)
-    weight = valid.astype(np.float32)
-    shading = lights.astype(np.float32) @ normal.T                  # (N, P)
-    np.maximum(shading, 0.0, out=shading)
-    shading *= weight                                               # 0 where unused
-    num = np.einsum("np,npc->pc", shading, images.reshape(n, -1, ch))
-    den = np.einsum("np,np->p", shading, shading)
-    albedo = num / np.where(ok & (den > 1e-12), den, np.inf)[:, None]   # 0 where unsolved
-    count = np.count_nonzero(valid, axis=0)
-    per_sample = np.maximum(count, 1).astype(np.float32)
-    shading *= -rho                                                 # −ρ n·s, then the residual in place
-    shading += x
-    shading *= weight
-    rms = np.sqrt(np.einsum("np,np->p", shading, shading) / per_sample)
-    signal = np.einsum("np,np->p", np.abs(x), weight) / per_sample
-    explained = np.clip(1.0 - rms / np.maximum(signal, 1e-8), 0.0, 1.0)
-    confidence = np.where(ok, conditioning * explained, 0.0)
-    return PhotometricStereoResult(
-        normal=normal.reshape(h, w, 3),
-        albedo=albedo.reshape(h, w, ch).astype(np.float32, copy=False),
-        residual=np.where(ok, rms, np.nan).reshape(h, w).astype(np.float32, copy=False),
-        confidence=confidence.reshape(h, w).astype(np.float32, copy=False),
-        samples=count.reshape(h, w).astype(np.int32),
-        unsolved=~ok.reshape(h, w),
-    )
+def _outputs(p, ch):
+    """Empty per-pixel outputs of the compiled solvers: normal, albedo, residual, confidence, samples, unsolved."""
+    return (np.empty((p, 3), np.float32), np.empty((p, ch), np.float32), np.empty(p, np.float32),
+            np.empty(p, np.float32), np.empty(p, np.int32), np.empty(p, bool))
+
+
+def _result(out, h, w):
+    normal, albedo, residual, confidence, samples, unsolved = out
+    return PhotometricStereoResult(normal=normal.reshape(h, w, 3), albedo=albedo.reshape(h, w, -1),
+                                   residual=residual.reshape(h, w), confidence=confidence.reshape(h, w),
+                                   samples=samples.reshape(h, w), unsolved=unsolved.reshape(h, w))
+
+
+def _chunk_size(p, largest):
+    """Pixels per chunk: a few chunks per thread (so that one slow chunk does not hold up the rest),
+    at most ``largest``, at least 256."""
+    return max(256, min(int(largest), -(-p // (4 * available_threads()))))
 
 
 def robust(images, lights, valid=None, dark_fraction=0.2, bright_fraction=0.2, shadow_cos=0.1, cutoff=3.0,
@@ -202,32 +160,24 @@ def robust(images, lights, valid=None, dark_fraction=0.2, bright_fraction=0.2, s
     """
     lights = np.ascontiguousarray(lights, dtype=np.float64)
     check_lights(lights)
-    shape = np.shape(images)
-    # an image that _by_bands cuts into row bands is already spread over the threads, band by band;
-    # a smaller one is spread over them in pixel chunks here
-    threads = len(shape) == 4 and shape[1] * shape[2] <= BAND_PIXELS
     return _by_bands(_robust, images, lights, valid, dark_fraction=dark_fraction,
                      bright_fraction=bright_fraction, shadow_cos=shadow_cos, cutoff=cutoff,
-                     max_iterations=max_iterations, tolerance_deg=tolerance_deg, chunk=chunk, threads=threads)
+                     max_iterations=max_iterations, tolerance_deg=tolerance_deg, chunk=chunk)
 
 
 def _robust(images, lights, valid, dark_fraction, bright_fraction, shadow_cos, cutoff, max_iterations,
-            tolerance_deg, chunk, threads):
+            tolerance_deg, chunk):
     n, h, w, ch = images.shape
     p = h * w
-    x = grey(images).reshape(n, -1)
-    v = np.ones((n, p), bool) if valid is None else valid.reshape(n, -1)
-    g = np.empty((p, 3), np.float32)
-    conditioning = np.empty(p, np.float32)
-    ok = np.empty(p, bool)
-    inlier = np.empty((n, p), bool)
+    pixels = images.reshape(n, -1, ch)
+    has_valid = valid is not None
+    v = valid.reshape(n, -1) if has_valid else np.ones((1, 1), bool)      # every sample valid: not read
+    out = _outputs(p, ch)
     options = (float(dark_fraction), float(bright_fraction), float(shadow_cos), float(cutoff), int(max_iterations),
                float(np.cos(np.radians(tolerance_deg))), 3 if n < 7 else 6, COPLANAR_TOLERANCE)
 
-    def pixels(span):
-        robust_pixels(x, v, lights, span.start, span.stop, *options, g, conditioning, ok, inlier)
+    def part(span):
+        robust_pixels(pixels, v, has_valid, lights, span.start, span.stop, *options, *out)
 
-    # a few chunks per thread, so that one slow chunk (many iterations) does not hold up the rest
-    size = max(256, min(int(chunk), -(-p // (4 * thread_count())))) if threads else p
-    map_chunks(pixels, p, max(size, 1))
-    return _finish(images, x, lights, inlier, g, conditioning, ok, (h, w))
+    map_chunks(part, p, _chunk_size(p, chunk))
+    return _result(out, h, w)

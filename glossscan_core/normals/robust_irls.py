@@ -10,10 +10,13 @@ over the pixel with its samples held in a few work vectors of length N:
    r over the lit samples (the median by selection, not a sort) and 0 for |u| ≥ 1.
 3. Until the normal moves less than the tolerance, the reweighted system turns degenerate (the pixel
    keeps its last fit) or the iterations run out.
+4. The outputs (normal, colour albedo, residual, confidence) over the inliers, as least squares
+   makes them (:func:`lambert_pixels._finish_pixel`).
 
 Each weighted system is the 3 × 3 normal equations Σ w s sᵀ g = Σ w x s, accumulated in local
 scalars; its conditioning sqrt(λ_min/λ_max) comes from the closed-form eigenvalues of a symmetric
-3 × 3 matrix and it is solved by its adjugate. Pixels are independent and the loop over a range of
+3 × 3 matrix and it is solved by its adjugate. The pixels' samples are copied out of the stack in
+blocks (:func:`lambert_pixels._load_block`). Pixels are independent and the loop over a range of
 them runs without the GIL (``nogil``), so the pixel chunks of :mod:`glossscan_core.parallel` use
 every core. Samples are float32; each pixel's arithmetic is float64.
 """
@@ -21,6 +24,8 @@ import math
 
 import numpy as np
 from numba import njit
+
+from .lambert_pixels import BLOCK, _finish_pixel, _load_block, _solve_sums
 
 #: 1/Φ⁻¹(3/4): the MAD of a normal sample times this is its standard deviation
 MAD_TO_SIGMA = 1.4826
@@ -114,47 +119,6 @@ def _solve(x, lights, w, n, min_samples, tolerance, out):
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _solve_sums(a00, a01, a02, a11, a12, a22, b0, b1, b2, used, min_samples, tolerance, out):
-    """:func:`_solve` from its sums: the normal equations A g = b (A's upper triangle) of ``used`` samples."""
-    # eigenvalues of the symmetric 3 × 3 (trigonometric form; Smith 1961)
-    q = (a00 + a11 + a22) / 3.0
-    off = a01 * a01 + a02 * a02 + a12 * a12
-    d0, d1, d2 = a00 - q, a11 - q, a22 - q
-    p2 = d0 * d0 + d1 * d1 + d2 * d2 + 2.0 * off
-    if p2 <= 0.0:
-        e_max = e_min = q
-    else:
-        p = math.sqrt(p2 / 6.0)
-        inv = 1.0 / p
-        c00, c11, c22 = d0 * inv, d1 * inv, d2 * inv
-        c01, c02, c12 = a01 * inv, a02 * inv, a12 * inv
-        det = (c00 * (c11 * c22 - c12 * c12) - c01 * (c01 * c22 - c12 * c02)
-               + c02 * (c01 * c12 - c11 * c02))
-        r = min(max(0.5 * det, -1.0), 1.0)
-        phi = math.acos(r) / 3.0
-        e_max = q + 2.0 * p * math.cos(phi)
-        e_min = q + 2.0 * p * math.cos(phi + 2.0 * math.pi / 3.0)
-    conditioning = math.sqrt(max(e_min, 0.0) / max(e_max, 1e-300))
-    out[3] = conditioning
-    if used < min_samples or not conditioning >= tolerance:
-        out[0] = out[1] = out[2] = 0.0
-        return False
-    # adjugate solve
-    m00 = a11 * a22 - a12 * a12
-    m01 = a02 * a12 - a01 * a22
-    m02 = a01 * a12 - a02 * a11
-    m11 = a00 * a22 - a02 * a02
-    m12 = a01 * a02 - a00 * a12
-    m22 = a00 * a11 - a01 * a01
-    det = a00 * m00 + a01 * m01 + a02 * m02
-    inv_det = 1.0 / det
-    out[0] = (m00 * b0 + m01 * b1 + m02 * b2) * inv_det
-    out[1] = (m01 * b0 + m11 * b1 + m12 * b2) * inv_det
-    out[2] = (m02 * b0 + m12 * b1 + m22 * b2) * inv_det
-    return True
-
-
-@njit(cache=True, nogil=True, inline="always")
 def _rank_trim(x, valid, n, dark_fraction, bright_fraction, buf, w):
     """w[i] = 1 for the valid samples whose rank (by value, ties by index) lies in
     [⌊dark·count⌋, count − ⌊bright·count⌋), else 0."""
@@ -202,22 +166,32 @@ def _rank_trim(x, valid, n, dark_fraction, bright_fraction, buf, w):
 
 
 @njit(cache=True, nogil=True)
-def robust_pixels(x, valid, lights, start, stop, dark_fraction, bright_fraction, shadow_cos, cutoff,
-                  max_iterations, cos_tolerance, min_samples, coplanar_tolerance, g, conditioning, ok, inlier):
-    """Robust fits of pixels start…stop−1 of x (N, P) float32, valid (N, P) bool, lights (N, 3)
-    float64, into g (P, 3) float32, conditioning (P,) float32, ok (P,) bool, inlier (N, P) bool."""
-    n = x.shape[0]
+def robust_pixels(images, valid, has_valid, lights, start, stop, dark_fraction, bright_fraction, shadow_cos, cutoff,
+                  max_iterations, cos_tolerance, min_samples, coplanar_tolerance,
+                  normal, albedo, residual, confidence, samples, unsolved):
+    """Robust fits of pixels start…stop−1: images (N, P, C) float32, valid (N, P) bool (read only when
+    ``has_valid``), lights (N, 3) float64 → the outputs of :func:`lambert_pixels.least_squares_pixels`,
+    over the inliers (``samples`` counts them)."""
+    n, _, channels = images.shape
+    block = np.empty((BLOCK, n, channels), np.float32)
+    grey = np.empty((BLOCK, n))
+    usable = np.empty((BLOCK, n), np.bool_)
     xs = np.empty(n)
     vs = np.empty(n, np.bool_)
     w = np.empty(n)
     w_new = np.empty(n)
     r = np.empty(n)
     buf = np.empty(n)
+    inlier = np.empty(n, np.bool_)
+    num = np.empty(channels)
     fit = np.empty(4)
     for p in range(start, stop):
+        j = (p - start) % BLOCK
+        if j == 0:
+            _load_block(images, valid, has_valid, p, min(BLOCK, stop - p), block, grey, usable)
         for i in range(n):
-            xi = np.float64(x[i, p])
-            vi = valid[i, p] and math.isfinite(xi)
+            xi = grey[j, i]
+            vi = usable[j, i] and math.isfinite(xi)
             vs[i] = vi
             xs[i] = xi if vi else 0.0
         _rank_trim(xs, vs, n, dark_fraction, bright_fraction, buf, w)
@@ -279,10 +253,7 @@ def robust_pixels(x, valid, lights, start, stop, dark_fraction, bright_fraction,
                     w[i] = w_new[i]
                 if moved >= cos_tolerance:
                     break
-        g[p, 0] = gx
-        g[p, 1] = gy
-        g[p, 2] = gz
-        conditioning[p] = cond
-        ok[p] = good
         for i in range(n):
-            inlier[i, p] = good and w[i] > 0.0
+            inlier[i] = good and w[i] > 0.0
+        _finish_pixel(block, grey, inlier, j, lights, gx, gy, gz, cond, good, p, num,
+                      normal, albedo, residual, confidence, samples, unsolved)

@@ -194,3 +194,21 @@ def test_robust_is_the_same_in_row_bands(monkeypatch):
     banded = ps.robust(images, lights)
     for field in vars(whole):
         assert np.array_equal(getattr(whole, field), getattr(banded, field), equal_nan=True), field
+
+
+def test_least_squares_is_exact_for_every_validity_pattern():
+    """Each pixel's fit is the least-squares solution over its own valid samples (numpy's lstsq)."""
+    rng = np.random.default_rng(7)
+    lights = random_lights(rng, 7)
+    images = rng.uniform(0.05, 0.9, (7, 10, 10, 3)).astype(np.float32)
+    valid = rng.random((7, 10, 10)) > 0.3
+    res = least_squares(images, lights, valid)
+    grey = images.mean(axis=-1, dtype=np.float64)
+    for r, c in np.ndindex(10, 10):
+        used = valid[:, r, c]
+        if used.sum() < 3 or np.linalg.svd(lights[used], compute_uv=False)[[-1, 0]] @ [1, -0.02] < 0:
+            assert res.unsolved[r, c]
+            continue
+        g = np.linalg.lstsq(lights[used], grey[used, r, c], rcond=None)[0]
+        assert not res.unsolved[r, c] and res.samples[r, c] == used.sum()
+        assert angular_error_deg(res.normal[r, c], unit(g)) < 1e-3
