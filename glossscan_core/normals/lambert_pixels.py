@@ -148,6 +148,26 @@ def least_squares_pixels(images, valid, has_valid, lights, start, stop, coplanar
     vs = np.empty((BLOCK, n), np.bool_)
     num = np.empty(channels)
     fit = np.empty(4)
+    # a pixel whose every sample is valid (nearly all of a scan) has the whole light matrix: its
+    # inverse normal matrix and conditioning once, not an eigen-decomposition per pixel
+    inverse = np.zeros((3, 3))
+    full_ok = False
+    full_cond = 0.0
+    for k in range(3):
+        e = np.zeros(3)
+        e[k] = 1.0
+        a00 = a01 = a02 = a11 = a12 = a22 = 0.0
+        for i in range(n):
+            sx, sy, sz = lights[i, 0], lights[i, 1], lights[i, 2]
+            a00 += sx * sx
+            a01 += sx * sy
+            a02 += sx * sz
+            a11 += sy * sy
+            a12 += sy * sz
+            a22 += sz * sz
+        full_ok = _solve_sums(a00, a01, a02, a11, a12, a22, e[0], e[1], e[2], n, 3, coplanar_tolerance, fit)
+        full_cond = fit[3]
+        inverse[0, k], inverse[1, k], inverse[2, k] = fit[0], fit[1], fit[2]
     for b0 in range(start, stop, BLOCK):
         count = min(BLOCK, stop - b0)
         _load_block(images, valid, has_valid, b0, count, buf, xs, vs)
@@ -170,7 +190,14 @@ def least_squares_pixels(images, valid, has_valid, lights, start, stop, coplanar
                 b0_ += sx * xi
                 b1 += sy * xi
                 b2 += sz * xi
-            good = _solve_sums(a00, a01, a02, a11, a12, a22, b0_, b1, b2, used, 3, coplanar_tolerance, fit)
+            if used == n:
+                good = full_ok
+                fit[0] = inverse[0, 0] * b0_ + inverse[0, 1] * b1 + inverse[0, 2] * b2
+                fit[1] = inverse[1, 0] * b0_ + inverse[1, 1] * b1 + inverse[1, 2] * b2
+                fit[2] = inverse[2, 0] * b0_ + inverse[2, 1] * b1 + inverse[2, 2] * b2
+                fit[3] = full_cond
+            else:
+                good = _solve_sums(a00, a01, a02, a11, a12, a22, b0_, b1, b2, used, 3, coplanar_tolerance, fit)
             _finish_pixel(buf, xs, vs[j], j, lights, fit[0], fit[1], fit[2], fit[3], good, b0 + j, num,
                           normal, albedo, residual, confidence, samples, unsolved)
 
