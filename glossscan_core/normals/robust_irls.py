@@ -118,6 +118,39 @@ def _solve(x, lights, w, n, min_samples, tolerance, out):
     return _solve_sums(a00, a01, a02, a11, a12, a22, b0, b1, b2, used, min_samples, tolerance, out)
 
 
+#: the MAD is looked for first within this relative distance of the last round's
+NEAR = 0.05
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _median_near(buf, count, guess, band):
+    """:func:`_median` of buf[:count], found quickly when it lies within ``NEAR`` of ``guess`` (the
+    last round's, which it nears as the fit settles): one branch-free pass counts the values under
+    that interval and copies those in it to ``band``, and only those are selected from. Otherwise
+    (or with no guess, ``guess`` < 0) the whole of buf[:count] is selected from. Reorders buf."""
+    if guess > 0.0:
+        low, high = guess * (1.0 - NEAR), guess * (1.0 + NEAR)
+        below = 0
+        inside = 0
+        for i in range(count):
+            v = buf[i]
+            band[inside] = v
+            below += v < low
+            inside += (v >= low) & (v <= high)
+        k = (count - 1) // 2
+        top = count // 2                     # the upper middle rank (= k when count is odd)
+        if below <= k and top < below + inside:
+            lo = _select(band, inside, k - below)
+            if top == k:
+                return lo
+            hi = band[k - below + 1]
+            for i in range(k - below + 2, inside):
+                if band[i] < hi:
+                    hi = band[i]
+            return 0.5 * (lo + hi)
+    return _median(buf, count)
+
+
 @njit(cache=True, nogil=True, inline="always")
 def _rank_trim(x, valid, n, dark_fraction, bright_fraction, buf, w):
     """w[i] = 1 for the valid samples whose rank (by value, ties by index) lies in
@@ -182,6 +215,7 @@ def robust_pixels(images, valid, has_valid, lights, start, stop, dark_fraction, 
     w_new = np.empty(n)
     r = np.empty(n)
     buf = np.empty(n)
+    band = np.empty(n + 1)
     inlier = np.empty(n, np.bool_)
     num = np.empty(channels)
     fit = np.empty(4)
@@ -198,6 +232,7 @@ def robust_pixels(images, valid, has_valid, lights, start, stop, dark_fraction, 
         good = _solve(xs, lights, w, n, min_samples, coplanar_tolerance, fit)
         gx, gy, gz, cond = fit[0], fit[1], fit[2], fit[3]
         if good:
+            guess = -1.0                     # the last round's MAD, where the next one is looked for first
             for _ in range(max_iterations):
                 norm = math.sqrt(gx * gx + gy * gy + gz * gz)
                 threshold = shadow_cos * norm
@@ -213,7 +248,9 @@ def robust_pixels(images, valid, has_valid, lights, start, stop, dark_fraction, 
                         r[i] = math.nan      # not lit: weight 0
                 scale = math.inf
                 if lit > 0:
-                    s = MAD_TO_SIGMA * _median(buf, lit)
+                    mad = _median_near(buf, lit, guess, band)
+                    guess = mad
+                    s = MAD_TO_SIGMA * mad
                     if math.isfinite(s) and s > 0.0:
                         scale = s
                 inv = 1.0 / (cutoff * scale)
