@@ -66,14 +66,13 @@ DEFAULT_SOLVERS = ("L2", "L1")
 WORKER = r'''
 import json, sys, time
 import numpy as np
-peer, folder, solvers = sys.argv[1], sys.argv[2], sys.argv[3:]        # solvers[0]: the repeats
+peer, folder, repeats, solvers = sys.argv[1], sys.argv[2], int(sys.argv[3]), sys.argv[4:]
 sys.path.insert(0, peer)
 import rps                                    # the peer's files as published (its psutil.py included)
 M = np.load(folder + "/M.npy")                # (P, N) float64
 L = np.load(folder + "/L.npy")                # (3, N) float64
-repeats = int(sys.argv[3])
 seconds = {}
-for name in solvers[1:]:
+for name in solvers:
     method = getattr(rps.RPS, name)
     warm = rps.RPS()
     warm.M, warm.L = M[:16], L
@@ -108,6 +107,8 @@ def peer_python(folder):
     python = folder / ("Scripts/python.exe" if os.name == "nt" else "bin/python")
     if (folder / STAMP).is_file() and python.is_file():
         return python
+    if folder.exists() and any(folder.iterdir()) and not (folder / "pyvenv.cfg").is_file():
+        raise BenchmarkError(f"{folder} is not empty and not a virtual environment: give --peer-venv a new folder")
     print(f"making the peer's environment in {folder}: pip install {' '.join(PEER_PACKAGES)} (once)", flush=True)
     try:
         venv.EnvBuilder(with_pip=True, clear=folder.exists()).create(folder)

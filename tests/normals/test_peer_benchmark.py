@@ -63,3 +63,23 @@ def test_side_by_side_on_a_ball_subsample(tmp_path):
     assert rows["glossscan", "robust", "subsample"]["mean_deg"] < rows["peer", "L1", "subsample"]["mean_deg"]
     assert rows["glossscan", "robust", "mask"]["mean_deg"] <= 2.5
     assert "| peer L1 | 300 |" in done.stdout
+
+
+def test_a_folder_that_is_not_a_venv_is_left_alone(tmp_path):
+    sys.path.append(str(ROOT / "benchmarks"))
+    from peer import BenchmarkError, peer_python
+    (tmp_path / "notes.txt").write_text("mine")
+    with pytest.raises(BenchmarkError, match="not a virtual environment"):
+        peer_python(tmp_path)
+    assert (tmp_path / "notes.txt").read_text() == "mine"
+
+
+def test_an_environment_that_cannot_be_made_is_one_line_and_exit_status_2(tmp_path):
+    (tmp_path / "ballPNG").mkdir()
+    for name in ("rps.py", "rpsnumerics.py", "psutil.py"):
+        (tmp_path / name).write_text("")
+    (tmp_path / "a-file").write_text("")
+    done = benchmark("--root", str(tmp_path), "--peer", str(tmp_path), "--objects", "ball",
+                     "--peer-venv", str(tmp_path / "a-file" / "venv"))
+    assert done.returncode == 2
+    assert len(done.stderr.strip().splitlines()) == 1 and "virtual environment" in done.stderr
