@@ -4,7 +4,8 @@ Mean angular error (°) over the object mask with all 96 lights, for least-squar
 photometric stereo (glossscan_core.normals.photometric_stereo). Images are read at full 16-bit depth,
 each divided by its light's RGB intensity; saturated samples are invalid. The "8-bit" rows
 decode the PNGs at 8 bits (value >> 8, as cv2/PIL do by default), which is how the widely
-quoted plain least-squares figures (ball 4.61°, bear 9.14° measured here) arise.
+quoted plain least-squares figures (ball 4.61°, bear 9.14° measured here) arise. Seconds: the faster of
+two calls (the first also loads the compiled solvers).
 
     python benchmarks/diligent.py --root DILIGENT_DIR [--json PATH]     (or GLOSSSCAN_DILIGENT=DILIGENT_DIR)
 
@@ -83,9 +84,11 @@ def main():
         for method, solve in (("least squares", least_squares), ("robust", robust)):
             for bits in (16, 8):
                 images, valid = as_images(raw, intensities, bits)
-                t = time.perf_counter()
-                result = solve(images, lights, valid if method == "robust" else None)
-                seconds = time.perf_counter() - t
+                seconds = np.inf
+                for _ in range(2):          # the fastest of two: the first call also loads the compiled solver
+                    t = time.perf_counter()
+                    result = solve(images, lights, valid if method == "robust" else None)
+                    seconds = min(seconds, time.perf_counter() - t)
                 err = angular_error_deg(result.normal[:, 0], truth)
                 ref = (f"{REFERENCE[name]}° measured before" if method == "least squares" and bits == 8 else
                        f"target ≤ {TARGET_ROBUST[name]}°" if method == "robust" and bits == 16 else "")
