@@ -10,11 +10,14 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import CoplanarLightsError, TooFewPassesError
-from ..geometry import unit
-from ..parallel import map_chunks
+from ..parallel import available_threads, map_chunks
+from .lambert_pixels import least_squares_pixels
+from .robust_irls import robust_pixels
 
 #: pixels per band that the solvers hand to one thread.
 BAND_PIXELS = 1 << 17
+#: at most this many pixels of a band go to one thread at a time (least squares)
+CHUNK_PIXELS = 16384
 
 #: Ratio of the smallest to the largest singular value of the light matrix below which the
 #: directions count as coplanar (one normal component cannot be seen).
@@ -66,68 +69,40 @@ def grey(images):
     return total / np.float32(images.shape[-1]) if images.shape[-1] > 1 else total
 
 
-def _solve_by_pattern(intensity, lights, valid):
-    """Least-squares g = ρn per pixel, grouping pixels that share a validity pattern.
-
-    intensity (N, P), lights (N, 3), valid (N, P) → g (P, 3), conditioning (P,), ok (P,).
-    Exact per pixel; cost is one pseudo-inverse per distinct pattern. Pixels with every
-    sample valid (nearly all of a scan) take one matrix product; the rest are grouped by
-    their pattern of valid samples.
-    """
-    n, p = intensity.shape
-    g = np.zeros((p, 3), np.float32)
-    conditioning = np.zeros(p, np.float32)
-    every = valid.all(axis=0)
-    patterns = [(np.ones(n, bool), np.flatnonzero(every) if not every.all() else slice(None))]
-    rest = np.flatnonzero(~every)
-    if rest.size:
-        codes, inverse = np.unique(np.packbits(valid[:, rest], axis=0), axis=1, return_inverse=True)
-        inverse = inverse.ravel()
-        order = np.argsort(inverse, kind="stable")
-        bounds = np.searchsorted(inverse[order], np.arange(codes.shape[1] + 1))
-        for c in range(codes.shape[1]):
-            used = np.unpackbits(codes[:, c], count=n).astype(bool)
-            patterns.append((used, rest[order[bounds[c]:bounds[c + 1]]]))
-    for used, pix in patterns:
-        if used.sum() < 3:
-            continue
-        cond = light_conditioning(lights[used])
-        if cond < COPLANAR_TOLERANCE:
-            continue
-        pinv = np.linalg.pinv(lights[used]).astype(np.float32)   # (3, n_used)
-        x = intensity if used.all() else intensity[used]
-        g[pix] = (pinv @ x[:, pix]).T
-        conditioning[pix] = cond
-    return g, conditioning, conditioning > 0
-
-
 def least_squares(images, lights, valid=None):
-    """Least-squares photometric stereo (paper §4.2 eq. 4, N ≥ 3 lights), vectorised.
+    """Least-squares photometric stereo (paper §4.2 eq. 4, N ≥ 3 lights), compiled per pixel.
 
     images: (N, H, W, C) float32 in the pixel units of docs/conventions.md; lights: (N, 3) unit
     vectors toward the lights; valid: (N, H, W) bool, False for samples to leave out
     (clipped, shadowed). Raises CoplanarLightsError / TooFewPassesError for an unusable
-    light set. Pixels with fewer than three non-coplanar valid samples are ``unsolved``.
+    light set. Pixels with fewer than three non-coplanar valid samples are ``unsolved``. Each
+    pixel's g = ρn solves the normal equations of its valid samples (:mod:`.lambert_pixels`), in
+    pixel chunks on every core.
     """
-    lights = np.asarray(lights, dtype=np.float64)
+    lights = np.ascontiguousarray(lights, dtype=np.float64)
     check_lights(lights)
     return _by_bands(_least_squares, images, lights, valid)
 
 
 def _least_squares(images, lights, valid):
     n, h, w, ch = images.shape
-    x = grey(images).reshape(n, -1)
-    v = valid.reshape(n, -1)
-    g, conditioning, ok = _solve_by_pattern(x, lights, v)
-    return _finish(images, x, lights, v, g, conditioning, ok, (h, w))
+    pixels = images.reshape(n, -1, ch)
+    has_valid = valid is not None
+    v = valid.reshape(n, -1) if has_valid else np.ones((1, 1), bool)      # every sample valid: not read
+    out = _outputs(h * w, ch)
+
+    def part(span):
+        least_squares_pixels(pixels, v, has_valid, lights, span.start, span.stop, COPLANAR_TOLERANCE, *out)
+
+    map_chunks(part, h * w, _chunk_size(h * w, CHUNK_PIXELS))
+    return _result(out, h, w)
 
 
 def _by_bands(solve, images, lights, valid, **options):
-    """Run ``solve(images, lights, valid, **options)`` on row bands in parallel; one result."""
+    """Run ``solve(images, lights, valid, **options)`` on row bands in parallel; one result.
+    ``valid`` None (every sample valid) is handed on as None."""
     images = np.asarray(images, dtype=np.float32)
     n, h, w, ch = images.shape
-    if valid is None:
-        valid = np.ones((n, h, w), bool)
     if h * w <= BAND_PIXELS:
         return solve(images, lights, valid, **options)
     out = PhotometricStereoResult(
@@ -136,7 +111,7 @@ def _by_bands(solve, images, lights, valid, **options):
         samples=np.empty((h, w), np.int32), unsolved=np.empty((h, w), bool))
 
     def band(rows):
-        part = solve(images[:, rows], lights, valid[:, rows], **options)
+        part = solve(images[:, rows], lights, None if valid is None else valid[:, rows], **options)
         for field in vars(out):
             getattr(out, field)[rows] = getattr(part, field)
 
@@ -144,76 +119,23 @@ def _by_bands(solve, images, lights, valid, **options):
     return out
 
 
-def _finish(images, x, lights, valid, g, conditioning, ok, shape):
-    """Normals, colour albedo, residual and confidence from g = ρn; x (N, P) is the grey stack."""
-    n, h, w, ch = images.shape
-    g = g.astype(np.float32, copy=False)
-    rho = np.sqrt(np.einsum("pi,pi->p", g, g))
-    ok = ok & (rho > 1e-8)
-    # plain divisions, then the few bad pixels fixed: 3–4× faster than divide(where=) broadcast
-    with np.errstate(divide="ignore", invalid="ignore"):
-        normal = g / rho[:, None]
-    normal[~ok] = (0.0, 0.0, 1.0)
-    weight = valid.astype(np.float32)
-    shading = lights.astype(np.float32) @ normal.T                  # (N, P)
-    np.maximum(shading, 0.0, out=shading)
-    shading *= weight                                               # 0 where unused
-    num = np.einsum("np,npc->pc", shading, images.reshape(n, -1, ch))
-    den = np.einsum("np,np->p", shading, shading)
-    albedo = num / np.where(ok & (den > 1e-12), den, np.inf)[:, None]   # 0 where unsolved
-    count = np.count_nonzero(valid, axis=0)
-    per_sample = np.maximum(count, 1).astype(np.float32)
-    shading *= -rho                                                 # −ρ n·s, then the residual in place
-    shading += x
-    shading *= weight
-    rms = np.sqrt(np.einsum("np,np->p", shading, shading) / per_sample)
-    signal = np.einsum("np,np->p", np.abs(x), weight) / per_sample
-    explained = np.clip(1.0 - rms / np.maximum(signal, 1e-8), 0.0, 1.0)
-    confidence = np.where(ok, conditioning * explained, 0.0)
-    return PhotometricStereoResult(
-        normal=normal.reshape(h, w, 3),
-        albedo=albedo.reshape(h, w, ch).astype(np.float32, copy=False),
-        residual=np.where(ok, rms, np.nan).reshape(h, w).astype(np.float32, copy=False),
-        confidence=confidence.reshape(h, w).astype(np.float32, copy=False),
-        samples=count.reshape(h, w).astype(np.int32),
-        unsolved=~ok.reshape(h, w),
-    )
+def _outputs(p, ch):
+    """Empty per-pixel outputs of the compiled solvers: normal, albedo, residual, confidence, samples, unsolved."""
+    return (np.empty((p, 3), np.float32), np.empty((p, ch), np.float32), np.empty(p, np.float32),
+            np.empty(p, np.float32), np.empty(p, np.int32), np.empty(p, bool))
 
 
-def _weighted_solve(x, lights, weights, min_samples):
-    """Batched weighted least squares for g = ρn: x, weights (N, P) float64, lights (N, 3).
-
-    Returns g (P, 3), conditioning (P,) = sqrt(λ_min/λ_max) of Σ w s sᵀ (the σ_min/σ_max of
-    the weighted light matrix), ok (P,).
-    """
-    outer = (lights[:, :, None] * lights[:, None, :]).reshape(-1, 9)
-    gram = (weights.T @ outer).reshape(-1, 3, 3)
-    rhs = (weights * x).T @ lights
-    ev = np.linalg.eigvalsh(gram)
-    conditioning = np.sqrt(np.clip(ev[:, 0], 0, None) / np.maximum(ev[:, 2], 1e-300))
-    ok = ((weights > 0).sum(axis=0) >= min_samples) & (conditioning >= COPLANAR_TOLERANCE)
-    gram[~ok] = np.eye(3)
-    g = np.linalg.solve(gram, rhs[..., None])[..., 0]
-    g[~ok] = 0.0
-    return g, conditioning, ok
+def _result(out, h, w):
+    normal, albedo, residual, confidence, samples, unsolved = out
+    return PhotometricStereoResult(normal=normal.reshape(h, w, 3), albedo=albedo.reshape(h, w, -1),
+                                   residual=residual.reshape(h, w), confidence=confidence.reshape(h, w),
+                                   samples=samples.reshape(h, w), unsolved=unsolved.reshape(h, w))
 
 
-def _rank_trim(x, valid, dark_fraction, bright_fraction):
-    """Per pixel, the valid samples left after dropping the darkest and brightest fractions by rank."""
-    order = np.argsort(np.where(valid, x, np.inf), axis=0, kind="stable")
-    rank = np.empty(x.shape, np.int64)
-    np.put_along_axis(rank, order, np.arange(x.shape[0])[:, None], axis=0)
-    count = valid.sum(axis=0)
-    return valid & (rank >= np.floor(dark_fraction * count)) & (rank < count - np.floor(bright_fraction * count))
-
-
-def _masked_median(x, mask):
-    """Median along axis 0 of ``x`` over ``mask`` (NaN where the mask is empty)."""
-    count = mask.sum(axis=0)
-    ordered = np.sort(np.where(mask, x, np.inf), axis=0)
-    lo = np.take_along_axis(ordered, np.maximum((count - 1) // 2, 0)[None], 0)[0]
-    hi = np.take_along_axis(ordered, np.maximum(count // 2, 0)[None], 0)[0]
-    return np.where(count > 0, 0.5 * (lo + hi), np.nan)
+def _chunk_size(p, largest):
+    """Pixels per chunk: a few chunks per thread (so that one slow chunk does not hold up the rest),
+    at most ``largest``, at least 256."""
+    return max(256, min(int(largest), -(-p // (4 * available_threads()))))
 
 
 def robust(images, lights, valid=None, dark_fraction=0.2, bright_fraction=0.2, shadow_cos=0.1, cutoff=3.0,
@@ -232,9 +154,11 @@ def robust(images, lights, valid=None, dark_fraction=0.2, bright_fraction=0.2, s
        ``max_iterations``. A pixel whose reweighted system turns degenerate keeps its last fit.
 
     Same arguments and result as :func:`least_squares`; ``samples`` counts the inliers. On
-    DiLiGenT (all 96 lights) it gives ball 2.0°, bear 6.0° (benchmarks/diligent.py).
+    DiLiGenT (all 96 lights) it gives ball 2.0°, bear 6.0° (benchmarks/diligent.py). Each pixel is
+    fitted by compiled code (:mod:`.robust_irls`), each one until its own normal settles; the pixels
+    go to the threads in chunks of at most ``chunk``.
     """
-    lights = np.asarray(lights, dtype=np.float64)
+    lights = np.ascontiguousarray(lights, dtype=np.float64)
     check_lights(lights)
     return _by_bands(_robust, images, lights, valid, dark_fraction=dark_fraction,
                      bright_fraction=bright_fraction, shadow_cos=shadow_cos, cutoff=cutoff,
@@ -244,36 +168,16 @@ def robust(images, lights, valid=None, dark_fraction=0.2, bright_fraction=0.2, s
 def _robust(images, lights, valid, dark_fraction, bright_fraction, shadow_cos, cutoff, max_iterations,
             tolerance_deg, chunk):
     n, h, w, ch = images.shape
-    min_samples = 3 if n < 7 else 6
-    x_all = grey(images).reshape(n, -1)
-    v_all = np.ones((n, h * w), bool) if valid is None else valid.reshape(n, -1)
-    g_all = np.zeros((h * w, 3), np.float32)
-    cond_all = np.zeros(h * w, np.float32)
-    ok_all = np.zeros(h * w, bool)
-    inlier = np.zeros((n, h * w), bool)
-    cos_tolerance = np.cos(np.radians(tolerance_deg))
-    for start in range(0, h * w, chunk):
-        cols = slice(start, min(start + chunk, h * w))
-        v = v_all[:, cols] & np.isfinite(x_all[:, cols])
-        x = np.where(v, x_all[:, cols], 0.0).astype(np.float64)
-        weights = _rank_trim(x, v, dark_fraction, bright_fraction).astype(np.float64)
-        g, cond, ok = _weighted_solve(x, lights, weights, min_samples)
-        for _ in range(max_iterations):
-            predicted = lights @ g.T
-            lit = v & (predicted > shadow_cos * np.linalg.norm(g, axis=1))
-            r = x - predicted
-            scale = 1.4826 * _masked_median(np.abs(r), lit)
-            scale = np.where(np.isfinite(scale) & (scale > 0), scale, np.inf)
-            u = r / (cutoff * scale)
-            new_weights = np.where(lit, np.clip(1.0 - u * u, 0.0, None) ** 2, 0.0)
-            g_new, cond_new, ok_new = _weighted_solve(x, lights, new_weights, min_samples)
-            update = ok & ok_new
-            moved = np.sum(unit(g) * unit(g_new), axis=1)
-            g = np.where(update[:, None], g_new, g)
-            cond = np.where(update, cond_new, cond)
-            weights = np.where(update[None, :], new_weights, weights)
-            if not update.any() or moved[update].min() >= cos_tolerance:
-                break
-        g_all[cols], cond_all[cols], ok_all[cols] = g, cond, ok
-        inlier[:, cols] = (weights > 0) & ok[None, :]
-    return _finish(images, x_all, lights, inlier, g_all, cond_all, ok_all, (h, w))
+    p = h * w
+    pixels = images.reshape(n, -1, ch)
+    has_valid = valid is not None
+    v = valid.reshape(n, -1) if has_valid else np.ones((1, 1), bool)      # every sample valid: not read
+    out = _outputs(p, ch)
+    options = (float(dark_fraction), float(bright_fraction), float(shadow_cos), float(cutoff), int(max_iterations),
+               float(np.cos(np.radians(tolerance_deg))), 3 if n < 7 else 6, COPLANAR_TOLERANCE)
+
+    def part(span):
+        robust_pixels(pixels, v, has_valid, lights, span.start, span.stop, *options, *out)
+
+    map_chunks(part, p, _chunk_size(p, chunk))
+    return _result(out, h, w)
