@@ -12,6 +12,10 @@ time to move the maps it must read and write at this machine's copy bandwidth (`
 of 1 GiB), and for the EXR stage the time OpenEXR takes to write the same number of bytes
 uncompressed. Rounds, windows and restarts are the stage's own: they are what the ratio shows.
 
+Then, where the DiLiGenT data and the peer's RobustPhotometricStereo code are named (``--diligent``
+or $GLOSSSCAN_DILIGENT, ``--peer`` or $GLOSSSCAN_PEER_RPS), it runs the side-by-side photometric
+stereo benchmark of ``benchmarks/peer.py`` on the same machine (``--no-peer`` skips it).
+
     python benchmarks/speed.py [--width 4960 --height 7016] [--cache out/bench-a4] [--json PATH]
 
 ``--json PATH`` also writes both runs as JSON (what ``tools/docs_figures.py`` renders into the docs).
@@ -27,6 +31,9 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+
+from benchmarks.peer import DATA_VARIABLE, PEER_VARIABLE, BenchmarkError, data_root, peer_root  # noqa: E402
+from benchmarks.peer import run as run_peer  # noqa: E402
 
 
 def simulate(folder, width, height, dpi):
@@ -44,6 +51,11 @@ def main():
     parser.add_argument("--dpi", type=float, default=600.0)
     parser.add_argument("--cache", default=str(ROOT / "out" / "bench-a4"))
     parser.add_argument("--json", type=Path, metavar="PATH", help="also write both runs as JSON to PATH (atomically)")
+    parser.add_argument("--diligent", type=Path, default=data_root(),
+                        help=f"the DiLiGenT folder for the peer comparison (default ${DATA_VARIABLE})")
+    parser.add_argument("--peer", type=Path, default=peer_root(),
+                        help=f"the peer's RobustPhotometricStereo folder (default ${PEER_VARIABLE})")
+    parser.add_argument("--no-peer", action="store_true", help="skip the side-by-side photometric stereo benchmark")
     args = parser.parse_args()
     session = Path(args.cache) / f"session-{args.width}x{args.height}"
     if not (session / "session.json").exists():
@@ -87,6 +99,16 @@ def main():
             "cpu_count": os.cpu_count(), "threads": os.environ.get("GLOSSSCAN_THREADS"), "floors": floors,
             "runs": runs,
             "command": ["python", "benchmarks/speed.py", *sys.argv[1:]]}, indent=1) + "\n")
+    if args.no_peer:
+        return
+    if args.diligent is None or args.peer is None:
+        print(f"\nthe peer comparison needs --diligent (or ${DATA_VARIABLE}) and --peer (or ${PEER_VARIABLE}): skipped")
+        return
+    print("\nphotometric stereo beside the peer's RobustPhotometricStereo on DiLiGenT (benchmarks/peer.py)\n")
+    try:
+        run_peer(args.diligent, args.peer)
+    except BenchmarkError as exc:
+        sys.exit(f"speed.py: {exc}")
 
 
 def measure_floors(session, cache, width, height):
