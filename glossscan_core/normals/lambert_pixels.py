@@ -153,18 +153,18 @@ def least_squares_pixels(images, valid, has_valid, lights, start, stop, coplanar
     inverse = np.zeros((3, 3))
     full_ok = False
     full_cond = 0.0
+    a00 = a01 = a02 = a11 = a12 = a22 = 0.0
+    for i in range(n):
+        sx, sy, sz = lights[i, 0], lights[i, 1], lights[i, 2]
+        a00 += sx * sx
+        a01 += sx * sy
+        a02 += sx * sz
+        a11 += sy * sy
+        a12 += sy * sz
+        a22 += sz * sz
     for k in range(3):
         e = np.zeros(3)
         e[k] = 1.0
-        a00 = a01 = a02 = a11 = a12 = a22 = 0.0
-        for i in range(n):
-            sx, sy, sz = lights[i, 0], lights[i, 1], lights[i, 2]
-            a00 += sx * sx
-            a01 += sx * sy
-            a02 += sx * sz
-            a11 += sy * sy
-            a12 += sy * sz
-            a22 += sz * sz
         full_ok = _solve_sums(a00, a01, a02, a11, a12, a22, e[0], e[1], e[2], n, 3, coplanar_tolerance, fit)
         full_cond = fit[3]
         inverse[0, k], inverse[1, k], inverse[2, k] = fit[0], fit[1], fit[2]

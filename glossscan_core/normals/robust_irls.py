@@ -254,31 +254,11 @@ def robust_pixels(images, valid, has_valid, lights, start, stop, dark_fraction, 
                     if math.isfinite(s) and s > 0.0:
                         scale = s
                 inv = 1.0 / (cutoff * scale)
-                # the biweights, and the normal equations they weight, in one pass
-                a00 = a01 = a02 = a11 = a12 = a22 = 0.0
-                b0 = b1 = b2 = 0.0
-                used = 0
-                for i in range(n):
+                for i in range(n):           # the biweights
                     u = r[i] * inv
                     t = 1.0 - u * u
-                    wi = t * t if t > 0.0 else 0.0   # NaN (not lit) gives 0 too
-                    w_new[i] = wi
-                    if wi > 0.0:
-                        used += 1
-                        sx, sy, sz = lights[i, 0], lights[i, 1], lights[i, 2]
-                        wsx, wsy, wsz = wi * sx, wi * sy, wi * sz
-                        a00 += wsx * sx
-                        a01 += wsx * sy
-                        a02 += wsx * sz
-                        a11 += wsy * sy
-                        a12 += wsy * sz
-                        a22 += wsz * sz
-                        xi = xs[i]
-                        b0 += wsx * xi
-                        b1 += wsy * xi
-                        b2 += wsz * xi
-                if not _solve_sums(a00, a01, a02, a11, a12, a22, b0, b1, b2, used, min_samples, coplanar_tolerance,
-                                   fit):
+                    w_new[i] = t * t if t > 0.0 else 0.0   # NaN (not lit) gives 0 too
+                if not _solve(xs, lights, w_new, n, min_samples, coplanar_tolerance, fit):
                     break                    # degenerate: the pixel keeps its last fit (and would again)
                 hx, hy, hz = fit[0], fit[1], fit[2]
                 norm_new = math.sqrt(hx * hx + hy * hy + hz * hz)
