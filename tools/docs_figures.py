@@ -71,7 +71,7 @@ MEASUREMENTS = {m.name: m for m in (
                 "out/peer.json", "peer.json", "≈ 1–3 min (once more to make the peer's venv)",
                 needs_env=("GLOSSSCAN_DILIGENT", "GLOSSSCAN_PEER_RPS"),
                 note="needs GLOSSSCAN_DILIGENT=DIR and GLOSSSCAN_PEER_RPS=DIR, the RobustPhotometricStereo folder"),
-    Measurement("speed", ["benchmarks/speed.py", "--json", "out/speed.json"],
+    Measurement("speed", ["benchmarks/speed.py", "--no-peer", "--json", "out/speed.json"],
                 "out/speed.json", "speed.json", "a few minutes, ≈ 4 GB of memory"),
     Measurement("colour", ["benchmarks/colour.py", "--json", "out/colour.json"],
                 "out/colour.json", "colour.json", "≈ 1–2 min"),
