@@ -17,6 +17,7 @@ import math
 import numpy as np
 from numba import njit
 
+from ..geometry import half_vector
 from ..reflectance import MIN_COS_THETA, SIGMA_MIN
 
 #: the albedo's normalising Σ w s² is held at least this (a pixel no lamp lights: ρ = 0)
@@ -29,7 +30,7 @@ LAMBDA_START = 1e-3
 #: a pixel whose damping passes this has stopped moving: it is done
 LAMBDA_MAX = 1e6
 #: beyond this many σ from the half vector the lobe is taken as 0 (exp(−32) ≈ 1e-14 of k: far below
-#: one 16-bit code), which spares its arccos and exp on most lamp samples
+#: one 16-bit code), which spares its arccos and exp on samples far from the lobe
 LOBE_CUT_SIGMAS = 8.0
 
 
@@ -238,7 +239,6 @@ def best_of_normals_kernel(images, valid, lights, halves, candidates, sigma, k, 
 
 def as_kernel_inputs(images, valid, lights):
     """(images float32 (N, P, C), valid bool (N, P), lights (N, 3), half vectors (N, 3)) as the kernels take them."""
-    from ..geometry import half_vector
     lights = np.ascontiguousarray(lights, np.float64)
     return (np.ascontiguousarray(images, np.float32), np.ascontiguousarray(valid, np.bool_), lights,
             np.ascontiguousarray(half_vector(lights), np.float64))
