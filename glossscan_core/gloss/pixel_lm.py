@@ -10,13 +10,13 @@ sample's validity. The residual r_ic = w_i (y_ic − s_i ρ_c) and its exact Jac
 through n, the Lambert terms, the lobes and ρ_c — are evaluated together in one pass over a pixel's
 samples, and only the 2 × 2 normal equations are kept. Pixels are independent: the loop over them
 runs without the GIL (``nogil``), so the row bands of :mod:`glossscan_core.parallel` use every core.
-Samples are float32; each pixel's arithmetic is float64.
+Samples are float32; each pixel's arithmetic is float64. Compiled by :func:`glossscan_core.compiled.kernel`.
 """
 import math
 
 import numpy as np
-from numba import njit
 
+from ..compiled import kernel
 from ..geometry import half_vector
 from ..reflectance import MIN_COS_THETA, SIGMA_MIN
 
@@ -34,7 +34,7 @@ LAMBDA_MAX = 1e6
 LOBE_CUT_SIGMAS = 8.0
 
 
-@njit(cache=True, nogil=True, fastmath=FASTMATH, inline="always")
+@kernel(fastmath=FASTMATH, inline="always")
 def _evaluate(p, q, images, valid, j, lights, halves, sigma, k, albedo, scratch, normal_eq):
     """Cost Σ r² of pixel j at gradients (p, q); fills ``albedo`` (C,) and, if ``normal_eq`` has 5
     entries, (JₚᵀJₚ, JₚᵀJ_q, J_qᵀJ_q, Jₚᵀr, J_qᵀr). ``scratch``: (N, 7) work space."""
@@ -113,7 +113,7 @@ def _evaluate(p, q, images, valid, j, lights, halves, sigma, k, albedo, scratch,
     return cost
 
 
-@njit(cache=True, nogil=True, fastmath=FASTMATH)
+@kernel(fastmath=FASTMATH)
 def _angle_deg(p0, q0, p1, q1):
     """Angle (°) between the normals of gradients (p0, q0) and (p1, q1), accurate near 0 (atan2)."""
     # the common positive factors 1/|g0|, 1/|g1| leave atan2 unchanged: work on g = (−p, −q, 1)
@@ -123,7 +123,7 @@ def _angle_deg(p0, q0, p1, q1):
     return math.degrees(math.atan2(math.sqrt(cx * cx + cy * cy + cz * cz), p0 * p1 + q0 * q1 + 1.0))
 
 
-@njit(cache=True, nogil=True, fastmath=FASTMATH)
+@kernel(fastmath=FASTMATH)
 def fit_pixels_kernel(images, valid, lights, halves, p, q, sigma, k, max_iterations, tolerance_deg,
                       albedo, cost_start, cost, iterations, moved):
     """Levenberg–Marquardt of (p, q) per pixel, in place: p, q (P,) float64 start → result.
@@ -182,7 +182,7 @@ def fit_pixels_kernel(images, valid, lights, halves, p, q, sigma, k, max_iterati
             albedo[j, ch] = rho[ch]
 
 
-@njit(cache=True, nogil=True, fastmath=FASTMATH, inline="always")
+@kernel(fastmath=FASTMATH, inline="always")
 def _shading_and_lobes(nx, ny, nz, lights, halves, sigma, k, shading, lobes):
     """Fill shading (N,) = max(0, n·s_i) and lobes (N,) = eq. (1)'s lobe at the unit normal n (n_z > 0)."""
     sigma = max(sigma, SIGMA_MIN)
@@ -199,7 +199,7 @@ def _shading_and_lobes(nx, ny, nz, lights, halves, sigma, k, shading, lobes):
                 lobes[i] = k * math.exp(-alpha * alpha / two_s2) / max(nz, MIN_COS_THETA)
 
 
-@njit(cache=True, nogil=True, fastmath=FASTMATH)
+@kernel(fastmath=FASTMATH)
 def best_of_normals_kernel(images, valid, lights, halves, candidates, sigma, k, best):
     """best (P,) int32: per pixel, the index of the candidate normal (G, 3) under which the full model
     (albedo eliminated) has the least cost, Σ_c (Σ_i w y² − (Σ_i w s y)² / Σ_i w s²). Candidates need

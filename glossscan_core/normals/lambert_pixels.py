@@ -17,13 +17,14 @@ over the channels, as :func:`photometric_stereo.grey` computes it; each pixel's 
 import math
 
 import numpy as np
-from numba import njit
+
+from ..compiled import kernel
 
 #: pixels per block copied out of the stack
 BLOCK = 64
 
 
-@njit(cache=True, nogil=True, inline="always")
+@kernel(inline="always")
 def _solve_sums(a00, a01, a02, a11, a12, a22, b0, b1, b2, used, min_samples, tolerance, out):
     """Solve the normal equations A g = b of ``used`` samples (A's upper triangle, b): out[:3] = g,
     out[3] = sqrt(λ_min/λ_max) of A (the σ_min/σ_max of the weighted light matrix). Returns whether
@@ -67,7 +68,7 @@ def _solve_sums(a00, a01, a02, a11, a12, a22, b0, b1, b2, used, min_samples, tol
 
 
 
-@njit(cache=True, nogil=True, inline="always")
+@kernel(inline="always")
 def _load_block(images, valid, has_valid, b0, count, buf, xs, vs):
     """Copy pixels b0…b0+count−1 of images (N, P, C) into buf (BLOCK, N, C), their grey samples into
     xs (BLOCK, N) float64 and their validity (all True unless ``has_valid``) into vs (BLOCK, N)."""
@@ -87,7 +88,7 @@ def _load_block(images, valid, has_valid, b0, count, buf, xs, vs):
             vs[j, i] = valid[i, p] if has_valid else True
 
 
-@njit(cache=True, nogil=True, inline="always")
+@kernel(inline="always")
 def _finish_pixel(buf, xs, use, j, lights, gx, gy, gz, cond, good, p, num,
                   normal, albedo, residual, confidence, samples, unsolved):
     """Outputs of pixel p (block row j) from g = ρn over the samples ``use`` (N,) marks:
@@ -135,7 +136,7 @@ def _finish_pixel(buf, xs, use, j, lights, gx, gy, gz, cond, good, p, num,
     unsolved[p] = not good
 
 
-@njit(cache=True, nogil=True)
+@kernel()
 def least_squares_pixels(images, valid, has_valid, lights, start, stop, coplanar_tolerance,
                          normal, albedo, residual, confidence, samples, unsolved):
     """Least squares of pixels start…stop−1: images (N, P, C) float32, valid (N, P) bool (read only

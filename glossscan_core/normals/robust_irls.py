@@ -23,8 +23,8 @@ every core. Samples are float32; each pixel's arithmetic is float64.
 import math
 
 import numpy as np
-from numba import njit
 
+from ..compiled import kernel
 from .lambert_pixels import BLOCK, _finish_pixel, _load_block, _solve_sums
 
 #: 1/Φ⁻¹(3/4): the MAD of a normal sample times this is its standard deviation
@@ -35,7 +35,7 @@ MAD_TO_SIGMA = 1.4826
 SMALL = 12
 
 
-@njit(cache=True, nogil=True, inline="always")
+@kernel(inline="always")
 def _select(buf, count, k):
     """The k-th smallest (0-based) of buf[:count]; reorders buf[:count] so that
     buf[:k] ≤ buf[k] ≤ buf[k+1:count]. Quickselect with branch-free partitions (a pixel's residuals
@@ -77,7 +77,7 @@ def _select(buf, count, k):
     return buf[k]
 
 
-@njit(cache=True, nogil=True, inline="always")
+@kernel(inline="always")
 def _median(buf, count):
     """Median of buf[:count] (count ≥ 1); reorders buf[:count]."""
     k = (count - 1) // 2
@@ -91,7 +91,7 @@ def _median(buf, count):
     return 0.5 * (lo + hi)
 
 
-@njit(cache=True, nogil=True, inline="always")
+@kernel(inline="always")
 def _solve(x, lights, w, n, min_samples, tolerance, out):
     """Weighted least squares of one pixel: out[:3] = g, out[3] = sqrt(λ_min/λ_max) of Σ w s sᵀ.
     Returns whether the system is usable (≥ min_samples weighted samples, conditioning ≥ tolerance);
@@ -122,7 +122,7 @@ def _solve(x, lights, w, n, min_samples, tolerance, out):
 NEAR = 0.05
 
 
-@njit(cache=True, nogil=True, inline="always")
+@kernel(inline="always")
 def _median_near(buf, count, guess, band):
     """:func:`_median` of buf[:count], found quickly when it lies within ``NEAR`` of ``guess`` (the
     last round's, which it nears as the fit settles): one branch-free pass counts the values under
@@ -151,7 +151,7 @@ def _median_near(buf, count, guess, band):
     return _median(buf, count)
 
 
-@njit(cache=True, nogil=True, inline="always")
+@kernel(inline="always")
 def _rank_trim(x, valid, n, dark_fraction, bright_fraction, buf, w):
     """w[i] = 1 for the valid samples whose rank (by value, ties by index) lies in
     [⌊dark·count⌋, count − ⌊bright·count⌋), else 0."""
@@ -198,7 +198,7 @@ def _rank_trim(x, valid, n, dark_fraction, bright_fraction, buf, w):
             w[i] = 1.0
 
 
-@njit(cache=True, nogil=True)
+@kernel()
 def robust_pixels(images, valid, has_valid, lights, start, stop, dark_fraction, bright_fraction, shadow_cos, cutoff,
                   max_iterations, cos_tolerance, min_samples, coplanar_tolerance,
                   normal, albedo, residual, confidence, samples, unsolved):
