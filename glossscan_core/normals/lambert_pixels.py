@@ -69,6 +69,41 @@ def _solve_sums(a00, a01, a02, a11, a12, a22, b0, b1, b2, used, min_samples, tol
 
 
 @kernel(inline="always")
+def _normal_sums(x, lights, w, n):
+    """One pixel's weighted normal equations: the six entries of Σ w s sᵀ, the three of Σ w x s and
+    the count of samples with w > 0. x (N,) samples, w (N,) weights (bool: valid or not)."""
+    a00 = a01 = a02 = a11 = a12 = a22 = 0.0
+    b0 = b1 = b2 = 0.0
+    used = 0
+    for i in range(n):
+        wi = 1.0 * w[i]
+        if wi > 0.0:
+            used += 1
+            sx, sy, sz = lights[i, 0], lights[i, 1], lights[i, 2]
+            wsx, wsy, wsz = wi * sx, wi * sy, wi * sz
+            a00 += wsx * sx
+            a01 += wsx * sy
+            a02 += wsx * sz
+            a11 += wsy * sy
+            a12 += wsy * sz
+            a22 += wsz * sz
+            xi = x[i]
+            b0 += wsx * xi
+            b1 += wsy * xi
+            b2 += wsz * xi
+    return a00, a01, a02, a11, a12, a22, b0, b1, b2, used
+
+
+@kernel(inline="always")
+def weighted_solve(x, lights, w, n, min_samples, tolerance, out):
+    """Weighted least squares of one pixel: out[:3] = g, out[3] = sqrt(λ_min/λ_max) of Σ w s sᵀ.
+    Returns whether the system is usable (≥ min_samples weighted samples, conditioning ≥ tolerance);
+    g is 0 when it is not."""
+    a00, a01, a02, a11, a12, a22, b0, b1, b2, used = _normal_sums(x, lights, w, n)
+    return _solve_sums(a00, a01, a02, a11, a12, a22, b0, b1, b2, used, min_samples, tolerance, out)
+
+
+@kernel(inline="always")
 def _load_block(images, valid, has_valid, b0, count, buf, xs, vs):
     """Copy pixels b0…b0+count−1 of images (N, P, C) into buf (BLOCK, N, C), their grey samples into
     xs (BLOCK, N) float64 and their validity (all True unless ``has_valid``) into vs (BLOCK, N)."""
@@ -154,15 +189,8 @@ def least_squares_pixels(images, valid, has_valid, lights, start, stop, coplanar
     inverse = np.zeros((3, 3))
     full_ok = False
     full_cond = 0.0
-    a00 = a01 = a02 = a11 = a12 = a22 = 0.0
-    for i in range(n):
-        sx, sy, sz = lights[i, 0], lights[i, 1], lights[i, 2]
-        a00 += sx * sx
-        a01 += sx * sy
-        a02 += sx * sz
-        a11 += sy * sy
-        a12 += sy * sz
-        a22 += sz * sz
+    ones = np.ones(n)
+    a00, a01, a02, a11, a12, a22, _, _, _, _ = _normal_sums(ones, lights, ones, n)
     for k in range(3):
         e = np.zeros(3)
         e[k] = 1.0
@@ -173,24 +201,7 @@ def least_squares_pixels(images, valid, has_valid, lights, start, stop, coplanar
         count = min(BLOCK, stop - b0)
         _load_block(images, valid, has_valid, b0, count, buf, xs, vs)
         for j in range(count):
-            a00 = a01 = a02 = a11 = a12 = a22 = 0.0
-            b0_ = b1 = b2 = 0.0
-            used = 0
-            for i in range(n):
-                if not vs[j, i]:
-                    continue
-                used += 1
-                sx, sy, sz = lights[i, 0], lights[i, 1], lights[i, 2]
-                a00 += sx * sx
-                a01 += sx * sy
-                a02 += sx * sz
-                a11 += sy * sy
-                a12 += sy * sz
-                a22 += sz * sz
-                xi = xs[j, i]
-                b0_ += sx * xi
-                b1 += sy * xi
-                b2 += sz * xi
+            a00, a01, a02, a11, a12, a22, b0_, b1, b2, used = _normal_sums(xs[j], lights, vs[j], n)
             if used == n:
                 good = full_ok
                 fit[0] = inverse[0, 0] * b0_ + inverse[0, 1] * b1 + inverse[0, 2] * b2

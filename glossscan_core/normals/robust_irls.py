@@ -25,7 +25,7 @@ import math
 import numpy as np
 
 from ..compiled import kernel
-from .lambert_pixels import BLOCK, _finish_pixel, _load_block, _solve_sums
+from .lambert_pixels import BLOCK, _finish_pixel, _load_block, weighted_solve
 
 #: 1/Φ⁻¹(3/4): the MAD of a normal sample times this is its standard deviation
 MAD_TO_SIGMA = 1.4826
@@ -89,33 +89,6 @@ def _median(buf, count):
         if buf[i] < hi:
             hi = buf[i]
     return 0.5 * (lo + hi)
-
-
-@kernel(inline="always")
-def _solve(x, lights, w, n, min_samples, tolerance, out):
-    """Weighted least squares of one pixel: out[:3] = g, out[3] = sqrt(λ_min/λ_max) of Σ w s sᵀ.
-    Returns whether the system is usable (≥ min_samples weighted samples, conditioning ≥ tolerance);
-    g is 0 when it is not."""
-    a00 = a01 = a02 = a11 = a12 = a22 = 0.0
-    b0 = b1 = b2 = 0.0
-    used = 0
-    for i in range(n):
-        wi = w[i]
-        if wi > 0.0:
-            used += 1
-            sx, sy, sz = lights[i, 0], lights[i, 1], lights[i, 2]
-            wsx, wsy, wsz = wi * sx, wi * sy, wi * sz
-            a00 += wsx * sx
-            a01 += wsx * sy
-            a02 += wsx * sz
-            a11 += wsy * sy
-            a12 += wsy * sz
-            a22 += wsz * sz
-            xi = x[i]
-            b0 += wsx * xi
-            b1 += wsy * xi
-            b2 += wsz * xi
-    return _solve_sums(a00, a01, a02, a11, a12, a22, b0, b1, b2, used, min_samples, tolerance, out)
 
 
 #: the MAD is looked for first within this relative distance of the last round's
@@ -229,7 +202,7 @@ def robust_pixels(images, valid, has_valid, lights, start, stop, dark_fraction, 
             vs[i] = vi
             xs[i] = xi if vi else 0.0
         _rank_trim(xs, vs, n, dark_fraction, bright_fraction, buf, w)
-        good = _solve(xs, lights, w, n, min_samples, coplanar_tolerance, fit)
+        good = weighted_solve(xs, lights, w, n, min_samples, coplanar_tolerance, fit)
         gx, gy, gz, cond = fit[0], fit[1], fit[2], fit[3]
         if good:
             guess = -1.0                     # the last round's MAD, where the next one is looked for first
@@ -258,7 +231,7 @@ def robust_pixels(images, valid, has_valid, lights, start, stop, dark_fraction, 
                     u = r[i] * inv
                     t = 1.0 - u * u
                     w_new[i] = t * t if t > 0.0 else 0.0   # NaN (not lit) gives 0 too
-                if not _solve(xs, lights, w_new, n, min_samples, coplanar_tolerance, fit):
+                if not weighted_solve(xs, lights, w_new, n, min_samples, coplanar_tolerance, fit):
                     break                    # degenerate: the pixel keeps its last fit (and would again)
                 hx, hy, hz = fit[0], fit[1], fit[2]
                 norm_new = math.sqrt(hx * hx + hy * hy + hz * hz)
