@@ -37,6 +37,10 @@ class OutputExistsError(GlossScanError):
     """The output folder exists and is not empty; pass --force to replace it."""
 
 
+class BusyError(GlossScanError):
+    """Another GlossScan process holds the lock of the output folder or session being written."""
+
+
 class MapSetError(GlossScanError):
     """A map set folder is missing, incomplete, or holds unreadable or mismatched maps."""
 
