@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from dataclasses import dataclass, field
 from datetime import datetime
 from functools import lru_cache
@@ -43,6 +44,13 @@ FORMAT = "glossscan-session"
 VERSION = 1  # the version write_session writes
 SUPPORTED_VERSIONS = (1,)
 UNIT_TOLERANCE = 1e-3  # allowed | |s| − 1 | of a light direction
+MIN_SIDE_PX = 8  # the smallest image side a session may have, pixels
+MAX_DOCUMENT_BYTES = 16 << 20  # largest session.json read
+MAX_DEPTH = 64  # deepest nesting of arrays and objects in session.json
+MAX_INT_DIGITS = 30  # longest integer in session.json, digits
+MAX_NAME_BYTES = 255  # longest folder or file name in a path (UTF-8 bytes), as most file systems allow
+MAX_PATH_BYTES = 1024  # longest path of a session's file, relative to its folder (UTF-8 bytes)
+MAX_LISTED = 5  # problems listed in one message
 _BAND_PIXELS = 1 << 17  # pixels per internal band of PassReader.read
 
 
@@ -160,22 +168,43 @@ class _Problems:
     def add(self, exc: GlossScanError) -> None:
         if not self.collect:
             raise exc
-        self.messages.append(str(exc))
+        self.messages.append(one_line(str(exc)))
 
 
-class _BadNumber(ValueError):
-    pass
+class _BadNumber:
+    """A JSON number that is kept out of the document: not finite as a float (1e400, NaN,
+    Infinity) or an integer of more than :data:`MAX_INT_DIGITS` digits. :func:`_bad_value` names its field."""
+
+    def __init__(self, text: str):
+        self.text = text
 
 
-def _finite_float(text: str) -> float:
+def _finite_float(text: str):
     value = float(text)
-    if not math.isfinite(value):
-        raise _BadNumber(text)
-    return value
+    return value if math.isfinite(value) else _BadNumber(text)
 
 
-def _reject_constant(text: str):
-    raise _BadNumber(text)
+def _short_int(text: str):
+    return int(text) if len(text.lstrip("-")) <= MAX_INT_DIGITS else _BadNumber(text)
+
+
+def show(value, limit: int = 60) -> str:
+    """``value`` as it may appear in a one-line message: its ASCII repr (newlines, NUL bytes and lone
+    surrogates escaped), cut to ``limit`` characters."""
+    text = ascii(value)
+    return text if len(text) <= limit else f"{text[:limit - 5]}…{text[-4:]} ({len(text)} characters)"
+
+
+def one_line(message: str) -> str:
+    """``message`` on one printable line: line breaks and lone surrogates escaped."""
+    text = message.encode("utf-8", "backslashreplace").decode("utf-8")
+    return text.replace("\r", "\\r").replace("\n", "\\n")
+
+
+def _listed(lines: list[str]) -> str:
+    """Problems joined on one line, at most :data:`MAX_LISTED` of them."""
+    more = f"; … and {len(lines) - MAX_LISTED} more" if len(lines) > MAX_LISTED else ""
+    return "; ".join(lines[:MAX_LISTED]) + more
 
 
 @lru_cache(maxsize=None)
@@ -184,17 +213,39 @@ def _validator() -> jsonschema.protocols.Validator:
     return jsonschema.Draft202012Validator(json.loads(text))
 
 
+def _join(where: str, key) -> str:
+    if isinstance(key, int):
+        return f"{where}[{key}]"
+    key = key if re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*", key) else show(key, 40)
+    return key if where == "(top level)" else f"{where}.{key}"
+
+
 def _json_path(parts) -> str:
-    out = ""
+    out = "(top level)"
     for part in parts:
-        out += f"[{part}]" if isinstance(part, int) else (f".{part}" if out else str(part))
-    return out or "(top level)"
+        out = _join(out, part)
+    return out
+
+
+def _schema_message(error) -> str:
+    """One schema violation as "field: what is wrong" on one line, the offending value shortened, with
+    the field's range where it has one."""
+    text = one_line(error.message)
+    if len(text) > 200:
+        text = f"{text[:120]}…{text[-60:]}"
+    sub = error.schema
+    low = sub.get("minimum", sub.get("exclusiveMinimum"))
+    high = sub.get("maximum", sub.get("exclusiveMaximum"))
+    if error.validator in ("minimum", "maximum", "exclusiveMinimum", "exclusiveMaximum") and None not in (low, high):
+        text += f" (give a value in {'(' if 'exclusiveMinimum' in sub else '['}{low:g}, {high:g}" \
+                f"{')' if 'exclusiveMaximum' in sub else ']'})"
+    return f"{_json_path(error.absolute_path)}: {text}"
 
 
 def _schema_problems(doc) -> list[str]:
     """"field: message" for every place where ``doc`` breaks the session schema, sorted by field."""
     errors = sorted(_validator().iter_errors(doc), key=lambda e: list(map(str, e.absolute_path)))
-    return [f"{_json_path(e.absolute_path)}: {e.message}" for e in errors]
+    return [_schema_message(e) for e in errors]
 
 
 def _iso_time(text: str) -> bool:
@@ -206,36 +257,96 @@ def _iso_time(text: str) -> bool:
     return True
 
 
+def _nesting(text: str) -> int:
+    """Deepest nesting of arrays and objects in JSON ``text`` (brackets inside strings not counted)."""
+    code = np.frombuffer(_JSON_STRING.sub('""', text).encode("utf-8", "surrogatepass"), np.uint8)
+    step = np.zeros(256, np.int8)
+    step[[ord("["), ord("{")]], step[[ord("]"), ord("}")]] = 1, -1
+    return int(np.cumsum(step[code], dtype=np.int64).max(initial=0))
+
+
+_JSON_STRING = re.compile(r'"(?:[^"\\]|\\.)*"', re.S)
+
+
+def _bad_value(doc) -> str | None:
+    """What is wrong with the first value no field may hold, naming the field: a number that is not
+    finite or too long (:class:`_BadNumber`), a key or string that is not valid Unicode (a lone
+    surrogate); or None."""
+    stack = [(doc, "(top level)")]
+    surrogate = ("holds a lone surrogate (\\ud800–\\udfff), which is not text; write it as a valid "
+                 "Unicode string")
+    while stack:
+        value, where = stack.pop()
+        if isinstance(value, dict):
+            for key, item in value.items():
+                if not _is_unicode(key):
+                    return f"{where}: the key {show(key, 40)} {surrogate}"
+                stack.append((item, _join(where, key)))
+        elif isinstance(value, list):
+            stack.extend((item, f"{where}[{i}]") for i, item in reversed(list(enumerate(value))))
+        elif isinstance(value, str) and not _is_unicode(value):
+            return f"{where}: {show(value, 40)} {surrogate}"
+        elif isinstance(value, _BadNumber):
+            return (f"{where}: the number {show(value.text, 40)[1:-1]} is not finite or has more than {MAX_INT_DIGITS} "
+                    "digits; give a finite number in the field's range (docs/session-format.md)")
+    return None
+
+
+def _is_unicode(text: str) -> bool:
+    try:
+        text.encode("utf-8")
+    except UnicodeEncodeError:
+        return False
+    return True
+
+
 def _read_document(root: Path, problems: _Problems) -> tuple[Path, dict | None]:
     """Find and parse session.json; check format and version; validate against the schema."""
-    if root.is_file() and root.name == SESSION_FILE:
+    if _is_file(root) and root.name == SESSION_FILE:
         root = root.parent
-    if not root.is_dir():
+    if not _is_dir(root):
         raise SessionError(f"session folder {root} does not exist (or is not a folder); "
                            f"give the folder that holds {SESSION_FILE}")
     path = root / SESSION_FILE
-    if not path.is_file():
-        raise SessionError(f"{root} holds no {SESSION_FILE}: not a GlossScan session folder; "
-                           "record a session first or give the right folder")
+    if not _is_file(path):
+        what = (f" (its {SESSION_FILE} is a folder)" if _is_dir(path) else
+                f" (its {SESSION_FILE} is a broken symbolic link or a link loop)" if path.is_symlink() else "")
+        raise SessionError(f"{root} holds no {SESSION_FILE}{what}: not a GlossScan session folder; record a "
+                           "session first or give the right folder")
     try:
-        doc = json.loads(path.read_text("utf-8"), parse_float=_finite_float,
-                         parse_constant=_reject_constant)
+        with open(path, "rb") as f:
+            data = f.read(MAX_DOCUMENT_BYTES + 1)
+        if len(data) > MAX_DOCUMENT_BYTES:
+            raise SessionError(f"{path} is larger than {MAX_DOCUMENT_BYTES >> 20} MiB; a session.json is a "
+                               "few kilobytes: move bulky data out of \"metadata\" into files")
+        text = data.decode("utf-8-sig")
+        depth = _nesting(text)
+        if depth > MAX_DEPTH:
+            raise SessionError(f"{path}: arrays and objects nested {depth} deep (at most {MAX_DEPTH}); "
+                               "flatten \"metadata\" or keep such data in a file of its own")
+        doc = json.loads(text, parse_float=_finite_float, parse_int=_short_int, parse_constant=_BadNumber)
     except json.JSONDecodeError as exc:
         raise SessionError(f"{path} is not valid JSON: {exc.msg} at line {exc.lineno}, "
                            f"column {exc.colno}; fix the file") from exc
-    except _BadNumber as exc:
-        raise SessionError(f"{path}: the number {exc} is not finite; session.json needs "
-                           "finite numbers") from exc
-    except (OSError, UnicodeDecodeError) as exc:
-        raise SessionError(f"{path} cannot be read ({exc}); it must be a UTF-8 text file") from exc
+    except UnicodeDecodeError as exc:
+        raise SessionError(f"{path} is not UTF-8 text (byte {exc.start} is not UTF-8); "
+                           "save session.json as UTF-8") from exc
+    except RecursionError as exc:
+        raise SessionError(f"{path}: arrays and objects nested too deep (at most {MAX_DEPTH})") from exc
+    except OSError as exc:
+        raise SessionError(f"{path} cannot be read ({exc.strerror or type(exc).__name__}); check its "
+                           "permissions") from exc
     if not isinstance(doc, dict):
         raise SessionError(f"{path}: the top level must be a JSON object, not {type(doc).__name__}")
+    bad = _bad_value(doc)
+    if bad is not None:
+        raise SessionError(f"{path}: {bad}")
     if doc.get("format") != FORMAT:
-        raise SessionError(f"{path}: \"format\" is {doc.get('format')!r}, expected {FORMAT!r}; "
+        raise SessionError(f"{path}: \"format\" is {show(doc.get('format'), 40)}, expected {FORMAT!r}; "
                            "this is not a GlossScan session file")
     version = doc.get("version")
     if isinstance(version, bool) or version not in SUPPORTED_VERSIONS:
-        raise SessionError(f"{path}: session format version {version!r} is not supported; this "
+        raise SessionError(f"{path}: session format version {show(version, 40)} is not supported; this "
                            f"glossscan_core reads version(s) {', '.join(map(str, SUPPORTED_VERSIONS))}"
                            " (update glossscan_core or re-export the session)")
     lines = _schema_problems(doc)
@@ -243,21 +354,58 @@ def _read_document(root: Path, problems: _Problems) -> tuple[Path, dict | None]:
         problems.messages += [f"{path}: {line}" for line in lines]
         return root, None
     if lines:
-        more = f"\n  ... and {len(lines) - 10} more" if len(lines) > 10 else ""
-        raise SessionError(f"{path} does not match the session schema; fix these fields (see "
-                           "glossscan_core/schemas/session-v1.schema.json):\n  "
-                           + "\n  ".join(lines[:10]) + more)
+        raise SessionError(f"{path} does not match the session schema; fix these fields "
+                           "(docs/session-format.md gives each one's type and range): " + _listed(lines))
     return root, doc
+
+
+def _is_file(path: Path) -> bool:
+    try:
+        return path.is_file()
+    except OSError:   # e.g. a folder that cannot be searched
+        return False
+
+
+def _is_dir(path: Path) -> bool:
+    try:
+        return path.is_dir()
+    except OSError:
+        return False
+
+
+def _name_problem(rel: str) -> str | None:
+    """Why ``rel`` cannot be a file name of a session (NUL or control characters, too long), or None."""
+    if "\x00" in rel:
+        return "holds a NUL byte"
+    if any(ord(c) < 32 or ord(c) == 127 for c in rel):
+        return "holds a control character (a line break, tab, ...)"
+    try:
+        size = len(rel.encode("utf-8"))
+    except UnicodeEncodeError:
+        return "holds a lone surrogate, which is not text"
+    if size > MAX_PATH_BYTES:
+        return f"is {size} bytes long (at most {MAX_PATH_BYTES})"
+    longest = max(len(part.encode("utf-8")) for part in re.split(r"[/\\]", rel))
+    if longest > MAX_NAME_BYTES:
+        return f"has a name of {longest} bytes (at most {MAX_NAME_BYTES} per folder or file name)"
+    return None
 
 
 def inside_folder(root: Path, rel: str, where: str) -> Path:
     """Absolute path of ``rel`` inside ``root`` (already resolved), or SessionError."""
+    why = _name_problem(rel)
+    if why:
+        raise SessionError(f"{where}: the path {show(rel)} {why}; rename the file and give its new name")
     if PurePosixPath(rel).is_absolute() or PureWindowsPath(rel).anchor:
-        raise SessionError(f"{where}: {rel!r} is an absolute path; give paths relative to the "
+        raise SessionError(f"{where}: {show(rel)} is an absolute path; give paths relative to the "
                            f"session folder {root}")
-    full = (root / rel).resolve()
+    try:
+        full = (root / rel).resolve()
+    except (OSError, RuntimeError) as exc:   # RuntimeError: a symbolic-link loop
+        raise SessionError(f"{where}: the path {show(rel)} cannot be followed (a symbolic-link loop, or "
+                           f"{type(exc).__name__}); replace the link by the file") from exc
     if not full.is_relative_to(root):
-        raise SessionError(f"{where}: {rel!r} leads outside the session folder {root} "
+        raise SessionError(f"{where}: {show(rel)} leads outside the session folder {root} "
                            f"(to {full}); keep every image inside the session folder")
     return full
 
@@ -278,9 +426,18 @@ def _light(raw: dict, where: str) -> Light:
     return Light(s, float(raw.get("intensity", 1.0)), str(raw.get("name", "")))
 
 
+def _session_root(root) -> Path:
+    """The absolute session folder (or session.json) ``root`` names, or SessionError."""
+    try:
+        return Path(root).expanduser().resolve()
+    except (TypeError, ValueError, OSError, RuntimeError) as exc:   # NUL byte, link loop, no home
+        raise SessionError(f"the session path {show(str(root))} cannot be used ({type(exc).__name__}); "
+                           "give the folder that holds session.json") from exc
+
+
 def _load(root, problems: _Problems) -> Session | None:
     try:
-        root, doc = _read_document(Path(root).expanduser().resolve(), problems)
+        root, doc = _read_document(_session_root(root), problems)
     except SessionError as exc:
         problems.add(exc)
         return None
@@ -291,12 +448,17 @@ def _load(root, problems: _Problems) -> Session | None:
         problems.add(SessionError(f"{root / SESSION_FILE}: \"created\" {created!r} is not an "
                                   "ISO 8601 time such as 2026-12-12T12:00:00Z"))
 
-    def locate(rel, where):
+    def locate(rel, where, image=True):
         try:
-            return None if rel is None else inside_folder(root, rel, where)
+            full = None if rel is None else inside_folder(root, rel, where)
         except SessionError as exc:
             problems.add(exc)
             return None
+        if image and full is not None and _is_dir(full):
+            problems.add(SessionError(f"{where}: {show(rel)} is a folder, not an image file; give the "
+                                      "image file's path"))
+            return None
+        return full
 
     session_dark = locate(doc.get("dark"), "dark")
     images = {} if session_dark is None else {"dark": session_dark}  # field -> path
@@ -335,6 +497,10 @@ def _load(root, problems: _Problems) -> Session | None:
     ref = next(((w, p) for w, p in known if w.endswith(".file")), known[0] if known else None)
     if ref is not None:
         rh, rw, rc, _ = probes[ref[1]]
+        if min(rh, rw) < MIN_SIDE_PX:
+            problems.add(SessionError(
+                f"{ref[0]} {show(ref[1].name)} is {rw} × {rh} px; a session's images must be at least "
+                f"{MIN_SIDE_PX} × {MIN_SIDE_PX} px (scan a larger area)"))
         for where, path in known:
             h, w, c, _ = probes[path]
             if where in turned and (w, h) == (rh, rw):
@@ -350,26 +516,38 @@ def _load(root, problems: _Problems) -> Session | None:
                     "every image of a session must have the same channel count"))
     pass_files = {p.file for p in passes}
     for p in passes:
-        if p.registration and locate(p.registration["reference"], f"passes[{p.index}].registration.reference") \
-                not in pass_files | {None}:
+        if p.registration and locate(p.registration["reference"], f"passes[{p.index}].registration.reference",
+                                     image=False) not in pass_files | {None}:
             problems.add(SessionError(
-                f"passes[{p.index}].registration.reference {p.registration['reference']!r} is not the file of "
-                "a pass of this session; it must name the pass this one was registered to"))
+                f"passes[{p.index}].registration.reference {show(p.registration['reference'])} is not the file "
+                "of a pass of this session; it must name the pass this one was registered to"))
         ints = [f for f in (p.file, p.white) if probes.get(f) is not None and not probes[f][3]]
         if p.saturation is not None and p.saturation > 1 and ints:
             problems.add(SessionError(
-                f"passes[{p.index}].saturation {p.saturation:g} is above 1, but {ints[0].name} is "
+                f"passes[{p.index}].saturation {p.saturation:g} is above 1, but {show(ints[0].name)} is "
                 "an integer file, whose saturation is a fraction of full scale (e.g. 0.98)"))
     if problems.messages or ref is None:
         return None
-    correction = locate(doc.get("colour_correction"), "colour_correction")
-    if correction is not None and not correction.is_file():
-        problems.add(SessionError(f"colour_correction: {doc['colour_correction']!r} not found in {root}; "
-                                  "run `glossscan characterise` or remove the entry"))
+    correction = locate(doc.get("colour_correction"), "colour_correction", image=False)
+    if correction is not None:
+        why = _correction_problem(correction)
+        if why:
+            problems.add(SessionError(f"colour_correction: {show(doc['colour_correction'])} {why}; make one "
+                                      "with `glossscan characterise` on a scan of a ColorChecker, or remove "
+                                      "the entry"))
     if problems.messages:
         return None
     return Session(root, float(doc["dpi"]), tuple(passes), float(doc.get("white_reflectance", 1.0)),
                    doc.get("transfer", "linear"), rh, rw, rc, doc, colour_correction=correction)
+
+
+def _correction_problem(path: Path) -> str | None:
+    """Why ``path`` is not a GlossScan colour-correction file, or None."""
+    if not _is_file(path):
+        return "is a folder, not a file" if _is_dir(path) else "is not found in the session folder"
+    from .colorimetry.correction import correction_problem   # colour-science: imported only here
+    why = correction_problem(path)
+    return None if why is None else f"is {why}" if why.startswith(("a ", "an ")) else f"is not usable: {why}"
 
 
 def load_session(root) -> Session:
@@ -383,7 +561,12 @@ def load_session(root) -> Session:
     SessionError, LightDirectionError, ImageMismatchError, ImageError
         On the first problem found; :func:`check_session` lists them all.
     """
-    session = _load(root, _Problems(collect=False))
+    try:
+        session = _load(root, _Problems(collect=False))
+    except GlossScanError as exc:   # every message on one line, whatever a file name holds
+        if one_line(str(exc)) != str(exc):
+            raise type(exc)(one_line(str(exc))) from exc
+        raise
     assert session is not None
     return session
 
@@ -408,7 +591,8 @@ def check_session(root, decode: bool = True) -> list[str]:
                 except GlossScanError as exc:
                     problems.add(exc)
     except Exception as exc:  # a bug must not hide the other findings from `glossscan info`
-        problems.messages.append(f"unexpected error while checking {root}: {type(exc).__name__}: {exc}")
+        problems.messages.append(f"{show(str(root))}: glossscan could not finish checking this session (an "
+                                 f"internal {type(exc).__name__}); please report it with its session.json")
     return problems.messages
 
 
@@ -420,22 +604,25 @@ def session_document(dpi: float, **fields) -> dict:
     return {"format": FORMAT, "version": VERSION, "dpi": dpi, **fields}
 
 
-def _json_problems(value, where: str, out: list[str]) -> None:
-    """Values json.dumps cannot write, or that the reader refuses (non-finite numbers)."""
-    if isinstance(value, dict):
+def _json_problems(value, where: str, out: list[str], depth: int = 0) -> None:
+    """Values json.dumps cannot write, or that the reader refuses (non-finite numbers, nesting deeper
+    than :data:`MAX_DEPTH`)."""
+    if isinstance(value, (dict, list, tuple)) and depth >= MAX_DEPTH:
+        out.append(f"{where}: nested deeper than {MAX_DEPTH} arrays and objects; keep such data in a file of its own")
+    elif isinstance(value, dict):
         for key, item in value.items():
             if not isinstance(key, (str, int, float, bool)) and key is not None:
-                out.append(f"{where}: key {key!r} ({type(key).__name__}) is not a JSON object key")
+                out.append(f"{where}: key {show(key)} ({type(key).__name__}) is not a JSON object key")
             else:
-                _json_problems(item, f"{where}.{key}" if where != "(top level)" else str(key), out)
+                _json_problems(item, _join(where, str(key)), out, depth + 1)
     elif isinstance(value, (list, tuple)):
         for i, item in enumerate(value):
-            _json_problems(item, f"{where}[{i}]", out)
+            _json_problems(item, f"{where}[{i}]", out, depth + 1)
     elif isinstance(value, float):
         if not math.isfinite(value):
             out.append(f"{where}: {value!r} is not a finite number (session.json holds finite numbers only)")
     elif value is not None and not isinstance(value, (str, int)):
-        out.append(f"{where}: {type(value).__name__} {value!r} is not a JSON value; give a str, int, "
+        out.append(f"{where}: {type(value).__name__} {show(value)} is not a JSON value; give a str, int, "
                    "float, bool, None, list or dict (e.g. float(x), x.tolist())")
 
 
@@ -488,12 +675,13 @@ def write_session(folder, document: dict) -> Path:
     _json_problems(document, "(top level)", problems)
     if not problems:
         text = json.dumps(document, indent=2) + "\n"
-        parsed = json.loads(text)   # checked as it will be read back (tuples become lists, ...)
-        problems = _schema_problems(parsed) or _meaning_problems(folder.resolve(), parsed)
+        # checked as it will be read back (tuples become lists, long integers refused, ...)
+        parsed = json.loads(text, parse_float=_finite_float, parse_int=_short_int, parse_constant=_BadNumber)
+        bad = _bad_value(parsed)
+        problems = [bad] if bad else _schema_problems(parsed) or _meaning_problems(folder.resolve(), parsed)
     if problems:
-        more = f"\n  ... and {len(problems) - 10} more" if len(problems) > 10 else ""
-        raise SessionError(f"{path} not written: the session document is invalid; fix these fields (see "
-                           "glossscan_core/schemas/session-v1.schema.json):\n  " + "\n  ".join(problems[:10]) + more)
+        raise SessionError(one_line(f"{path} not written: the session document is invalid; fix these fields "
+                                    "(docs/session-format.md gives each one's type and range): " + _listed(problems)))
     atomic_write_text(path, text)
     return path
 
@@ -649,6 +837,11 @@ def open_pass(session: Session, p: Pass) -> PassReader:
 
 
 # --------------------------------------------------------------------------- summary
+def one_line_each(lines: list[str]) -> str:
+    """``lines`` joined by line breaks, each made :func:`one_line` (names in a session may hold any text)."""
+    return "\n".join(one_line(line) for line in lines)
+
+
 def describe_session(session: Session) -> str:
     """Human-readable summary: resolution, size in pixels and millimetres, passes and files."""
     rel = lambda path: path.relative_to(session.root).as_posix() if path else "-"  # noqa: E731
@@ -683,6 +876,8 @@ def describe_session(session: Session) -> str:
             lines.append(f"      registered to {r['reference']}: shift ({r['shift_row_px']:+.3f}, {r['shift_col_px']:+.3f}) px "
                          f"(row, col), {r['angle_deg']:+.4f}°, scale {r['scale_row']:.5f} × {r['scale_col']:.5f}"
                          + (f", on {r['method']} features" if "method" in r else ""))
-    unregistered = (doc.get("metadata") or {}).get("registration", {}).get("unregistered", {})
-    lines.extend(f"  {name}: {why}" for name, why in unregistered.items())
-    return "\n".join(lines)
+    registration = doc.get("metadata", {}).get("registration")   # written by acquisition; free data
+    unregistered = registration.get("unregistered") if isinstance(registration, dict) else None
+    if isinstance(unregistered, dict):
+        lines.extend(f"  {show(name, 80)[1:-1]}: {show(why, 200)[1:-1]}" for name, why in unregistered.items())
+    return one_line_each(lines)

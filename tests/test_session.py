@@ -174,7 +174,7 @@ def test_invalid_json(tmp_path):
 def test_non_finite_json_number(good, literal):
     text = (good / "session.json").read_text().replace('"dpi": 600', f'"dpi": {literal}')
     (good / "session.json").write_text(text)
-    with pytest.raises(SessionError, match=f"number {literal} is not finite"):
+    with pytest.raises(SessionError, match=f"dpi: the number {literal} is not finite"):
         load_session(good)
 
 
@@ -202,8 +202,12 @@ def test_unsupported_version(good):
     (lambda d: d["passes"][1].update(role="ambient"), r"passes\[1\]\.role: 'ambient' is not one of"),
     (lambda d: d["passes"][0].update(rotation=45), r"passes\[0\]\.rotation: 45 is not one of"),
     (lambda d: d["passes"][0]["light"].update(colour="red"), r"passes\[0\]\.light: Additional"),
-    (lambda d: d.update(dpi=0), r"dpi: 0 is less than or equal to the minimum of 0"),
-    (lambda d: d.update(white_reflectance=1.5), r"white_reflectance: 1.5 is greater than"),
+    (lambda d: d.update(dpi=0), r"dpi: 0 is less than the minimum of 10 \(give a value in \[10, 100000\]\)"),
+    (lambda d: d.update(dpi=1e300), r"dpi: 1e\+300 is greater than the maximum of 100000"),
+    (lambda d: d.update(white_reflectance=1.6), r"white_reflectance: 1.6 is greater than .*\[0.01, 1.5\]"),
+    (lambda d: d.update(white_reflectance=1e-300), r"white_reflectance: 1e-300 is less than"),
+    (lambda d: d["passes"][0]["light"].update(intensity=1e-300), r"passes\[0\]\.light\.intensity: 1e-300 is less"),
+    (lambda d: d["passes"][0].update(saturation=1e-9), r"passes\[0\]\.saturation: 1e-09 is less than the minimum"),
     (lambda d: d.update(transfer="gamma"), r"transfer: 'gamma' is not one of"),
     (lambda d: d.update(passes=[]), r"passes: \[\] should be non-empty"),
     (lambda d: d.pop("dpi"), r"'dpi' is a required property"),
@@ -495,13 +499,13 @@ def test_check_session_lists_schema_errors_separately(good):
     edit(good, lambda d: (d.update(dpii=3, transfer="x"), d["passes"][1].pop("role")))
     problems = check_session(good)
     assert len(problems) == 3 and all("session.json: " in m for m in problems)
-    with pytest.raises(SessionError, match="(?s)does not match the session schema.*'dpii'.*'role'.*transfer"):
+    with pytest.raises(SessionError, match="does not match the session schema.*'dpii'.*'role'.*transfer"):
         load_session(good)
 
 
 def test_large_reads_are_banded_internally(tmp_path, monkeypatch):
     import glossscan_core.session as session_module
-    albedo, normals = sheet(h=23, w=7)
+    albedo, normals = sheet(h=23, w=9)
     v = shade(albedo, normals, LIGHTS[1])
     v[4, 4] = 1.0
     save(tmp_path / "p.png", v, "png16")
@@ -552,7 +556,7 @@ def test_write_session_is_atomic(good, monkeypatch):
 @pytest.mark.parametrize("change, message", [
     (lambda d: d["passes"][0].update(role="lamp"), r"passes\[0\]\.role: 'lamp' is not one of"),
     (lambda d: d["passes"][1].pop("light"), r"passes\[1\]: 'light' is a required property"),
-    (lambda d: d.update(dpi=0), r"dpi: 0 is less than or equal to the minimum of 0"),
+    (lambda d: d.update(dpi=0), r"dpi: 0 is less than the minimum of 10"),
     (lambda d: d.update(dpii=300), r"Additional properties are not allowed \('dpii'"),
     (lambda d: d.update(version=2), r"version: 1 was expected"),
     (lambda d: d.update(passes=[]), r"passes: \[\] should be non-empty"),

@@ -37,7 +37,7 @@ from .chart import (
 from .spaces import delta_e_2000, working_to_xyz, xyz_to_working
 from .spectra import quiet
 
-__all__ = ['ColourCorrection', 'fit_correction', 'Characterisation', 'characterise', 'write_correction', 'load_correction', 'session_correction', 'correction_for_maps', 'CORRECTION_FILE', 'CORRECTION_FORMAT', 'METHODS']
+__all__ = ['ColourCorrection', 'fit_correction', 'Characterisation', 'characterise', 'write_correction', 'load_correction', 'correction_problem', 'session_correction', 'correction_for_maps', 'CORRECTION_FILE', 'CORRECTION_FORMAT', 'METHODS']
 CORRECTION_FILE = "colour_correction.json"
 CORRECTION_FORMAT = "glossscan-colour-correction"
 #: Fitting methods: name → (colour-science method, polynomial degree).
@@ -214,32 +214,69 @@ def write_correction(path, correction: ColourCorrection, force=False) -> Path:
     return path
 
 
-def load_correction(path) -> ColourCorrection:
-    """Read a colour-correction JSON file; :class:`ColourCorrectionError` if it is not a valid one."""
-    path = Path(path)
-    if not path.is_file():
-        raise ColourCorrectionError(f"{path}: colour-correction file not found; run `glossscan characterise` "
-                                    "on a scan of a ColorChecker first")
+#: the largest colour-correction file read (one is about 5 kB)
+MAX_CORRECTION_BYTES = 1 << 20
+_MAKE_ONE = "make one with `glossscan characterise` on a scan of a ColorChecker"
+
+
+def _parse_correction(path: Path) -> ColourCorrection:
+    """The correction in the file ``path``; ColourCorrectionError saying what is wrong (without the path)."""
     try:
-        doc = json.loads(path.read_text("utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ColourCorrectionError(f"{path}: not a readable JSON file ({exc})") from exc
+        with open(path, "rb") as f:
+            data = f.read(MAX_CORRECTION_BYTES + 1)
+    except FileNotFoundError:
+        raise ColourCorrectionError("colour-correction file not found") from None
+    except IsADirectoryError:
+        raise ColourCorrectionError("a folder, not a colour-correction file") from None
+    except (OSError, ValueError) as exc:   # ValueError: a NUL byte in the path
+        raise ColourCorrectionError(f"cannot be read ({getattr(exc, 'strerror', None) or type(exc).__name__})") from None
+    if len(data) > MAX_CORRECTION_BYTES:
+        raise ColourCorrectionError(f"larger than {MAX_CORRECTION_BYTES >> 20} MiB, not a colour-correction file")
+    if data[:8] == b"\x89PNG\r\n\x1a\n" or data[:4] in (b"II*\x00", b"MM\x00*", b"v/1\x01"):
+        raise ColourCorrectionError("an image, not a colour-correction JSON file")
+    try:
+        doc = json.loads(data.decode("utf-8-sig"), parse_constant=lambda text: float("nan"))
+    except UnicodeDecodeError:
+        raise ColourCorrectionError("not UTF-8 text, so not a colour-correction JSON file") from None
+    except json.JSONDecodeError as exc:
+        raise ColourCorrectionError(f"not a readable JSON file ({exc.msg} at line {exc.lineno}, column {exc.colno})") from None
+    except (RecursionError, ValueError):   # nesting too deep; an integer too long for int()
+        raise ColourCorrectionError("not a colour-correction JSON file (nested too deep or numbers too long)") from None
     if not isinstance(doc, dict) or doc.get("format") != CORRECTION_FORMAT or doc.get("version") != 1:
-        raise ColourCorrectionError(f"{path}: not a GlossScan colour correction (format "
-                                    f"{CORRECTION_FORMAT!r}, version 1)")
+        raise ColourCorrectionError(f"not a GlossScan colour correction (no \"format\": {CORRECTION_FORMAT!r}, "
+                                    "\"version\": 1)")
     method = doc.get("method")
-    if method not in METHODS:
-        raise ColourCorrectionError(f"{path}: unknown method {method!r}; expected one of {', '.join(METHODS)}")
+    if not isinstance(method, str) or method not in METHODS:
+        raise ColourCorrectionError(f"unknown method {ascii(method)[:40]}; expected one of {', '.join(METHODS)}")
     try:
         M = np.array(doc["matrix"], dtype=np.float64)
-    except (KeyError, TypeError, ValueError) as exc:
-        raise ColourCorrectionError(f"{path}: 'matrix' is missing or not numbers") from exc
+    except (KeyError, TypeError, ValueError, OverflowError):
+        raise ColourCorrectionError("'matrix' is missing or not numbers") from None
     terms = _TERMS[METHODS[method][1]]
     if M.shape != (3, terms) or not np.isfinite(M).all():
-        raise ColourCorrectionError(f"{path}: 'matrix' has shape {M.shape}, method {method} needs (3, {terms}) "
-                                    "finite numbers")
+        raise ColourCorrectionError(f"'matrix' has shape {M.shape}, method {method} needs (3, {terms}) finite numbers")
     info = {k: v for k, v in doc.items() if k not in ("format", "version", "method", "matrix", "input", "output")}
     return ColourCorrection(method, M, info)
+
+
+def correction_problem(path) -> str | None:
+    """What makes ``path`` not a GlossScan colour-correction file (e.g. "an image, not a colour-correction
+    JSON file"), or None when :func:`load_correction` reads it."""
+    try:
+        _parse_correction(Path(path))
+    except ColourCorrectionError as exc:
+        return str(exc)
+    return None
+
+
+def load_correction(path) -> ColourCorrection:
+    """Read a colour-correction JSON file (written by :func:`write_correction`); ColourCorrectionError,
+    naming the file and what is wrong, if it is not a valid one."""
+    path = Path(path)
+    try:
+        return _parse_correction(path)
+    except ColourCorrectionError as exc:
+        raise ColourCorrectionError(f"{ascii(str(path))[1:-1]}: {exc}; {_MAKE_ONE}") from None
 
 
 def session_correction(session) -> ColourCorrection | None:
