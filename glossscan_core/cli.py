@@ -39,19 +39,23 @@ def cmd_simulate(args):
 
 
 def cmd_info(args):
-    from .session import check_session, describe_session, load_session
+    """What a session holds, the method and registration ``reconstruct`` would use, and every problem
+    (one line each); exit status 2 when there is any."""
+    from .normals import plan_reconstruction
+    from .session import check_session, describe_session, load_session, one_line_each
     problems = check_session(args.session)
     if not problems:
-        print(describe_session(load_session(args.session)))
-        from .normals import choose_method
         try:
-            method, reason = choose_method(load_session(args.session))
-            print(f"method auto: {method} ({reason})")
+            plan = plan_reconstruction(load_session(args.session))
         except GlossScanError as exc:
             problems.append(str(exc))
-    for p in problems:
-        print(f"problem: {p}")
-    return 1 if problems else 0
+        else:
+            print(describe_session(plan.scan))
+            print(one_line_each([f"method auto: {plan.method} ({plan.reason})",
+                                 *plan.registration.describe(plan.scan)]))
+    if problems:
+        print(one_line_each([f"problem: {p}" for p in problems]))
+    return 2 if problems else 0
 
 
 def cmd_synth(args):

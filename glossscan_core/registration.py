@@ -420,6 +420,53 @@ def reference_pass(session):
     return next((p for p in session.passes if not p.rotation), session.passes[0])
 
 
+@dataclass(frozen=True)
+class RegistrationPlan:
+    """What :func:`register_passes` will do with a session's passes, decided from session.json alone.
+
+    reference: the pass every other one is put onto (:func:`reference_pass`); stored: passes warped by
+    the map acquisition stored in session.json; computed: turned passes without one, registered on
+    reading; turned: every turned pass (turned back exactly first)."""
+
+    reference: object
+    stored: tuple = ()
+    computed: tuple = ()
+    turned: tuple = ()
+
+    def describe(self, session):
+        """One line per turned or registered pass, for ``glossscan info`` (none when there is none)."""
+        lines = []
+        for p in session.passes:
+            steps = [f"turned back by {p.rotation}°"] if p in self.turned else []
+            steps += ["warped by the registration stored in session.json"] if p in self.stored else []
+            steps += ["registered on reading (none stored)"] if p in self.computed else []
+            if steps:
+                lines.append(f"  {_relative(session, p.file)}: {', then '.join(steps)}")
+        head = f"registration: onto {_relative(session, self.reference.file)} (the reference pass)"
+        return [head, *lines] if lines else []
+
+
+def plan_registration(session):
+    """The :class:`RegistrationPlan` of ``session`` (as loaded, scanner frame), without reading pixels.
+
+    Raises RegistrationError when a stored registration is to another pass than the reference: the
+    stored maps then no longer fit (a pass was added, removed or reordered since acquisition).
+    """
+    reference = reference_pass(session)
+    ref_name = _relative(session, reference.file)
+    for p in session.passes:
+        if p is not reference and p.registration and p.registration["reference"] != ref_name:
+            raise RegistrationError(
+                f"passes[{p.index}] ({_relative(session, p.file)}): its registration in session.json is to "
+                f"{p.registration['reference']}, but the reference pass is {ref_name} (the first unturned pass); "
+                "remove the stale registration entries (they are recomputed for turned passes) or restore "
+                "session.json")
+    others = [p for p in session.passes if p is not reference]
+    return RegistrationPlan(reference, tuple(p for p in others if p.registration),
+                            tuple(p for p in others if p.rotation and not p.registration),
+                            tuple(p for p in session.passes if p.rotation))
+
+
 def _sheet_view(reader, p):
     """(values, clipped) of pass ``p`` in the sheet's orientation (turned back)."""
     values, clipped = reader.read(slice(None))
@@ -467,8 +514,9 @@ def register_passes(session, readers):
     Returns (readers with RegisteredPass objects where a pass was turned or warped, report dict
     per pass file).
     """
-    reference = reference_pass(session)
-    todo = [p for p in session.passes if p is not reference and (p.rotation or p.registration)]
+    plan = plan_registration(session)
+    reference = plan.reference
+    todo = [p for p in session.passes if p in plan.stored or p in plan.computed]
     if not todo and not reference.rotation:
         return readers, {}
     shape = (session.width, session.height) if reference.rotation in (90, 270) else (session.height, session.width)
@@ -480,12 +528,7 @@ def register_passes(session, readers):
     report = {}
     for p in todo:
         name = _relative(session, p.file)
-        if p.registration:
-            if p.registration["reference"] != _relative(session, reference.file):
-                raise RegistrationError(
-                    f"{name}: its registration in session.json is to {p.registration['reference']}, but the "
-                    f"reference pass is {_relative(session, reference.file)}; remove the stale registration "
-                    "entries (they are recomputed for rotated passes) or restore session.json")
+        if p in plan.stored:
             affine = Affine.from_dict(p.registration)
             entry = {"source": "session.json", "rotation_deg": p.rotation, **p.registration}
             if not p.rotation and affine.max_displacement_px(shape) < MIN_WARP_PX:

@@ -4,8 +4,12 @@ One estimator per scanner geometry (paper §2, Figure 1): ``psn`` photometric st
 more non-coplanar lights (§4.2, :mod:`.photometric_stereo`), ``ps2`` two-lamp photometric stereo
 (§4.1, symmetric lamps or not, :mod:`.two_lamp`, signs in :mod:`.signs`, lamp lobes in
 :mod:`.lamp_lobes`) and ``sfs`` shape from shading (§3.2, :mod:`.sfs`). :func:`choose_method` says
-which one a session's passes allow, and why; :mod:`.height` integrates the normals to a height map.
+which one a session's passes allow, and why; :func:`plan_reconstruction` decides everything
+``reconstruct`` and ``glossscan info`` must agree on; :mod:`.height` integrates the normals to a
+height map.
 """
+from dataclasses import dataclass
+
 import numpy as np
 
 from ..errors import GlossScanError, TooFewPassesError
@@ -60,3 +64,35 @@ def choose_method(session, method="auto"):
                        f"albedo per region{reflector}" + (" pinning the half vector" if reflector else ""))
     raise TooFewPassesError("the session has no diffuse (lamp) pass: every method needs at least one; add a "
                             "pass under the scanner lamp")
+
+
+@dataclass(frozen=True)
+class Plan:
+    """What a session gives before any pixel is read (:func:`plan_reconstruction`).
+
+    scan: the session as loaded (lights in the scanner frame, turned passes as scanned);
+    session: what the estimators see (every light in the sheet frame, rotations 0);
+    method, reason: :func:`choose_method` on ``session``; registration: the
+    :class:`~glossscan_core.registration.RegistrationPlan` of ``scan``.
+    """
+
+    scan: object
+    session: object
+    method: str
+    reason: str
+    registration: object
+
+
+def plan_reconstruction(scan, method="auto"):
+    """The :class:`Plan` of a loaded session ``scan`` (a :class:`~glossscan_core.session.Session`):
+    the normal estimator (on the lights in the sheet frame, so that a rotate-and-rescan session's
+    turns count) and what registration does with each pass. ``reconstruct`` runs it and
+    ``glossscan info`` prints it, so the two agree.
+
+    Raises TooFewPassesError (the passes allow no method, or not the one asked for) or
+    RegistrationError (a stored registration to another pass than the reference).
+    """
+    from ..registration import plan_registration, sheet_frame_session   # registration imports this package
+    session = sheet_frame_session(scan)
+    chosen, reason = choose_method(session, method)
+    return Plan(scan, session, chosen, reason, plan_registration(scan))

@@ -10,9 +10,9 @@ import time
 from pathlib import Path
 
 
-from ..normals import choose_method
+from ..normals import plan_reconstruction
 from ..normals.height import height_from_normals
-from ..registration import register_passes, sheet_frame_session
+from ..registration import register_passes
 from ..session import load_session, open_pass
 from ..regions import segment_albedo
 from .gloss import GlossMaps, estimate_gloss, refine_and_segment, refinement_blocker
@@ -34,12 +34,14 @@ def reconstruct(session_dir, out_dir, method="auto", force=False, window=31, max
     progress = progress or (lambda message: None)
     t_start = time.perf_counter()
     timings = {}
-    scan = load_session(session_dir)  # lights in the scanner frame, rotated passes as scanned
-    session = sheet_frame_session(scan)  # what the estimators see: lights in the sheet frame
+    # method and registration as `glossscan info` reports them; scan: lights in the scanner frame, rotated
+    # passes as scanned; session: what the estimators see, lights in the sheet frame
+    plan = plan_reconstruction(load_session(session_dir), method)
+    scan, session = plan.scan, plan.session
     out_dir = Path(out_dir).resolve()
     check_output(session.root, out_dir, force)
     requested = method
-    method, reason = choose_method(session, method)
+    method, reason = plan.method, plan.reason
     progress(f"method {method}: {reason}")
 
     clock = time.perf_counter()
