@@ -239,6 +239,8 @@ def _schema_message(error) -> str:
     if error.validator in ("minimum", "maximum", "exclusiveMinimum", "exclusiveMaximum") and None not in (low, high):
         text += f" (give a value in {'(' if 'exclusiveMinimum' in sub else '['}{low:g}, {high:g}" \
                 f"{')' if 'exclusiveMaximum' in sub else ']'})"
+    elif error.validator == "maxLength":
+        text += f" (at most {error.validator_value} characters)"
     return f"{_json_path(error.absolute_path)}: {text}"
 
 
@@ -287,7 +289,8 @@ def _bad_value(doc) -> str | None:
         elif isinstance(value, str) and not _is_unicode(value):
             return f"{where}: {show(value, 40)} {surrogate}"
         elif isinstance(value, _BadNumber):
-            return (f"{where}: the number {show(value.text, 40)[1:-1]} is not finite or has more than {MAX_INT_DIGITS} "
+            number = value.text if len(value.text) <= 40 else f"{value.text[:30]}… ({len(value.text)} characters)"
+            return (f"{where}: the number {number} is not finite or has more than {MAX_INT_DIGITS} "
                     "digits; give a finite number in the field's range (docs/session-format.md)")
     return None
 
