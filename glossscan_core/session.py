@@ -23,6 +23,7 @@ from __future__ import annotations
 import json
 import math
 import re
+import stat
 from dataclasses import dataclass, field
 from datetime import datetime
 from functools import lru_cache
@@ -196,9 +197,12 @@ def show(value, limit: int = 60) -> str:
 
 
 def one_line(message: str) -> str:
-    """``message`` on one printable line: line breaks and lone surrogates escaped."""
+    """``message`` on one printable line: line breaks, other control characters and lone surrogates escaped."""
     text = message.encode("utf-8", "backslashreplace").decode("utf-8")
-    return text.replace("\r", "\\r").replace("\n", "\\n")
+    return _CONTROL.sub(lambda m: ascii(m.group())[1:-1], text)
+
+
+_CONTROL = re.compile("[\x00-\x1f\x7f-\x9f\u2028\u2029]")   # C0, DEL, C1, line and paragraph separators
 
 
 def _listed(lines: list[str]) -> str:
@@ -362,25 +366,29 @@ def _read_document(root: Path, problems: _Problems) -> tuple[Path, dict | None]:
     return root, doc
 
 
-def _is_file(path: Path) -> bool:
+def _kind(path: Path) -> str:
+    """"file" (regular), "folder", "other" (pipe, socket, device), or "missing" (also when it cannot
+    be looked at: a link loop, a folder that cannot be searched)."""
     try:
-        return path.is_file()
-    except OSError:   # e.g. a folder that cannot be searched
-        return False
+        mode = path.stat().st_mode
+    except (OSError, ValueError):
+        return "missing"
+    return "file" if stat.S_ISREG(mode) else "folder" if stat.S_ISDIR(mode) else "other"
+
+
+def _is_file(path: Path) -> bool:
+    return _kind(path) == "file"
 
 
 def _is_dir(path: Path) -> bool:
-    try:
-        return path.is_dir()
-    except OSError:
-        return False
+    return _kind(path) == "folder"
 
 
 def _name_problem(rel: str) -> str | None:
     """Why ``rel`` cannot be a file name of a session (NUL or control characters, too long), or None."""
     if "\x00" in rel:
         return "holds a NUL byte"
-    if any(ord(c) < 32 or ord(c) == 127 for c in rel):
+    if _CONTROL.search(rel):
         return "holds a control character (a line break, tab, ...)"
     try:
         size = len(rel.encode("utf-8"))
@@ -457,9 +465,11 @@ def _load(root, problems: _Problems) -> Session | None:
         except SessionError as exc:
             problems.add(exc)
             return None
-        if image and full is not None and _is_dir(full):
-            problems.add(SessionError(f"{where}: {show(rel)} is a folder, not an image file; give the "
-                                      "image file's path"))
+        kind = "missing" if full is None or not image else _kind(full)
+        if kind in ("folder", "other"):   # (reading a pipe would wait forever)
+            what = "a folder" if kind == "folder" else "not a regular file (a pipe, socket or device)"
+            problems.add(SessionError(f"{where}: {show(rel)} is {what}, not an image file; give the image "
+                                      "file's path"))
             return None
         return full
 
@@ -546,8 +556,10 @@ def _load(root, problems: _Problems) -> Session | None:
 
 def _correction_problem(path: Path) -> str | None:
     """Why ``path`` is not a GlossScan colour-correction file, or None."""
-    if not _is_file(path):
-        return "is a folder, not a file" if _is_dir(path) else "is not found in the session folder"
+    kind = _kind(path)
+    if kind != "file":
+        return {"folder": "is a folder, not a file", "other": "is not a regular file"}.get(
+            kind, "is not found in the session folder")
     from .colorimetry.correction import correction_problem   # colour-science: imported only here
     why = correction_problem(path)
     return None if why is None else f"is {why}" if why.startswith(("a ", "an ")) else f"is not usable: {why}"

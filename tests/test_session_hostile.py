@@ -4,6 +4,7 @@ reconstruct decide the method and registration with one function."""
 
 import json
 import os
+import re
 import shutil
 
 import imagecodecs
@@ -14,10 +15,10 @@ from hypothesis import strategies as st
 
 from glossscan_core.cli import main
 from glossscan_core.colorimetry.correction import load_correction
-from glossscan_core.errors import (ColourCorrectionError, GlossScanError, ImageMismatchError,
-                                   RegistrationError, SessionError)
+from glossscan_core.errors import (ColourCorrectionError, GlossScanError, RegistrationError, SessionError,
+                                   TooFewPassesError)
 from glossscan_core.normals import plan_reconstruction
-from glossscan_core.session import load_session, write_session
+from glossscan_core.session import check_session, load_session, write_session
 
 
 @pytest.fixture(scope="module")
@@ -102,6 +103,8 @@ CASES = [
      r"passes\[0\]\.file", "is a folder, not an image file"),
     ("white that is the session folder", lambda f: edit(f, first(lambda p: p.update(white="."))),
      r"passes\[0\]\.white", "is a folder"),
+    ("file that is a pipe", lambda f: (os.mkfifo(f / "fifo.png"), edit(f, first(lambda p: p.update(file="fifo.png")))),
+     r"passes\[0\]\.file", "not a regular file"),
     ("dark with a NUL byte", lambda f: edit(f, lambda d: d.update(dark="d\0.png")), "dark", "NUL byte"),
     ("dpi 1e-300", lambda f: edit(f, lambda d: d.update(dpi=1e-300)), "dpi", r"\[10, 100000\]"),
     ("dpi 1e300", lambda f: edit(f, lambda d: d.update(dpi=1e300)), "dpi", r"\[10, 100000\]"),
@@ -140,7 +143,8 @@ CASES = [
 
 
 def one_line(text):
-    return text.count("\n") == 0 and text.isprintable()
+    """No line break or other control character (a terminal shows it as one line)."""
+    return not re.search("[\x00-\x1f\x7f-\x9f\u2028\u2029]", text)
 
 
 @pytest.mark.parametrize("damage, field, phrase", [c[1:] for c in CASES], ids=[c[0] for c in CASES])
@@ -151,7 +155,7 @@ def test_hostile_session_is_refused_on_one_line(session, tmp_path, capsys, damag
     assert type(info.value) is SessionError
     message = str(info.value)
     assert one_line(message) and len(message) < 800, message
-    assert __import__("re").search(f"{field}.*{phrase}", message), message
+    assert re.search(f"{field}.*{phrase}", message), message
 
     assert main(["info", str(session)]) == 2
     out, err = capsys.readouterr()
@@ -306,8 +310,9 @@ def _render(value):
           suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
 @given(data=st.data())
 def test_mutated_documents_load_or_fail_on_one_line(base, data):
-    """Random values put at random places of a valid session.json (also new keys): load_session either
-    loads it or raises a GlossScanError with one line; never another exception."""
+    """Random values put at random places of a valid session.json (also new keys): load_session and
+    plan_reconstruction either succeed or raise a GlossScanError with one line, never another exception;
+    check_session's problems are one line each."""
     doc = json.loads((base / "session.json").read_text("utf-8"))
     places = list(_places(doc))
     marks = {}
@@ -338,7 +343,8 @@ def test_mutated_documents_load_or_fail_on_one_line(base, data):
     (folder / "truth").mkdir(exist_ok=True)
     (folder / "session.json").write_text(text, "utf-8", errors="surrogatepass")
     try:
-        load_session(folder)
+        plan_reconstruction(load_session(folder))
     except GlossScanError as exc:
         assert one_line(str(exc)) and len(str(exc)) < 1200, str(exc)
-        assert isinstance(exc, (SessionError, ImageMismatchError)) or type(exc).__name__ == "ImageError"
+        assert isinstance(exc, (SessionError, TooFewPassesError, RegistrationError)) or type(exc).__name__ == "ImageError"
+    assert all(one_line(m) for m in check_session(folder, decode=False))

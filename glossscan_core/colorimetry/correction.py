@@ -222,6 +222,8 @@ _MAKE_ONE = "make one with `glossscan characterise` on a scan of a ColorChecker"
 def _parse_correction(path: Path) -> ColourCorrection:
     """The correction in the file ``path``; ColourCorrectionError saying what is wrong (without the path)."""
     try:
+        if path.exists() and not path.is_file() and not path.is_dir():   # a pipe or device would block reading
+            raise ColourCorrectionError("not a regular file (a pipe, socket or device)")
         with open(path, "rb") as f:
             data = f.read(MAX_CORRECTION_BYTES + 1)
     except FileNotFoundError:
