@@ -263,12 +263,21 @@ def _iso_time(text: str) -> bool:
     return True
 
 
-def _nesting(text: str) -> int:
-    """Deepest nesting of arrays and objects in JSON ``text`` (brackets inside strings not counted)."""
-    code = np.frombuffer(_JSON_STRING.sub('""', text).encode("utf-8", "surrogatepass"), np.uint8)
-    step = np.zeros(256, np.int8)
-    step[[ord("["), ord("{")]], step[[ord("]"), ord("}")]] = 1, -1
-    return int(np.cumsum(step[code], dtype=np.int64).max(initial=0))
+def _nesting(text: str) -> tuple[int, str]:
+    """Deepest nesting of arrays and objects in JSON ``text`` (brackets inside strings not counted),
+    and, when it is over :data:`MAX_DEPTH`, the top-level field where it is ("" otherwise)."""
+    blank = _JSON_STRING.sub(lambda m: '"' + " " * (len(m.group()) - 2) + '"', text)   # same offsets
+    code = np.frombuffer(blank.encode("utf-32-le", "surrogatepass"), np.uint32)
+    step = np.zeros(code.size, np.int8)
+    step[(code == ord("[")) | (code == ord("{"))] = 1
+    step[(code == ord("]")) | (code == ord("}"))] = -1
+    depth = np.cumsum(step, dtype=np.int32)
+    deepest = int(np.argmax(depth)) if depth.size else 0
+    if not depth.size or depth[deepest] <= MAX_DEPTH:
+        return (int(depth[deepest]) if depth.size else 0), ""
+    colons = np.flatnonzero((code[:deepest] == ord(":")) & (depth[:deepest] == 1))   # after top-level keys
+    keys = [m for m in _JSON_STRING.finditer(text, 0, int(colons[-1]))] if colons.size else []
+    return int(depth[deepest]), keys[-1].group()[1:-1] if keys else ""
 
 
 _JSON_STRING = re.compile(r'"(?:[^"\\]|\\.)*"', re.S)
@@ -327,10 +336,11 @@ def _read_document(root: Path, problems: _Problems) -> tuple[Path, dict | None]:
             raise SessionError(f"{path} is larger than {MAX_DOCUMENT_BYTES >> 20} MiB; a session.json is a "
                                "few kilobytes: move bulky data out of \"metadata\" into files")
         text = data.decode("utf-8-sig")
-        depth = _nesting(text)
+        depth, key = _nesting(text)
         if depth > MAX_DEPTH:
-            raise SessionError(f"{path}: arrays and objects nested {depth} deep (at most {MAX_DEPTH}); "
-                               "flatten \"metadata\" or keep such data in a file of its own")
+            where = f"{show(key, 40)[1:-1]}: " if key else ""
+            raise SessionError(f"{path}: {where}arrays and objects nested {depth} deep (at most {MAX_DEPTH}); "
+                               "flatten the data or keep it in a file of its own")
         doc = json.loads(text, parse_float=_finite_float, parse_int=_short_int, parse_constant=_BadNumber)
     except json.JSONDecodeError as exc:
         raise SessionError(f"{path} is not valid JSON: {exc.msg} at line {exc.lineno}, "
