@@ -1,13 +1,12 @@
 """The ``glossscan`` command line: one subcommand per task (``glossscan --help`` lists them)."""
 import argparse
-import shutil
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-from .errors import GlossScanError, OutputExistsError
+from .errors import GlossScanError
 
 DEMO_MARKER = ".glossscan-demo"
 
@@ -55,22 +54,23 @@ def cmd_info(args):
 
 
 def cmd_synth(args):
+    from .outputs import write_folder
     from .synthetic import synthetic_sheet, write_synthetic_session
-    out = Path(args.out)
-    if out.exists() and any(out.iterdir()):
-        raise OutputExistsError(f"{out} exists and is not empty; choose another --out")
-    maps = synthetic_sheet(args.kind, (args.size, args.size), args.dpi, seed=args.seed)
-    write_synthetic_session(maps, out, args.geometry, args.bit_depth, seed=args.seed, file_format=args.format)
+
+    def fill(folder):
+        maps = synthetic_sheet(args.kind, (args.size, args.size), args.dpi, seed=args.seed)
+        write_synthetic_session(maps, folder, args.geometry, args.bit_depth, seed=args.seed, file_format=args.format)
+    out = write_folder(args.out, fill)
     print(f"wrote a simulated {args.geometry} scan of a {args.kind!r} sheet to {out}")
     return 0
 
 
 def cmd_relight(args):
     from .imageio import write_png16
+    from .outputs import check_output, writing
     from .relight import load_maps, relight, to_display
-    out = Path(args.out)
-    if out.exists() and not args.force:
-        raise OutputExistsError(f"{out} exists; choose another --out or pass --force")
+    check = dict(kind="file", force=args.force, inputs=[("the map set", args.maps)])
+    out = check_output(args.out, **check)
     albedo, normal, sigma, k = load_maps(args.maps)
     light = None
     if args.illuminant:  # albedo texture and light colour for the chosen illuminant
@@ -79,7 +79,8 @@ def cmd_relight(args):
     image = relight(albedo, normal, sigma, k, args.elevation, args.azimuth)
     if light is not None:
         image = image * light.astype(np.float32)
-    write_png16(out, to_display(image))
+    with writing(check_output(out, **check)):   # checked again: a file may have appeared meanwhile
+        write_png16(out, to_display(image))
     print(f"wrote {out}" + (f" (illuminant {args.illuminant}, light RGB {np.round(light, 4).tolist()})"
                             if light is not None else ""))
     return 0
@@ -121,12 +122,11 @@ def cmd_spectral(args):
 
 
 def cmd_synth_chart(args):
+    from .outputs import write_folder
     from .synthetic import CHART_LAMPS, write_chart_session
-    out = Path(args.out)
-    if out.exists() and any(out.iterdir()):
-        raise OutputExistsError(f"{out} exists and is not empty; choose another --out")
     lamps = CHART_LAMPS if args.multiband else CHART_LAMPS[:1]
-    write_chart_session(out, dpi=args.dpi, lamps=lamps, seed=args.seed, angle_deg=args.angle)
+    out = write_folder(args.out, lambda folder: write_chart_session(folder, dpi=args.dpi, lamps=lamps, seed=args.seed,
+                                                                    angle_deg=args.angle))
     print(f"wrote a simulated scan of a ColorChecker ({len(lamps)} lamp pass(es): {', '.join(lamps)}) to {out}")
     return 0
 
@@ -139,31 +139,36 @@ def cmd_illuminants(args):
 
 def cmd_demo(args):
     """The main job on the built-in default: simulate a scan, reconstruct, relight, compare."""
+    from .outputs import claim_output, writing
+    with claim_output(args.out, force=args.force, replaceable=lambda folder: (folder / DEMO_MARKER).exists(),
+                      what="the demo folder", progress=_progress(args.quiet)) as output:
+        staged = output.staging()   # an earlier demo replaced by an empty one, marked, in one step
+        with writing(output.path):
+            (staged / DEMO_MARKER).write_text("made by glossscan demo; --force may replace this folder\n")
+        output.publish(staged)
+        return _demo(args, output.path)
+
+
+def _demo(args, out):
     from .geometry import angular_error_deg
     from .imageio import write_png16
+    from .outputs import write_folder, writing
     from .reconstruct import reconstruct
     from .relight import load_maps, relight, to_display
     from .synthetic import synthetic_sheet, write_synthetic_session
-    out = Path(args.out)
-    if out.exists() and any(out.iterdir()):
-        if not (args.force and (out / DEMO_MARKER).exists()):
-            raise OutputExistsError(f"{out} exists and is not empty; choose another --out"
-                                    + (" (--force replaces only an earlier demo folder)" if args.force else
-                                       " or pass --force to replace an earlier demo"))
-        shutil.rmtree(out)
-    out.mkdir(parents=True)
-    (out / DEMO_MARKER).write_text("made by glossscan demo; --force may replace this folder\n")
     t0 = time.perf_counter()
     truth = synthetic_sheet(args.kind, (args.size, args.size), args.dpi, seed=args.seed)
-    session = write_synthetic_session(truth, out / "session", "three-light", 16, seed=args.seed)
+    session = write_folder(out / "session", lambda folder: write_synthetic_session(truth, folder, "three-light", 16,
+                                                                                   seed=args.seed))
     print(f"1. simulated a three-light scan of a {args.size}×{args.size} px {args.kind!r} sheet: {session}")
     report = reconstruct(session, out / "maps", progress=_progress(args.quiet))
     print(f"2. reconstructed the maps: {out / 'maps'}")
     albedo, normal, sigma, k = load_maps(out / "maps")
     lit = relight(albedo, normal, sigma, k, args.elevation, args.azimuth)
-    write_png16(out / "relit.png", to_display(lit))
     reference = relight(truth.albedo, truth.normal, truth.sigma, truth.k, args.elevation, args.azimuth)
-    write_png16(out / "relit_truth.png", to_display(reference))
+    with writing(out):
+        write_png16(out / "relit.png", to_display(lit))
+        write_png16(out / "relit_truth.png", to_display(reference))
     psnr = 10 * np.log10(1.0 / np.mean((np.clip(lit, 0, 1) - np.clip(reference, 0, 1)) ** 2))
     print(f"3. relit under a light at elevation {args.elevation}°, azimuth {args.azimuth}°: {out / 'relit.png'}")
     err = angular_error_deg(normal, truth.normal)

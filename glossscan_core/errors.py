@@ -34,7 +34,12 @@ class CoplanarLightsError(GlossScanError):
 
 
 class OutputExistsError(GlossScanError):
-    """The output folder exists and is not empty; pass --force to replace it."""
+    """The output exists (pass --force to replace it), or it is, holds or lies inside an input."""
+
+
+class OutputError(GlossScanError):
+    """An output cannot be written there: below a file, too long, a mount point, a read-only or
+    full file system, no permission, or a write that failed."""
 
 
 class BusyError(GlossScanError):

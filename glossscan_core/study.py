@@ -19,12 +19,13 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import GlossScanError, OutputExistsError
+from .errors import GlossScanError
 from .geometry import angular_error_deg
 from .gloss.fit import fit_gonio_series
 from .imageio import atomic_write_bytes, atomic_write_text
 from .maps import MapSet
 from .normals import METHODS
+from .outputs import claim_output, writing
 from .reconstruct import reconstruct
 from .synthetic import (
     gaussian_sheet,
@@ -365,19 +366,18 @@ def render_figures(results):
 
 
 def simulate(out_dir, seed=0, quick=False, force=False, progress=print, config=None):
-    """Run the study and write report.md, results.json, figure6.png and figure7.png into ``out_dir``."""
-    out_dir = Path(out_dir)
-    if out_dir.exists() and not out_dir.is_dir():
-        raise OutputExistsError(f"{out_dir} exists and is not a folder; choose another --out")
-    if out_dir.is_dir() and any(out_dir.iterdir()) and not force:
-        raise OutputExistsError(f"the output folder {out_dir} exists and is not empty; choose another --out "
-                                "or pass --force to replace its files")
+    """Run the study and write report.md, results.json, figure6.png and figure7.png into ``out_dir``
+    (locked for the run; a non-empty folder only with ``force``, which replaces those files)."""
     cfg = config or (StudyConfig.quick_config(seed) if quick else StudyConfig(seed=seed))
-    with tempfile.TemporaryDirectory(prefix="glossscan-simulate-") as work:
-        results = run_study(cfg, Path(work), progress)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    for name, data in render_figures(results).items():
-        atomic_write_bytes(out_dir / name, data)
-    atomic_write_text(out_dir / "results.json", json.dumps(results, indent=1, default=float) + "\n")
-    atomic_write_text(out_dir / "report.md", render_report(results))
+    with claim_output(out_dir, kind="files", force=force, what="the study folder", progress=progress) as output:
+        with tempfile.TemporaryDirectory(prefix="glossscan-simulate-") as work:
+            results = run_study(cfg, Path(work), progress)
+        output.check_again()
+        out_dir = output.path
+        with writing(out_dir):
+            out_dir.mkdir(exist_ok=True)
+            for name, data in render_figures(results).items():
+                atomic_write_bytes(out_dir / name, data)
+            atomic_write_text(out_dir / "results.json", json.dumps(results, indent=1, default=float) + "\n")
+            atomic_write_text(out_dir / "report.md", render_report(results))
     return results

@@ -205,12 +205,19 @@ def characterise(session_dir, corners=None, method="root-polynomial", reference=
 
 # --------------------------------------------------------------------------- files
 def write_correction(path, correction: ColourCorrection, force=False) -> Path:
-    """Write a correction as JSON atomically; an existing file is replaced only with ``force``."""
+    """Write a correction as JSON atomically; an existing file is replaced only with ``force``, and
+    only when it is a colour correction itself (never a scan or another file)."""
     from ..errors import OutputExistsError
-    path = Path(path)
-    if path.exists() and not force:
-        raise OutputExistsError(f"{path} exists; choose another --out or pass --force to replace it")
-    atomic_write_text(path, json.dumps(correction.to_dict(), indent=2) + "\n")
+    from ..outputs import check_output, writing
+    path = check_output(path, kind="file", force=force)
+    if path.exists():
+        try:
+            load_correction(path)
+        except ColourCorrectionError:
+            raise OutputExistsError(f"{path} exists and is not a colour correction; --force replaces only a "
+                                    "correction file: choose another --out") from None
+    with writing(path):
+        atomic_write_text(path, json.dumps(correction.to_dict(), indent=2) + "\n")
     return path
 
 

@@ -10,7 +10,6 @@ from __future__ import annotations
 import json
 import warnings
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
@@ -106,18 +105,17 @@ def spectral_maps(session_dir, out_dir, normal=None, noise=5e-4, space="rec709",
     shading ``max(n·s, 0.05)`` of the pass's light (``normal``: (H, W, 3) map or a normal.exr; default
     the flat sheet, n = +z). Writes ``out_dir/spectral.exr`` and ``out_dir/albedo_spectral.exr``
     (the reflectance's colour under D65 in the working space) and returns a small report.
-    Existing files are replaced only with ``force``.
+    Existing files are replaced only with ``force``; ``out_dir`` may not be, hold or lie inside the session.
     """
+    from ..outputs import check_output, claim_output, writing
     from ..session import load_session, open_pass
     from .spaces import xyz_to_working
     session = load_session(session_dir)
     responses, labels, used = session_band_responses(session)
-    out = Path(out_dir)
+    claim = dict(kind="files", names=[SPECTRAL_FILE, SPECTRAL_ALBEDO_FILE], force=force,
+                 inputs=[("the session", session.root)], need_bytes=4 * (len(WAVELENGTHS_NM) + 3) * session.width * session.height)
+    out = check_output(out_dir, **claim)
     targets = [out / SPECTRAL_FILE, out / SPECTRAL_ALBEDO_FILE]
-    if not force and any(t.exists() for t in targets):
-        from ..errors import OutputExistsError
-        raise OutputExistsError(f"{out} already holds {SPECTRAL_FILE} or {SPECTRAL_ALBEDO_FILE}; "
-                                "pass --force to replace them")
     if normal is not None and not isinstance(normal, np.ndarray):
         normal = read_exr(normal)[0][..., :3]
     bands, clipped = [], np.zeros((session.height, session.width), bool)
@@ -131,11 +129,12 @@ def spectral_maps(session_dir, out_dir, normal=None, noise=5e-4, space="rec709",
     estimator = wiener_estimator(responses, noise=noise)
     reflectance = estimator.estimate(v)
     rgb = xyz_to_working(reflectance_to_xyz(reflectance, "D65"), space).astype(np.float32)
-    out.mkdir(parents=True, exist_ok=True)
-    write_spectral_exr(targets[0], reflectance, attributes={"glossscan.bands": ";".join(labels)})
-    write_exr(targets[1], rgb, compression="none")
     report = {"bands": labels, "wavelengths_nm": WAVELENGTHS_NM.tolist(), "estimator": "wiener",
               "prior": list(TRAINING_SETS), "noise": noise, "space": space,
               "clipped_pixels": int(clipped.sum()), "files": [t.name for t in targets]}
-    atomic_write_text(out / "spectral_report.json", json.dumps(report, indent=2) + "\n")
+    with claim_output(out, **claim), writing(out):   # locked, checked again, each file atomic
+        out.mkdir(exist_ok=True)
+        write_spectral_exr(targets[0], reflectance, attributes={"glossscan.bands": ";".join(labels)})
+        write_exr(targets[1], rgb, compression="none")
+        atomic_write_text(out / "spectral_report.json", json.dumps(report, indent=2) + "\n")
     return report

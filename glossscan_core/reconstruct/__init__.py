@@ -7,7 +7,6 @@ albedo per region (§3.1) → height → files (:mod:`.publish`). Passes are rea
 (:mod:`.passes`) so that memory stays bounded on large scans.
 """
 import time
-from pathlib import Path
 
 
 from ..normals import choose_method
@@ -17,7 +16,7 @@ from ..session import load_session, open_pass
 from ..regions import segment_albedo
 from .gloss import GlossMaps, estimate_gloss, refine_and_segment, refinement_blocker
 from .normals import NormalMaps, estimate_normals
-from .publish import check_output, write_map_set
+from .publish import claim_map_set, write_map_set
 from .report import build_report, region_peak_albedo
 
 __all__ = ["reconstruct", "NormalMaps", "GlossMaps"]
@@ -27,17 +26,21 @@ def reconstruct(session_dir, out_dir, method="auto", force=False, window=31, max
                 progress=None, joint_refinement=True):
     """Reconstruct the map set of a session folder into ``out_dir``; returns the report (dict).
 
-    Everything is written into a temporary folder beside ``out_dir`` and moved into place at
-    the end, so a failed run leaves no partial output; an existing non-empty ``out_dir`` is
-    replaced only with ``force``, and never when it holds the session itself.
+    ``out_dir`` is locked for the run (BusyError for a second run); everything is written into a
+    staging folder beside it and moved into place at the end, crash-safely, so a failed run leaves
+    no partial output (:mod:`glossscan_core.outputs`); an existing non-empty ``out_dir`` is replaced
+    only with ``force``, and never when it is, holds or lies inside the session.
     """
     progress = progress or (lambda message: None)
     t_start = time.perf_counter()
-    timings = {}
     scan = load_session(session_dir)  # lights in the scanner frame, rotated passes as scanned
     session = sheet_frame_session(scan)  # what the estimators see: lights in the sheet frame
-    out_dir = Path(out_dir).resolve()
-    check_output(session.root, out_dir, force)
+    with claim_map_set(session, out_dir, force, progress) as output:
+        return _reconstruct(scan, session, output, method, window, max_regions, progress, joint_refinement, t_start)
+
+
+def _reconstruct(scan, session, output, method, window, max_regions, progress, joint_refinement, t_start):
+    timings = {}
     requested = method
     method, reason = choose_method(session, method)
     progress(f"method {method}: {reason}")
@@ -84,6 +87,6 @@ def reconstruct(session_dir, out_dir, method="auto", force=False, window=31, max
     clock = time.perf_counter()
     height = height_from_normals(maps.normal, session.pixel_pitch_mm)
     timings["height"] = time.perf_counter() - clock
-    files = write_map_set(out_dir, session, maps, height, gloss, labels, report, timings, t_start)
-    progress(f"wrote {len(files)} files to {out_dir}")
+    files = write_map_set(output, session, maps, height, gloss, labels, report, timings, t_start)
+    progress(f"wrote {len(files)} files to {output.path}")
     return report

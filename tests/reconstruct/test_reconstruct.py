@@ -53,7 +53,7 @@ def test_existing_output_needs_force(print_session, tmp_path, capsys):
     assert (out / "keep.txt").read_text() == "user data"
     assert main(["reconstruct", str(session), "--out", str(out), "--quiet", "--force"]) == 0
     assert (out / "albedo.exr").exists() and not (out / "keep.txt").exists()
-    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]     # no temporary folders left
+    assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == [".maps.lock"]  # only the lock file
 
 
 def test_output_may_not_hold_the_session(print_session, capsys):
