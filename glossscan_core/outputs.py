@@ -52,8 +52,8 @@ from .locks import exclusive_lock
 __all__ = ["check_output", "claim_output", "write_folder", "FolderOutput", "writing", "recover", "FAULT_ENV"]
 
 FAULT_ENV = "GLOSSSCAN_FAULT_AT"
-#: bytes GlossScan adds to an output's name for its own files beside it (".NAME.tmp-XXXXXXXX",
-#: ".NAME.publish.json") and inside it (".FILE.PID-XXXXXXXX.tmp.exr").
+#: bytes GlossScan adds to a folder output's name for its files beside it (".NAME.tmp-XXXXXXXX",
+#: ".NAME.publish.json", ".NAME.lock"), and to a file output's for its temporary ".FILE.PID-XXXXXXXX.tmp.exr".
 _FOLDER_EXTRA, _FILE_EXTRA = 14, 32
 #: room kept for the longest path of a file inside a published folder (preview/, temporary names).
 _INNER_PATH = 96
@@ -116,7 +116,7 @@ def _check_place(path: Path, kind: str, need_bytes: int) -> None:
     where = path if kind == "files" and base == path else _existing_ancestor(path.parent)
     name_max = _pathconf(where, "PC_NAME_MAX", 255)
     path_max = _pathconf(where, "PC_PATH_MAX", 4096)
-    extra = _FOLDER_EXTRA if kind == "folder" else _FILE_EXTRA
+    extra = _FILE_EXTRA if kind == "file" else _FOLDER_EXTRA
     new_parts = path.relative_to(base).parts if base != path else ()
     too_long = [p for p in new_parts if len(os.fsencode(p)) > name_max]
     if len(os.fsencode(path.name)) + extra > name_max or too_long \
@@ -124,7 +124,7 @@ def _check_place(path: Path, kind: str, need_bytes: int) -> None:
         raise OutputError(f"the output path {path} is too long for its file system (names of at most {name_max} "
                           f"bytes, paths of at most {path_max}; GlossScan adds up to {extra} bytes to the name and "
                           f"{_INNER_PATH} to the path for its own files); choose a shorter --out")
-    if hasattr(os, "statvfs"):
+    with contextlib.suppress(AttributeError, OSError):   # no statvfs (Windows): the writes will tell
         st = os.statvfs(where)
         if st.f_flag & os.ST_RDONLY:
             raise OutputError(f"the output {path} cannot be written: the file system of {where} is read-only; "
@@ -237,13 +237,15 @@ def _step(label: str) -> None:
         os.kill(os.getpid(), signal.SIGKILL)
 
 
-def _exchange(a: Path, b: Path) -> bool:
-    """Swap the entries ``a`` and ``b`` atomically; False where the system cannot (then nothing moved)."""
+def _renameat2():
+    """libc's renameat2 where publishing may exchange folders (Linux; not under publish-renames:N)."""
     if not sys.platform.startswith("linux") or os.environ.get(FAULT_ENV, "").startswith("publish-renames:"):
-        return False
-    renameat2 = getattr(ctypes.CDLL(None, use_errno=True), "renameat2", None)
-    if renameat2 is None:
-        return False
+        return None
+    return getattr(ctypes.CDLL(None, use_errno=True), "renameat2", None)
+
+
+def _exchange(renameat2, a: Path, b: Path) -> bool:
+    """Swap the entries ``a`` and ``b`` atomically; False where the file system cannot (nothing moved)."""
     at_fdcwd, rename_exchange = -100, 2
     if renameat2(at_fdcwd, os.fsencode(a), at_fdcwd, os.fsencode(b), rename_exchange) == 0:
         return True
@@ -288,9 +290,11 @@ def _write_journal(path: Path, entry: dict) -> None:
 def _move_in(new: Path, path: Path, old: Path | None) -> None:
     """Put the folder ``new`` at ``path``; a folder there goes to ``old`` (or is exchanged with ``new``)."""
     if os.path.lexists(path):
-        _step(f"exchange {new.name} and {path.name}")
-        if _exchange(new, path):
-            return
+        renameat2 = _renameat2()
+        if renameat2 is not None:
+            _step(f"exchange {new.name} and {path.name}")
+            if _exchange(renameat2, new, path):
+                return
         _step(f"rename {path.name} to {old.name}")
         path.rename(old)
     _step(f"rename {new.name} to {path.name}")
@@ -324,11 +328,11 @@ def recover(path: Path, progress: Callable[[str], None]) -> None:
                               f".{path.name}.* folders beside it, keep what you need and remove the journal") from None
         new = parent / entry["new"]
         if _inode(path) == entry["inode"]:
-            progress(f"finished publishing into {path}: an earlier run was stopped after moving its files in")
+            progress(f"finished publishing into {path} for an earlier run that was stopped after moving its files in")
             _finish(path, entry)
         elif _inode(new) == entry["inode"] and not (entry.get("old") is None and os.path.lexists(path)):
             _move_in(new, path, parent / (entry.get("old") or new.name))
-            progress(f"finished publishing into {path}: an earlier run was stopped while moving its files in")
+            progress(f"finished publishing into {path} the files of an earlier run that was stopped while publishing")
             _finish(path, entry)
         else:   # the set it names is gone, or a folder was made at the path since: the files below decide
             journal.unlink()

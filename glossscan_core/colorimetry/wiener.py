@@ -111,10 +111,11 @@ def spectral_maps(session_dir, out_dir, normal=None, noise=5e-4, space="rec709",
     from ..session import load_session, open_pass
     from .spaces import xyz_to_working
     session = load_session(session_dir)
-    responses, labels, used = session_band_responses(session)
     claim = dict(kind="files", names=[SPECTRAL_FILE, SPECTRAL_ALBEDO_FILE], force=force,
-                 inputs=[("the session", session.root)], need_bytes=4 * (len(WAVELENGTHS_NM) + 3) * session.width * session.height)
+                 inputs=[("the session", session.root)],
+                 need_bytes=4 * (len(WAVELENGTHS_NM) + 3) * session.width * session.height)
     out = check_output(out_dir, **claim)
+    responses, labels, used = session_band_responses(session)
     targets = [out / SPECTRAL_FILE, out / SPECTRAL_ALBEDO_FILE]
     if normal is not None and not isinstance(normal, np.ndarray):
         normal = read_exr(normal)[0][..., :3]
