@@ -41,6 +41,7 @@ import re
 import secrets
 import shutil
 import signal
+import stat
 import sys
 from pathlib import Path
 from typing import Callable, Iterable, Iterator
@@ -63,9 +64,9 @@ _INNER_PATH = 96
 def _resolved(out) -> Path:
     raw = str(out)
     try:
-        os.fsencode(raw)
+        raw.encode("utf-8")   # strictly: the image libraries take UTF-8 paths only
         return Path(raw).resolve()
-    except (RuntimeError, OSError, ValueError) as exc:   # symlink loop, NUL byte, unencodable name
+    except (RuntimeError, OSError, ValueError) as exc:   # symlink loop, NUL byte, not UTF-8
         raise OutputError(f"the output path {raw!r} cannot be used ({exc}); choose another --out") from None
 
 
@@ -86,14 +87,14 @@ def _pathconf(folder: Path, name: str, default: int) -> int:
 def _check_relations(path: Path, kind: str, inputs) -> None:
     for what, inp in inputs:
         inp = _resolved(inp)
-        if path == inp or path in inp.parents:
-            raise OutputExistsError(f"the output {path} holds {what} {inp}; choose an --out outside it")
-        if inp in path.parents:
-            if kind != "file":
-                raise OutputExistsError(f"the output {path} is inside {what} {inp} (writing there could replace "
-                                        "its files); choose an --out outside it")
-            if os.path.lexists(path):
+        if kind == "file":   # a new file inside an input folder is harmless; an existing one is the input's
+            if inp in path.parents and os.path.lexists(path) and not path.is_dir():
                 raise OutputExistsError(f"the output {path} is a file of {what} {inp}; choose another --out")
+        elif path == inp or path in inp.parents:
+            raise OutputExistsError(f"the output {path} holds {what} {inp}; choose an --out outside it")
+        elif inp in path.parents:
+            raise OutputExistsError(f"the output {path} is inside {what} {inp} (writing there could replace "
+                                    "its files); choose an --out outside it")
 
 
 def _check_place(path: Path, kind: str, need_bytes: int) -> None:
@@ -265,11 +266,12 @@ def _leftover(path: Path, kind: str) -> re.Pattern:
 
 
 def _inode(path: Path) -> int | None:
+    """The inode of the folder at ``path`` (not followed), or None."""
     try:
         st = os.lstat(path)
     except FileNotFoundError:
         return None
-    return st.st_ino if os.path.isdir(path) and not os.path.islink(path) else None
+    return st.st_ino if stat.S_ISDIR(st.st_mode) else None
 
 
 def _write_journal(path: Path, entry: dict) -> None:

@@ -238,7 +238,7 @@ def test_outputs_that_are_inside_or_around_the_session_are_refused(session, tmp_
     assert not (session / "sub").exists()
 
 
-@pytest.mark.parametrize("case", ["below a file", "too long", "a file", "symlink loop"])
+@pytest.mark.parametrize("case", ["below a file", "too long", "a file", "symlink loop", "not UTF-8"])
 def test_unusable_output_paths_are_refused_and_nothing_is_made(session, tmp_path, capsys, case):
     (tmp_path / "notes.txt").write_text("x")
     (tmp_path / "loop").symlink_to(tmp_path / "loop")
@@ -247,6 +247,7 @@ def test_unusable_output_paths_are_refused_and_nothing_is_made(session, tmp_path
         "too long": (tmp_path / ("m" * 245), "too long for its file system"),
         "a file": (tmp_path / "notes.txt", "exists and is not a folder"),
         "symlink loop": (tmp_path / "loop" / "maps", "cannot be used"),
+        "not UTF-8": (tmp_path / "maps\udcff", "cannot be used"),   # a legal Linux name OpenEXR cannot open
     }[case]
     before = _everything(tmp_path)
     assert main(["reconstruct", str(session), "--out", str(out), "--quiet"]) == 2
@@ -364,6 +365,7 @@ def test_an_empty_mount_point_is_refused(session, tmp_path):
 def test_relight_output_errors(old_set, tmp_path, capsys):
     (tmp_path / "lit.png").write_bytes(b"earlier")
     cases = [(tmp_path, [], "is a folder"),
+             (old_set, ["--force"], "is a folder"),
              (tmp_path / "missing" / "lit.png", [], "does not exist"),
              (tmp_path / "lit.png", [], "exists; choose another --out or pass --force"),
              (old_set / "albedo.exr", ["--force"], "is a file of the map set")]
