@@ -84,6 +84,20 @@ def _pathconf(folder: Path, name: str, default: int) -> int:
     return default
 
 
+def _is_mount_point(path: Path) -> bool:
+    """Whether a file system is mounted at ``path``: :func:`os.path.ismount`, and on Linux also a
+    bind mount from the same file system (listed in /proc/self/mountinfo, which ismount misses)."""
+    if os.path.ismount(path):
+        return True
+    with contextlib.suppress(OSError), open("/proc/self/mountinfo", "rb") as f:
+        target = os.fsencode(path)
+        for line in f:
+            point = re.sub(rb"\\([0-7]{3})", lambda m: bytes([int(m.group(1), 8)]), line.split()[4])
+            if point == target:
+                return True
+    return False
+
+
 def _check_relations(path: Path, kind: str, inputs) -> None:
     for what, inp in inputs:
         inp = _resolved(inp)
@@ -110,7 +124,7 @@ def _check_place(path: Path, kind: str, need_bytes: int) -> None:
     if kind == "file" and not path.parent.is_dir():
         raise OutputError(f"the folder {path.parent} of the output {path} does not exist; create it or "
                           "choose another --out")
-    if kind == "folder" and path.is_dir() and os.path.ismount(path):
+    if kind == "folder" and path.is_dir() and _is_mount_point(path):
         raise OutputError(f"the output {path} is a mount point: a folder output is moved into place by "
                           f"renaming, which a mount point cannot be; choose a folder inside it, e.g. {path / 'maps'}")
     # where the new entries go: beside a folder or file output (staging, atomic temp), into a files output
@@ -394,8 +408,17 @@ class FolderOutput:
             entry = {"new": staged.name, "inode": _inode(staged),
                      "old": f".{self.path.name}.old-{secrets.token_hex(4)}" if replaced else None}
             _write_journal(self.path, entry)
+            old = self.path.with_name(entry["old"]) if replaced else None
+            try:
+                _move_in(staged, self.path, old)
+            except OSError:   # nothing moved in: the old set back, the journal gone, the staging discarded
+                with contextlib.suppress(OSError):
+                    if old is not None and old.is_dir() and not os.path.lexists(self.path):
+                        old.rename(self.path)
+                    _journal(self.path).unlink()
+                    fsync_dir(self.path.parent)
+                raise
             self._staged.remove(staged)
-            _move_in(staged, self.path, self.path.with_name(entry["old"]) if replaced else None)
             _step("fsync the output's parent folder")
             fsync_dir(self.path.parent)
             _finish(self.path, entry)
@@ -421,7 +444,7 @@ def claim_output(out, *, kind: str = "folder", inputs=(), force: bool = False, n
         with writing(path):
             path.parent.mkdir(parents=True, exist_ok=True)
             stack.enter_context(exclusive_lock(path, what))
-        recover(path, progress)
+            recover(path, progress)
         _check_existing(path, kind, force, names, replaceable)
         output = FolderOutput(path, kind, force, names, replaceable)
         stack.callback(output._discard)

@@ -348,17 +348,23 @@ def test_a_file_system_filling_up_during_the_writes_leaves_nothing(session, old_
 
 
 def test_an_empty_mount_point_is_refused(session, tmp_path):
-    mount_point = tmp_path / "usb"
-    mount_point.mkdir()
+    """A tmpfs, and a bind mount of a folder of the same file system (which os.path.ismount misses)."""
+    usb, bound, source = tmp_path / "usb", tmp_path / "bound", tmp_path / "source"
+    for folder in (usb, bound, source):
+        folder.mkdir()
     run = _in_namespace(f"""
-        mount -t tmpfs tmpfs {mount_point}
-        {_glossscan()} reconstruct {session} --out {mount_point} --quiet || echo "exit $?"
-        ls -A {mount_point} | wc -l
+        mount -t tmpfs tmpfs {usb}
+        mount --bind {source} {bound}
+        {_glossscan()} reconstruct {session} --out {usb} --quiet || echo "exit $?"
+        {_glossscan()} reconstruct {session} --out {bound} --force --quiet || echo "exit $?"
+        find {usb} {bound} -mindepth 1 | wc -l
     """)
-    assert "exit 2" in run.stdout, run.stdout + run.stderr
-    line = _one_line(run.stderr)
-    assert f"{mount_point} is a mount point" in line and f"{mount_point}/maps" in line
-    assert run.stdout.split()[-1] == "0"
+    assert run.stdout.split() == ["exit", "2", "exit", "2", "0"], run.stdout + run.stderr
+    lines = run.stderr.strip().splitlines()
+    assert len(lines) == 2
+    for line, folder in zip(lines, (usb, bound)):
+        assert f"glossscan: error: the output {folder} is a mount point" in line and f"{folder}/maps" in line
+    assert not any(source.iterdir())
 
 
 # --------------------------------------------------------------------------- the other writers
