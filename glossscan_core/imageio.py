@@ -13,9 +13,18 @@ reader (or a crash) never sees half a file.
 from __future__ import annotations
 
 import contextlib
+import errno
+import io
+import logging
+import math
 import os
+import re
 import secrets
+import stat
 import struct
+import sys
+import tempfile
+import threading
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator, Mapping, Sequence
@@ -72,17 +81,121 @@ class RawImage:
 
 
 # --------------------------------------------------------------------------- reading
+MAX_PIXELS = 400_000_000
+"""Default pixel budget of one image (width × height): A3 at 1200 dpi is ≈ 140 Mpx. A file whose
+header claims more is refused before any pixel is decoded; ``GLOSSSCAN_MAX_PIXELS`` overrides it."""
+MAX_PIXELS_ENV = "GLOSSSCAN_MAX_PIXELS"
+FLOAT_CEILING = 1e6
+"""Largest value accepted in a float pass: a scan holds reflectance-scale values (≈ 0–1) or raw
+levels (up to 65535); anything above is not a scan."""
+NEGATIVE_ALLOWANCE = 0.01
+"""Float passes may dip below 0 by this fraction of their full scale (the largest value, or 1 if
+that is smaller): noise around a subtracted dark level. Anything lower is refused."""
+_MAX_TIFF_PREVIEWS = 8      # reduced-resolution pages (thumbnails) tolerated after the image
+_EXR_MAGIC = b"\x76\x2f\x31\x01"
+_EXR_TYPES = {0: "uint", 1: "half", 2: "float"}
+_CONTROL = re.compile(r"[\x00-\x1f\x7f]")
+_EXR_NOISE = ("Warning: Exception raised reading pixel data", "EXR_ERR_")
+
+# tifffile reports damaged tags through logging; without a handler Python prints them on stderr
+# before our one-line error. Read problems still raise (and become ImageError).
+logging.getLogger("tifffile").addHandler(logging.NullHandler())
+
+
+def max_pixels() -> int:
+    """The pixel budget per image: ``GLOSSSCAN_MAX_PIXELS`` if set (a positive number, e.g.
+    1e9), else :data:`MAX_PIXELS`."""
+    raw = os.environ.get(MAX_PIXELS_ENV, "").strip()
+    if not raw:
+        return MAX_PIXELS
+    try:
+        value = float(raw.replace("_", ""))
+    except ValueError:
+        value = math.nan
+    if not (math.isfinite(value) and value >= 1):
+        raise ImageError(f"{MAX_PIXELS_ENV}={_show(raw)!r} is not a positive number of pixels; "
+                         "set it to e.g. 1000000000 or unset it")
+    return int(value)
+
+
+def _show(p) -> str:
+    """A file name (or any text) fit for a one-line message: control characters and lone
+    surrogates escaped, very long names shortened in the middle."""
+    s = str(p).encode("utf-8", "backslashreplace").decode("utf-8")
+    s = _CONTROL.sub(lambda m: repr(m.group())[1:-1], s)
+    return s if len(s) <= 200 else f"{s[:80]}...{s[-100:]}"
+
+
+def _reason(exc: BaseException) -> str:
+    """A library's exception as one short line."""
+    text = " ".join(str(exc).split())
+    text = _show(text if len(text) <= 200 else text[:200] + "...")
+    return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
+
+
+def _os_problem(exc: OSError) -> str:
+    """What an OSError from stat or open means for the user, one line."""
+    code = exc.errno
+    if code == errno.ENOENT:
+        return "image file not found; check the file name and folder"
+    if code == errno.ELOOP:
+        return "the path is a loop of symbolic links; point the link at the image file"
+    if code == errno.ENAMETOOLONG:
+        return "the file name is too long for the file system; shorten it"
+    if code == errno.ENOTDIR:
+        return "a folder in the path is a file; check the path"
+    if code in (errno.EACCES, errno.EPERM):
+        return "permission denied; make the file readable"
+    return f"cannot access the file ({_show(exc.strerror or exc)}); check the path"
+
+
+def _regular_file(path) -> Path:
+    """``path`` as a Path after checking that it names an existing regular file (symbolic links
+    followed); any problem, including an impossible name, is one ImageError line."""
+    p = Path(path)
+    name = str(p)
+    if "\x00" in name:
+        raise ImageError(f"{_show(p)}: the file name contains a NUL byte; rename the file")
+    try:
+        os.fsencode(name)
+    except UnicodeEncodeError:
+        raise ImageError(f"{_show(p)}: the file name is not valid text (a lone surrogate); "
+                         "rename the file") from None
+    try:
+        st = os.stat(p)
+    except OSError as exc:
+        raise ImageError(f"{_show(p)}: {_os_problem(exc)}") from None
+    except ValueError as exc:  # a name the OS cannot take at all
+        raise ImageError(f"{_show(p)}: impossible file name ({_reason(exc)}); rename the file") from None
+    if stat.S_ISDIR(st.st_mode):
+        raise ImageError(f"{_show(p)}: is a folder, not an image file; name the image inside it")
+    if not stat.S_ISREG(st.st_mode):
+        raise ImageError(f"{_show(p)}: is not a regular file (a FIFO, device or socket); "
+                         "copy the image into an ordinary file")
+    return p
+
+
 def _check_file(path) -> tuple[Path, str]:
+    """The path and its lower-case extension, after checking the type and that the file exists."""
     p = Path(path)
     ext = p.suffix.lower()
     if ext not in SUPPORTED_EXTENSIONS:
-        raise ImageError(f"{p}: unsupported file type '{p.suffix}'; "
+        raise ImageError(f"{_show(p)}: unsupported file type '{_show(p.suffix)}'; "
                          f"save the image as {', '.join(SUPPORTED_EXTENSIONS)}")
-    if not p.exists():
-        raise ImageError(f"{p}: image file not found; check the file name and folder")
-    if not p.is_file():
-        raise ImageError(f"{p}: is not a regular file")
-    return p, ext
+    return _regular_file(p), ext
+
+
+def _check_size(p: Path, height: int, width: int, what: str = "image") -> None:
+    """Refuse an empty image, or one above the pixel budget, from the size in its header."""
+    if height <= 0 or width <= 0:
+        raise ImageError(f"{_show(p)}: {what} of size {width} × {height} px is empty; "
+                         "the file is corrupt")
+    budget = max_pixels()
+    if height * width > budget:
+        raise ImageError(
+            f"{_show(p)}: {what} of {width} × {height} px ({height * width / 1e6:.0f} Mpx) is above "
+            f"the pixel budget of {budget / 1e6:g} Mpx per image; if the scan is real, raise the "
+            f"budget with {MAX_PIXELS_ENV}=<pixels>")
 
 
 def _drop_alpha(c: int) -> int:
@@ -90,40 +203,248 @@ def _drop_alpha(c: int) -> int:
     return {2: 1, 4: 3}.get(c, c)
 
 
+# PNG ------------------------------------------------------------------------------------------
 def _png_header(p: Path, head: bytes) -> tuple[int, int, int, int]:
-    """Parse the IHDR chunk: (height, width, stored samples, bit depth); refuse what we do not read."""
+    """Parse the IHDR chunk: (height, width, stored samples, bit depth); refuse what we do not
+    read and sizes above the pixel budget."""
     if len(head) < 29 or head[:8] != _PNG_SIGNATURE or head[12:16] != b"IHDR":
-        raise ImageError(f"{p}: not a PNG file (bad signature or IHDR chunk); the file is corrupt")
+        raise ImageError(f"{_show(p)}: not a PNG file (bad signature or IHDR chunk); the file is corrupt")
     width, height, depth, colour = struct.unpack(">IIBB", head[16:26])
     if colour not in _PNG_COLOUR:
-        raise ImageError(f"{p}: PNG colour type {colour} (palette or invalid) is not supported; "
+        raise ImageError(f"{_show(p)}: PNG colour type {colour} (palette or invalid) is not supported; "
                          "save as grey or RGB, 8 or 16 bits")
     if depth not in (8, 16):
-        raise ImageError(f"{p}: {depth}-bit PNG is not supported; save as 8- or 16-bit grey or RGB")
-    if width == 0 or height == 0:
-        raise ImageError(f"{p}: PNG of size {width}x{height} is empty")
+        raise ImageError(f"{_show(p)}: {depth}-bit PNG is not supported; save as 8- or 16-bit grey or RGB")
+    _check_size(p, height, width, "PNG")
     return height, width, _PNG_COLOUR[colour][0], depth
 
 
-def _tiff_layout(p: Path, page) -> tuple[str, tuple[int, ...]]:
-    """Axes and shape of a TIFF page, after refusing photometrics and dtypes we cannot calibrate."""
+# TIFF -----------------------------------------------------------------------------------------
+def _tiff_page(p: Path, tif: tifffile.TiffFile):
+    """The one image of a TIFF file, its axes and shape, after refusing several pages, sizes above
+    the budget, photometrics and dtypes we cannot calibrate: all from the tags, nothing decoded."""
+    page = tif.pages.first
+    depth = int(getattr(page, "imagedepth", 1) or 1)
+    _check_size(p, int(page.imagelength) * depth, int(page.imagewidth), "TIFF image")
+    count = len(tif.pages)
+    if count > 1:
+        extra = count - 1 > _MAX_TIFF_PREVIEWS or any(
+            not int(getattr(tif.pages[i], "subfiletype", 0)) & 1 for i in range(1, count))
+        if extra:
+            raise ImageError(f"{_show(p)}: TIFF with {count} pages; GlossScan reads one image per "
+                             "file: save each pass as its own file")
+    if depth != 1:
+        raise ImageError(f"{_show(p)}: TIFF with an image depth of {depth} is not a single 2-D image")
     dtype = np.dtype(page.dtype) if page.dtype is not None else None
     if dtype not in _MAX_CODE and dtype not in _FLOATS:
         what = "1-bit" if dtype == np.bool_ else f"{page.bitspersample}-bit {dtype}"
-        raise ImageError(f"{p}: {what} TIFF samples are not supported; "
+        raise ImageError(f"{_show(p)}: {what} TIFF samples are not supported; "
                          "save as 8/16-bit unsigned integer or float")
     photometric = int(page.photometric)
     if photometric not in (1, 2, 6):  # MINISBLACK, RGB, YCBCR (decoded to RGB)
-        raise ImageError(f"{p}: TIFF photometric {page.photometric!r} (e.g. palette, CMYK, "
+        raise ImageError(f"{_show(p)}: TIFF photometric {page.photometric!r} (e.g. palette, CMYK, "
                          "min-is-white) is not supported; save as grey or RGB")
     axes, shape = page.axes, page.shape
-    if set(axes) - set("YXS"):
-        raise ImageError(f"{p}: TIFF page with axes {axes!r} is not a single 2-D image")
-    return axes, shape
+    if set(axes) - set("YXS") or len(axes) != len(shape):
+        raise ImageError(f"{_show(p)}: TIFF page with axes {axes!r} is not a single 2-D image")
+    dims = dict(zip(axes, shape))
+    if dims.get("S", 1) not in (1, 2, 3, 4) or (dims["Y"], dims["X"]) != (page.imagelength, page.imagewidth):
+        raise ImageError(f"{_show(p)}: TIFF image of shape {shape} is not grey or RGB")
+    return page, axes, dims
+
+
+# EXR ------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class _ExrPart:
+    """What the header of one EXR part says: data window size, channels (name -> (type, x/y
+    sampling))."""
+
+    height: int
+    width: int
+    channels: dict
+
+
+class _ExrReader:
+    """Reads EXR header fields from a file object, refusing anything that runs past the file."""
+
+    def __init__(self, p: Path, f, size: int):
+        self.p, self.f, self.size = p, f, size
+
+    def corrupt(self, what: str) -> ImageError:
+        return ImageError(f"{_show(self.p)}: cannot read the EXR file: its header is corrupt ({what}); "
+                          "the file is damaged or truncated")
+
+    def take(self, n: int) -> bytes:
+        data = self.f.read(n)
+        if len(data) != n:
+            raise self.corrupt("it ends inside the header")
+        return data
+
+    def cstr(self, limit: int = 256) -> bytes:
+        out = bytearray()
+        while (c := self.take(1)) != b"\x00":
+            out += c
+            if len(out) >= limit:
+                raise self.corrupt("a name is not terminated")
+        return bytes(out)
+
+
+def _exr_header(p: Path) -> list[_ExrPart]:
+    """Parse the headers of an EXR file (every part) without OpenEXR: sizes, channels and
+    kinds from O(header) bytes, so that bombs and damaged headers are refused before decoding."""
+    try:
+        size = os.stat(p).st_size
+        with open(p, "rb") as f:
+            r = _ExrReader(p, f, size)
+            head = f.read(8)
+            if len(head) < 8 or head[:4] != _EXR_MAGIC:
+                raise ImageError(f"{_show(p)}: cannot read the EXR file: not an OpenEXR file (bad magic "
+                                 "number); the file is corrupt")
+            flags = int.from_bytes(head[4:8], "little")
+            if flags & 0x800:
+                raise ImageError(f"{_show(p)}: deep EXR images are not supported; save a flat image")
+            parts = []
+            while True:
+                attrs = {}
+                while name := r.cstr():
+                    kind = r.cstr()
+                    n = int.from_bytes(r.take(4), "little", signed=True)
+                    if n < 0 or f.tell() + n > size:
+                        raise r.corrupt(f"attribute {_show(name.decode('latin-1'))!r} runs past the end")
+                    if name in (b"channels", b"dataWindow", b"displayWindow", b"type"):
+                        attrs[name.decode()] = (kind, r.take(n))
+                    else:
+                        f.seek(n, 1)
+                    if len(attrs) > 10_000:
+                        raise r.corrupt("too many attributes")
+                parts.append(_exr_part(r, attrs))
+                if not flags & 0x1000 or f.read(1) in (b"\x00", b""):
+                    return parts
+                f.seek(-1, 1)
+                if len(parts) >= 10_000:
+                    raise r.corrupt("too many parts")
+    except OSError as exc:
+        raise ImageError(f"{_show(p)}: {_os_problem(exc)}") from None
+
+
+def _exr_part(r: _ExrReader, attrs: dict) -> _ExrPart:
+    for key in ("channels", "dataWindow", "displayWindow"):
+        if key not in attrs:
+            raise r.corrupt(f"no {key} attribute")
+    kind = attrs.get("type", (b"", b""))[1].rstrip(b"\x00")
+    if kind.startswith(b"deep"):
+        raise ImageError(f"{_show(r.p)}: deep EXR images are not supported; save a flat image")
+    windows = {}
+    for key, what in (("dataWindow", "EXR data window"), ("displayWindow", "EXR display window")):
+        t, v = attrs[key]
+        if t != b"box2i" or len(v) != 16:
+            raise r.corrupt(f"{key} is not a box2i")
+        x0, y0, x1, y1 = struct.unpack("<4i", v)
+        windows[key] = (y1 - y0 + 1, x1 - x0 + 1)
+        _check_size(r.p, *windows[key], what)
+    t, v = attrs["channels"]
+    if t != b"chlist":
+        raise r.corrupt("channels is not a chlist")
+    channels, i = {}, 0
+    while i < len(v) and v[i] != 0:
+        end = v.find(b"\x00", i)
+        if end < 0 or end + 17 > len(v):
+            raise r.corrupt("the channel list is cut")
+        ptype, _, xs, ys = struct.unpack("<iB3xii", v[end + 1:end + 17])
+        channels[v[i:end].decode("utf-8", "replace")] = (ptype, xs, ys)
+        i = end + 17
+    if not channels:
+        raise r.corrupt("no channels")
+    return _ExrPart(*windows["dataWindow"], channels)
+
+
+def _exr_channels_ok(p: Path, part: _ExrPart, names: Sequence[str], uint: bool = False) -> None:
+    """Refuse channels that OpenEXR would not give as full-size float (or, with ``uint``, also
+    unsigned integer) arrays."""
+    for n in names:
+        ptype, xs, ys = part.channels[n]
+        if ptype not in ((0, 1, 2) if uint else (1, 2)):
+            raise ImageError(f"{_show(p)}: EXR channel {_show(n)!r} holds {_EXR_TYPES.get(ptype, 'unknown')} "
+                             "samples; save the pass as half or float")
+        if (xs, ys) != (1, 1):
+            raise ImageError(f"{_show(p)}: EXR channel {_show(n)!r} is subsampled ({xs} × {ys}); "
+                             "save every channel at full resolution")
+
+
+_NATIVE_LOCK = threading.Lock()
+
+
+def _decode_exr(p: Path, part_index: int, part: _ExrPart):
+    """Decode one part of an EXR file with OpenEXR, its channels separate.
+
+    The bindings print a warning and go on when pixel data cannot be read, and the C library
+    prints its own error lines on file descriptor 2: both are captured here and become one
+    ImageError; anything else written meanwhile (other threads) is passed on unchanged."""
+    with _NATIVE_LOCK, tempfile.TemporaryFile() as err:
+        out = io.StringIO()
+        sys.stderr.flush()
+        saved = os.dup(2)
+        os.dup2(err.fileno(), 2)
+        try:
+            with contextlib.redirect_stdout(out):
+                f = OpenEXR.File(str(p), separate_channels=True, num_threads=_threads())
+        except Exception as exc:
+            failure = exc
+        else:
+            failure = None
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+        err.seek(0)
+        lines = out.getvalue().splitlines() + err.read().decode("utf-8", "replace").splitlines()
+    noise = [ln for ln in lines if any(k in ln for k in _EXR_NOISE)]
+    others = [ln for ln in lines if ln not in noise]
+    if others:
+        print("\n".join(others), file=sys.stderr)
+    if failure is not None or noise:
+        said = _reason(failure) if failure is not None else _show(" ".join(noise[0].split())[:200])
+        raise ImageError(f"{_show(p)}: cannot read the EXR file ({said}); "
+                         "the file is corrupt or truncated")
+    if part_index >= len(f.parts):
+        raise ImageError(f"{_show(p)}: cannot read part {part_index} of the EXR file; "
+                         "the file is corrupt or truncated")
+    chans = f.parts[part_index].channels
+    for name, ch in chans.items():
+        if ch.pixels is None or ch.pixels.shape != (part.height, part.width):
+            raise ImageError(f"{_show(p)}: EXR channel {_show(name)!r} does not fill the data window "
+                             f"{part.width} × {part.height} px; the file is corrupt")
+    return f.parts[part_index]
+
+
+# values ---------------------------------------------------------------------------------------
+def _check_floats(p: Path, arr: np.ndarray) -> None:
+    """Refuse NaN, infinity, values above :data:`FLOAT_CEILING` and negatives below the noise
+    allowance (:data:`NEGATIVE_ALLOWANCE`): two vectorised reductions on the good path, counts
+    only when a value is bad."""
+    lo, hi = float(arr.min()), float(arr.max())
+    if math.isfinite(lo) and math.isfinite(hi) and hi <= FLOAT_CEILING and \
+            lo >= -NEGATIVE_ALLOWANCE * max(1.0, hi):
+        return
+    pixels = arr.shape[0] * arr.shape[1]
+    if not (math.isfinite(lo) and math.isfinite(hi)):
+        bad = np.count_nonzero(~np.isfinite(arr).all(axis=2))
+        raise ImageError(f"{_show(p)}: {bad} of {pixels} pixels hold non-finite values "
+                         "(NaN or infinity); re-export the image")
+    if hi > FLOAT_CEILING:
+        bad = np.count_nonzero((arr > FLOAT_CEILING).any(axis=2))
+        raise ImageError(f"{_show(p)}: {bad} of {pixels} pixels hold values above {FLOAT_CEILING:g} "
+                         f"(largest {hi:.3g}), not the scale of a scan (reflectance ≈ 0–1 or raw "
+                         "levels up to 65535); re-export the scan linear and unscaled")
+    floor = -NEGATIVE_ALLOWANCE * max(1.0, hi)
+    bad = np.count_nonzero((arr < floor).any(axis=2))
+    raise ImageError(f"{_show(p)}: {bad} of {pixels} pixels hold negative values down to {lo:.3g}, "
+                     f"below the noise allowance of {floor:.3g} (1 % of full scale); light cannot be "
+                     "negative: re-export without offsets and give the dark frame to the session")
 
 
 def _to_hwc(p: Path, arr: np.ndarray, axes: str = "") -> np.ndarray:
-    """Bring an array to (H, W, C) with the alpha channel dropped and a supported dtype."""
+    """Bring an array to (H, W, C) with the alpha channel dropped and a supported dtype; refuse
+    float values that are not a scan's (:func:`_check_floats`)."""
     if axes:
         if "S" not in axes:
             arr, axes = arr[..., None], axes + "S"
@@ -131,20 +452,17 @@ def _to_hwc(p: Path, arr: np.ndarray, axes: str = "") -> np.ndarray:
     elif arr.ndim == 2:
         arr = arr[..., None]
     if arr.ndim != 3 or arr.shape[2] not in (1, 2, 3, 4):
-        raise ImageError(f"{p}: image of shape {arr.shape} is not grey or RGB")
+        raise ImageError(f"{_show(p)}: image of shape {arr.shape} is not grey or RGB")
     if arr.shape[2] in (2, 4):
         arr = arr[..., :-1]
     dtype = arr.dtype
     if dtype in _FLOATS:
         arr = arr.astype(np.float32, copy=False)
-        bad = np.count_nonzero(~np.isfinite(arr).all(axis=2))
-        if bad:
-            raise ImageError(f"{p}: {bad} of {arr.shape[0] * arr.shape[1]} pixels hold "
-                             "non-finite values (NaN or infinity); re-export the image")
+        _check_floats(p, arr)
     elif dtype.newbyteorder("=") in _MAX_CODE:
         arr = arr.astype(dtype.newbyteorder("="), copy=False)
     else:
-        raise ImageError(f"{p}: pixel type {dtype} is not supported; "
+        raise ImageError(f"{_show(p)}: pixel type {dtype} is not supported; "
                          "use 8/16-bit unsigned integers or float")
     return np.ascontiguousarray(arr)
 
@@ -156,49 +474,80 @@ def _exr_select(p: Path, names: Sequence[str]) -> list[str]:
     colour = [n for n in names if n != "A"]
     if len(colour) == 1:
         return colour
-    raise ImageError(f"{p}: EXR channels {sorted(names)} are neither R, G, B nor a single "
-                     "channel such as Y; save the pass as RGB or one channel")
+    raise ImageError(f"{_show(p)}: EXR channels {_show(sorted(names))} are neither R, G, B nor a "
+                     "single channel such as Y; save the pass as RGB or one channel")
+
+
+def _exr_pass(p: Path) -> tuple[_ExrPart, list[str]]:
+    """The header of a single-part EXR pass and the channels read from it."""
+    parts = _exr_header(p)
+    if len(parts) > 1:
+        raise ImageError(f"{_show(p)}: EXR with {len(parts)} parts; GlossScan reads one image per "
+                         "file: save each pass as its own single-part file")
+    names = _exr_select(p, list(parts[0].channels))
+    _exr_channels_ok(p, parts[0], names)
+    return parts[0], names
+
+
+def _unexpected(p: Path, exc: Exception, what: str = "the image") -> ImageError:
+    """An ImageError for a decoder's or the OS's exception, one line."""
+    if isinstance(exc, OSError) and exc.errno is not None:
+        return ImageError(f"{_show(p)}: cannot read {what}: {_os_problem(exc)}")
+    if isinstance(exc, MemoryError):
+        return ImageError(f"{_show(p)}: not enough memory to decode {what}; lower "
+                          f"{MAX_PIXELS_ENV} or free memory")
+    return ImageError(f"{_show(p)}: cannot read {what} ({_reason(exc)}); "
+                      "the file is corrupt or truncated")
 
 
 def read_image(path) -> RawImage:
     """Read a PNG, TIFF or EXR image as a :class:`RawImage`.
 
+    The header is checked first (size against :func:`max_pixels`, one page or part, supported
+    kinds), then the pixels are decoded; float values are checked as :func:`_check_floats` says.
+
     Raises
     ------
     ImageError
-        The file is missing, unreadable or corrupt, of an unsupported type or pixel type, or a
-        float file holds non-finite values (the message names the file and the problem).
+        The file is missing, unreadable or corrupt, of an unsupported type or pixel type, above
+        the pixel budget, holds several pages, or a float file holds values that are not a scan's
+        (the message, one line, names the file and the problem).
     """
     p, ext = _check_file(path)
     try:
         if ext == ".png":
-            data = p.read_bytes()
-            _png_header(p, data[:29])
+            with open(p, "rb") as f:
+                head = f.read(29)
+                h, w, _, _ = _png_header(p, head)
+                data = head + f.read()
             arr = _to_hwc(p, imagecodecs.png_decode(data))
+            if arr.shape[:2] != (h, w):
+                raise ImageError(f"{_show(p)}: PNG decodes to {arr.shape[1]} × {arr.shape[0]} px but "
+                                 f"its header says {w} × {h}; the file is corrupt")
         elif ext == ".exr":
-            part = OpenEXR.File(str(p), separate_channels=True, num_threads=_threads()).parts[0]
-            chans = part.channels
-            arr = np.stack([chans[n].pixels for n in _exr_select(p, list(chans))], axis=-1)
-            arr = _to_hwc(p, arr)
+            part, names = _exr_pass(p)
+            chans = _decode_exr(p, 0, part).channels
+            arr = _to_hwc(p, np.stack([chans[n].pixels for n in names], axis=-1))
         else:
             with tifffile.TiffFile(p) as tif:
-                page = tif.pages.first
-                axes, _ = _tiff_layout(p, page)
+                page, axes, _ = _tiff_page(p, tif)
                 # an uncompressed file is mapped, not copied: its pages come from the page cache
                 # when touched (measured: 0.36 → 0.04 s for a 210 MB A4 pass)
-                mapped = page.is_memmappable and page.dtype.isnative and len(tif.pages) == 1
+                mapped = page.is_memmappable and page.dtype.isnative
                 pixels = tifffile.memmap(p, page=0, mode="r") if mapped else page.asarray(maxworkers=_threads())
                 arr = _to_hwc(p, pixels, axes)
     except ImageError:
         raise
     except Exception as exc:  # decoder errors come in many classes
-        raise ImageError(f"{p}: cannot read the image ({type(exc).__name__}: {exc}); "
-                         "the file is corrupt or truncated") from exc
+        raise _unexpected(p, exc) from exc
     return RawImage(arr, _MAX_CODE.get(arr.dtype), p)
 
 
 def probe_layout(path) -> tuple[int, int, int, bool]:
-    """(height, width, channels, is_float) from the file header, without decoding pixels."""
+    """(height, width, channels, is_float) from the file header, without decoding pixels.
+
+    Refuses from the header what :func:`read_image` refuses from it (size above the pixel budget,
+    several pages or parts, unsupported kinds)."""
     p, ext = _check_file(path)
     try:
         if ext == ".png":
@@ -206,28 +555,22 @@ def probe_layout(path) -> tuple[int, int, int, bool]:
                 h, w, c, _ = _png_header(p, f.read(29))
             return h, w, _drop_alpha(c), False
         if ext == ".exr":
-            f = OpenEXR.File(str(p), header_only=True)
-            hdr = f.parts[0].header
-            lo, hi = hdr["dataWindow"]
-            names = [c.name for c in hdr["channels"]]
-            return int(hi[1] - lo[1] + 1), int(hi[0] - lo[0] + 1), len(_exr_select(p, names)), True
+            part, names = _exr_pass(p)
+            return part.height, part.width, len(names), True
         with tifffile.TiffFile(p) as tif:
-            page = tif.pages.first
-            axes, shape = _tiff_layout(p, page)
-            dims = dict(zip(axes, shape))
+            page, _, dims = _tiff_page(p, tif)
             return dims["Y"], dims["X"], _drop_alpha(dims.get("S", 1)), page.dtype in _FLOATS
     except ImageError:
         raise
     except Exception as exc:
-        raise ImageError(f"{p}: cannot read the image header ({type(exc).__name__}: {exc}); "
-                         "the file is corrupt or not an image") from exc
+        raise _unexpected(p, exc, "the image header") from exc
 
 
 def probe_image(path) -> tuple[int, int, int]:
     """(height, width, channels) of an image, read from its header only.
 
     Channels count colour channels as :func:`read_image` returns them (alpha dropped).
-    Raises :class:`ImageError` as :func:`read_image` does (non-finite values are only found
+    Raises :class:`ImageError` as :func:`read_image` does (bad float values are only found
     when the pixels are read).
     """
     return probe_layout(path)[:3]
@@ -363,19 +706,23 @@ def read_exr(path, part: int = 0) -> tuple[np.ndarray, list[str]]:
     names : channel names in the order written by :func:`write_exr` (its header records it);
         for other files R, G, B, A first, then the rest alphabetically.
     """
-    p = Path(path)
-    if not p.is_file():
-        raise ImageError(f"{p}: EXR file not found")
+    p = _regular_file(path)
     try:
-        f = OpenEXR.File(str(p), separate_channels=True, num_threads=_threads())
-        chans = f.parts[part].channels
+        parts = _exr_header(p)
+        if not 0 <= part < len(parts):
+            raise ImageError(f"{_show(p)}: the EXR file has {len(parts)} part(s), not a part {part}")
+        _exr_channels_ok(p, parts[part], list(parts[part].channels), uint=True)
+        decoded = _decode_exr(p, part, parts[part])
+        chans = decoded.channels
         names = sorted(chans, key=lambda n: ("RGBA".index(n) if n in ("R", "G", "B", "A") else 4, n))
-        order = str(f.parts[part].header.get(_EXR_ORDER_ATTR, "")).split(",")
+        order = str(decoded.header.get(_EXR_ORDER_ATTR, "")).split(",")
         if sorted(order) == sorted(names):
             names = order
         arr = np.stack([chans[n].pixels.astype(np.float32, copy=False) for n in names], axis=-1)
+    except ImageError:
+        raise
     except Exception as exc:
-        raise ImageError(f"{p}: cannot read the EXR file ({type(exc).__name__}: {exc})") from exc
+        raise _unexpected(p, exc, "the EXR file") from exc
     return arr, names
 
 

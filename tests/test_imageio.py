@@ -152,12 +152,15 @@ def test_exr_write_read_round_trip(tmp_path):
     hdr = OpenEXR.File(str(tmp_path / "rgb.exr"), header_only=True).parts[0].header
     assert hdr["glossscan.map"] == "albedo"
     assert hdr["compression"] == OpenEXR.ZIP_COMPRESSION
-    img = read_image(tmp_path / "rgb.exr")
-    assert img.max_code is None and img.array.dtype == np.float32
-    np.testing.assert_array_equal(img.array, rgb)
     assert probe_image(tmp_path / "rgb.exr") == (6, 4, 3)
+    with pytest.raises(ImageError, match="negative values"):  # a map may be negative, a pass not
+        read_image(tmp_path / "rgb.exr")
+    write_exr(tmp_path / "pass.exr", np.abs(rgb))
+    img = read_image(tmp_path / "pass.exr")
+    assert img.max_code is None and img.array.dtype == np.float32
+    np.testing.assert_array_equal(img.array, np.abs(rgb))
 
-    write_exr(tmp_path / "y.exr", rgb[..., 0])
+    write_exr(tmp_path / "y.exr", np.abs(rgb[..., 0]))
     arr, names = read_exr(tmp_path / "y.exr")
     assert names == ["Y"] and arr.shape == (6, 4, 1)
     assert read_image(tmp_path / "y.exr").shape == (6, 4, 1)
