@@ -5,6 +5,11 @@ full) OpenEXR. Arrays are always (height, width, channels), row 0 at the top of 
 (the sheet frame's +y end, docs/conventions.md). Integer files keep their native dtype so that a
 pass costs its file size in memory; callers divide by :attr:`RawImage.max_code`.
 
+Readers check the header before decoding (size against the pixel budget :func:`max_pixels`, one
+page or part, supported kinds), then the float values as they are read; every problem, damaged
+bytes and impossible file names included, is one :class:`ImageError` line naming the file
+(docs/session-format.md, "Image files the reader accepts").
+
 Every writer is atomic: the data go to a hidden temporary file in the target's folder,
 are flushed and fsynced, then renamed over the target with :func:`os.replace`, so a
 reader (or a crash) never sees half a file.
@@ -37,7 +42,7 @@ import tifffile
 from .errors import ImageError
 
 __all__ = [
-    "RawImage", "read_image", "probe_image", "atomic_write_bytes", "atomic_write_text",
+    "RawImage", "read_image", "probe_image", "probe_layout", "max_pixels", "atomic_write_bytes", "atomic_write_text",
     "write_exr", "read_exr", "write_png16", "write_png8", "SUPPORTED_EXTENSIONS",
 ]
 
@@ -165,8 +170,6 @@ def _regular_file(path) -> Path:
         st = os.stat(p)
     except OSError as exc:
         raise ImageError(f"{_show(p)}: {_os_problem(exc)}") from None
-    except ValueError as exc:  # a name the OS cannot take at all
-        raise ImageError(f"{_show(p)}: impossible file name ({_reason(exc)}); rename the file") from None
     if stat.S_ISDIR(st.st_mode):
         raise ImageError(f"{_show(p)}: is a folder, not an image file; name the image inside it")
     if not stat.S_ISREG(st.st_mode):
@@ -380,40 +383,48 @@ def _decode_exr(p: Path, part_index: int, part: _ExrPart):
     The bindings print a warning and go on when pixel data cannot be read, and the C library
     prints its own error lines on file descriptor 2: both are captured here and become one
     ImageError; anything else written meanwhile (other threads) is passed on unchanged."""
+    failure = None
     with _NATIVE_LOCK, tempfile.TemporaryFile() as err:
         out = io.StringIO()
         sys.stderr.flush()
-        saved = os.dup(2)
-        os.dup2(err.fileno(), 2)
+        try:
+            saved = os.dup(2)
+        except OSError:  # no stderr at all: nothing to keep clean
+            saved = None
+        else:
+            os.dup2(err.fileno(), 2)
         try:
             with contextlib.redirect_stdout(out):
-                f = OpenEXR.File(str(p), separate_channels=True, num_threads=_threads())
+                exr = OpenEXR.File(str(p), separate_channels=True, num_threads=_threads())
         except Exception as exc:
             failure = exc
-        else:
-            failure = None
         finally:
-            os.dup2(saved, 2)
-            os.close(saved)
+            if saved is not None:
+                os.dup2(saved, 2)
+                os.close(saved)
         err.seek(0)
-        lines = out.getvalue().splitlines() + err.read().decode("utf-8", "replace").splitlines()
-    noise = [ln for ln in lines if any(k in ln for k in _EXR_NOISE)]
-    others = [ln for ln in lines if ln not in noise]
-    if others:
-        print("\n".join(others), file=sys.stderr)
+        streams = {sys.stdout: out.getvalue(), sys.stderr: err.read().decode("utf-8", "replace")}
+    noise = []
+    for stream, text in streams.items():
+        lines = text.splitlines()
+        noise += [ln for ln in lines if any(k in ln for k in _EXR_NOISE)]
+        others = [ln for ln in lines if not any(k in ln for k in _EXR_NOISE)]
+        if others:
+            print("\n".join(others), file=stream, flush=True)
     if failure is not None or noise:
-        said = _reason(failure) if failure is not None else _show(" ".join(noise[0].split())[:200])
+        said = _reason(failure) if failure is not None else \
+            _show(" ".join(noise[0].split(" - ", 1)[-1].split())[:200])
         raise ImageError(f"{_show(p)}: cannot read the EXR file ({said}); "
                          "the file is corrupt or truncated")
-    if part_index >= len(f.parts):
+    if part_index >= len(exr.parts):
         raise ImageError(f"{_show(p)}: cannot read part {part_index} of the EXR file; "
                          "the file is corrupt or truncated")
-    chans = f.parts[part_index].channels
+    chans = exr.parts[part_index].channels
     for name, ch in chans.items():
         if ch.pixels is None or ch.pixels.shape != (part.height, part.width):
             raise ImageError(f"{_show(p)}: EXR channel {_show(name)!r} does not fill the data window "
                              f"{part.width} × {part.height} px; the file is corrupt")
-    return f.parts[part_index]
+    return exr.parts[part_index]
 
 
 # values ---------------------------------------------------------------------------------------
@@ -517,9 +528,9 @@ def read_image(path) -> RawImage:
     try:
         if ext == ".png":
             with open(p, "rb") as f:
-                head = f.read(29)
-                h, w, _, _ = _png_header(p, head)
-                data = head + f.read()
+                h, w, _, _ = _png_header(p, f.read(29))
+                f.seek(0)
+                data = f.read()
             arr = _to_hwc(p, imagecodecs.png_decode(data))
             if arr.shape[:2] != (h, w):
                 raise ImageError(f"{_show(p)}: PNG decodes to {arr.shape[1]} × {arr.shape[0]} px but "

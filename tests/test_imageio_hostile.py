@@ -14,6 +14,7 @@ from pathlib import Path
 
 import imagecodecs
 import numpy as np
+import OpenEXR
 import pytest
 import tifffile
 from hypothesis import HealthCheck, given, settings
@@ -173,7 +174,6 @@ def test_multi_page_tiff_refused(tmp_path):
 
 
 def test_multi_part_exr_refused_for_passes(tmp_path):
-    import OpenEXR
     parts = [OpenEXR.Part({"type": OpenEXR.scanlineimage}, {"Y": np.full((3, 4), v, np.float32)}, name=f"p{v}")
              for v in (1, 2)]
     OpenEXR.File(parts).write(str(tmp_path / "two.exr"))
@@ -291,6 +291,11 @@ def _valid_files() -> dict[str, bytes]:
         out["zip.exr"] = (tmp / "a.exr").read_bytes()
         write_exr(tmp / "a.exr", floats, compression="none", half=True)
         out["half.exr"] = (tmp / "a.exr").read_bytes()
+        tiles = OpenEXR.TileDescription()
+        tiles.xSize = tiles.ySize = 4
+        OpenEXR.File({"type": OpenEXR.tiledimage, "tiles": tiles, "compression": OpenEXR.PIZ_COMPRESSION},
+                     {"Y": floats[..., 0]}).write(str(tmp / "a.exr"))
+        out["tiled.exr"] = (tmp / "a.exr").read_bytes()
     return out
 
 
@@ -331,3 +336,16 @@ def test_damaged_files_give_image_error_or_good_pixels(tmp_path, capfd, case):
             assert np.isfinite(pixels).all() and pixels.max() <= imageio.FLOAT_CEILING
     out, err = capfd.readouterr()
     assert out == "" and err == "", (out, err)
+
+
+@pytest.mark.parametrize("name", ["zip.exr", "half.exr", "tiled.exr"])
+def test_truncated_exr_is_an_error_not_zeros(tmp_path, capfd, name):
+    """OpenEXR's bindings warn and hand back blank pixels for a cut file; its C library prints
+    its own lines: the reader turns both into one ImageError and keeps the terminal clean."""
+    data = VALID[name]
+    path = tmp_path / name
+    path.write_bytes(data[: len(data) - 20])
+    assert probe_image(path)[:2] == (10, 7)  # the header is intact
+    for fn in (read_image, read_exr):
+        one_line_error(fn, path, f"{name}: cannot read the EXR file .*corrupt or truncated")
+    assert capfd.readouterr() == ("", "")
