@@ -101,6 +101,12 @@ _EXR_MAGIC = b"\x76\x2f\x31\x01"
 _EXR_TYPES = {0: "uint", 1: "half", 2: "float"}
 _CONTROL = re.compile(r"[\x00-\x1f\x7f]")
 _EXR_NOISE = ("Warning: Exception raised reading pixel data", "EXR_ERR_")
+# Most bytes a codec can unpack from one stored byte (deflate's limit is 1032; LZW's, with its
+# 4096-entry table, < 3000; PackBits' and EXR RLE's 64; PXR24 stores 3 bytes of a float's 4 before
+# deflate). A header asking for more than that times the file's bytes is refused before decoding.
+_DEFLATE = 1100
+_TIFF_RATIO = {1: 1, 5: 3000, 8: _DEFLATE, 32946: _DEFLATE, 32773: 64}
+_EXR_RATIO = {0: 1, 1: 64, 2: _DEFLATE, 3: _DEFLATE, 5: _DEFLATE * 4 / 3}
 
 # tifffile reports damaged tags through logging; without a handler Python prints them on stderr
 # before our one-line error. Read problems still raise (and become ImageError).
@@ -201,6 +207,16 @@ def _check_size(p: Path, height: int, width: int, what: str = "image") -> None:
             f"budget with {MAX_PIXELS_ENV}=<pixels>")
 
 
+def _check_room(p: Path, stored: int, raw: int, ratio: float | None) -> None:
+    """Refuse a header whose pixels (``raw`` bytes) cannot come out of the ``stored`` bytes the
+    file holds even at the codec's best ratio: a cut file or a damaged size, found before the
+    decoder allocates its output. Codecs without a known ratio (None) are not checked."""
+    if ratio is not None and raw > ratio * stored + 65536:
+        raise ImageError(f"{_show(p)}: its header asks for {raw / 1e6:.3g} MB of pixels, more than the "
+                         f"file's {stored} bytes of data can hold; the file is truncated or its header "
+                         "is corrupt")
+
+
 def _drop_alpha(c: int) -> int:
     """Colour channels kept from c stored samples (grey+alpha -> 1, RGBA -> 3)."""
     return {2: 1, 4: 3}.get(c, c)
@@ -247,6 +263,14 @@ def _tiff_page(p: Path, tif: tifffile.TiffFile):
     if photometric not in (1, 2, 6):  # MINISBLACK, RGB, YCBCR (decoded to RGB)
         raise ImageError(f"{_show(p)}: TIFF photometric {page.photometric!r} (e.g. palette, CMYK, "
                          "min-is-white) is not supported; save as grey or RGB")
+    size = tif.filehandle.size
+    offsets = np.asarray(page.dataoffsets, np.int64)
+    counts = np.asarray(page.databytecounts, np.int64)
+    if offsets.shape != counts.shape:
+        raise ImageError(f"{_show(p)}: TIFF strip offsets and byte counts disagree; the file is corrupt")
+    stored = int(np.clip(np.minimum(counts, size - offsets), 0, None).sum())
+    _check_room(p, stored, int(np.prod(page.shape, dtype=np.int64)) * dtype.itemsize,
+                _TIFF_RATIO.get(int(page.compression)))
     axes, shape = page.axes, page.shape
     if set(axes) - set("YXS") or len(axes) != len(shape):
         raise ImageError(f"{_show(p)}: TIFF page with axes {axes!r} is not a single 2-D image")
@@ -270,8 +294,8 @@ class _ExrPart:
 class _ExrReader:
     """Reads EXR header fields from a file object, refusing anything that runs past the file."""
 
-    def __init__(self, p: Path, f, size: int):
-        self.p, self.f, self.size = p, f, size
+    def __init__(self, p: Path, f):
+        self.p, self.f = p, f
 
     def corrupt(self, what: str) -> ImageError:
         return ImageError(f"{_show(self.p)}: cannot read the EXR file: its header is corrupt ({what}); "
@@ -298,7 +322,7 @@ def _exr_header(p: Path) -> list[_ExrPart]:
     try:
         size = os.stat(p).st_size
         with open(p, "rb") as f:
-            r = _ExrReader(p, f, size)
+            r = _ExrReader(p, f)
             head = f.read(8)
             if len(head) < 8 or head[:4] != _EXR_MAGIC:
                 raise ImageError(f"{_show(p)}: cannot read the EXR file: not an OpenEXR file (bad magic "
@@ -306,31 +330,31 @@ def _exr_header(p: Path) -> list[_ExrPart]:
             flags = int.from_bytes(head[4:8], "little")
             if flags & 0x800:
                 raise ImageError(f"{_show(p)}: deep EXR images are not supported; save a flat image")
-            parts = []
+            parts, count = [], 0
             while True:
                 attrs = {}
                 while name := r.cstr():
+                    count += 1
+                    if count > 10_000:  # a real header has a few dozen
+                        raise r.corrupt("too many attributes")
                     kind = r.cstr()
                     n = int.from_bytes(r.take(4), "little", signed=True)
                     if n < 0 or f.tell() + n > size:
                         raise r.corrupt(f"attribute {_show(name.decode('latin-1'))!r} runs past the end")
-                    if name in (b"channels", b"dataWindow", b"displayWindow", b"type"):
+                    if name in (b"channels", b"compression", b"dataWindow", b"displayWindow", b"type"):
                         attrs[name.decode()] = (kind, r.take(n))
                     else:
                         f.seek(n, 1)
-                    if len(attrs) > 10_000:
-                        raise r.corrupt("too many attributes")
-                parts.append(_exr_part(r, attrs))
+                parts.append(_exr_part(r, attrs, size))
                 if not flags & 0x1000 or f.read(1) in (b"\x00", b""):
                     return parts
                 f.seek(-1, 1)
-                if len(parts) >= 10_000:
-                    raise r.corrupt("too many parts")
     except OSError as exc:
         raise ImageError(f"{_show(p)}: {_os_problem(exc)}") from None
 
 
-def _exr_part(r: _ExrReader, attrs: dict) -> _ExrPart:
+def _exr_part(r: _ExrReader, attrs: dict, size: int) -> _ExrPart:
+    """One part's header fields, checked against the budget and against the file's ``size``."""
     for key in ("channels", "dataWindow", "displayWindow"):
         if key not in attrs:
             raise r.corrupt(f"no {key} attribute")
@@ -358,7 +382,11 @@ def _exr_part(r: _ExrReader, attrs: dict) -> _ExrPart:
         i = end + 17
     if not channels:
         raise r.corrupt("no channels")
-    return _ExrPart(*windows["dataWindow"], channels)
+    h, w = windows["dataWindow"]
+    per_pixel = sum((2 if t == 1 else 4) / max(1, xs * ys) for t, xs, ys in channels.values())
+    codec = attrs.get("compression", (b"", b""))[1][:1]
+    _check_room(r.p, size, int(h * w * per_pixel), _EXR_RATIO.get(codec[0]) if codec else None)
+    return _ExrPart(h, w, channels)
 
 
 def _exr_channels_ok(p: Path, part: _ExrPart, names: Sequence[str], uint: bool = False) -> None:
@@ -377,13 +405,13 @@ def _exr_channels_ok(p: Path, part: _ExrPart, names: Sequence[str], uint: bool =
 _NATIVE_LOCK = threading.Lock()
 
 
-def _decode_exr(p: Path, part_index: int, part: _ExrPart):
-    """Decode one part of an EXR file with OpenEXR, its channels separate.
-
-    The bindings print a warning and go on when pixel data cannot be read, and the C library
-    prints its own error lines on file descriptor 2: both are captured here and become one
-    ImageError; anything else written meanwhile (other threads) is passed on unchanged."""
-    failure = None
+@contextlib.contextmanager
+def _library_output(markers: Sequence[str]) -> Iterator[list[str]]:
+    """Capture what decoders print while the body runs: Python's stdout (OpenEXR's bindings warn
+    there) and file descriptor 2 (libpng's and OpenEXR's C code print there). Lines holding one of
+    ``markers`` are the decoder's and are kept in the yielded list; other lines (other threads)
+    go on to the stream they were written to when the body ends."""
+    found: list[str] = []
     with _NATIVE_LOCK, tempfile.TemporaryFile() as err:
         out = io.StringIO()
         sys.stderr.flush()
@@ -395,22 +423,39 @@ def _decode_exr(p: Path, part_index: int, part: _ExrPart):
             os.dup2(err.fileno(), 2)
         try:
             with contextlib.redirect_stdout(out):
-                exr = OpenEXR.File(str(p), separate_channels=True, num_threads=_threads())
-        except Exception as exc:
-            failure = exc
+                yield found
         finally:
             if saved is not None:
                 os.dup2(saved, 2)
                 os.close(saved)
-        err.seek(0)
-        streams = {sys.stdout: out.getvalue(), sys.stderr: err.read().decode("utf-8", "replace")}
-    noise = []
-    for stream, text in streams.items():
-        lines = text.splitlines()
-        noise += [ln for ln in lines if any(k in ln for k in _EXR_NOISE)]
-        others = [ln for ln in lines if not any(k in ln for k in _EXR_NOISE)]
-        if others:
-            print("\n".join(others), file=stream, flush=True)
+            err.seek(0)
+            for stream, text in ((sys.stdout, out.getvalue()),
+                                 (sys.stderr, err.read().decode("utf-8", "replace"))):
+                lines = text.splitlines()
+                found += [ln for ln in lines if any(m in ln for m in markers)]
+                others = [ln for ln in lines if not any(m in ln for m in markers)]
+                if others:
+                    print("\n".join(others), file=stream, flush=True)
+
+
+def _decode_png(data: bytes) -> np.ndarray:
+    """Decode PNG bytes; libpng's warnings (a damaged ancillary chunk, skipped) are not printed."""
+    with _library_output(("PNG warning", "libpng warning")):
+        return imagecodecs.png_decode(data)
+
+
+def _decode_exr(p: Path, part_index: int, part: _ExrPart):
+    """Decode one part of an EXR file with OpenEXR, its channels separate.
+
+    The bindings print a warning and go on when pixel data cannot be read, and the C library
+    prints its own error lines: both are captured (:func:`_library_output`) and become one
+    ImageError."""
+    failure = None
+    with _library_output(_EXR_NOISE) as noise:
+        try:
+            exr = OpenEXR.File(str(p), separate_channels=True, num_threads=_threads())
+        except Exception as exc:
+            failure = exc
     if failure is not None or noise:
         said = _reason(failure) if failure is not None else \
             _show(" ".join(noise[0].split(" - ", 1)[-1].split())[:200])
@@ -528,10 +573,11 @@ def read_image(path) -> RawImage:
     try:
         if ext == ".png":
             with open(p, "rb") as f:
-                h, w, _, _ = _png_header(p, f.read(29))
+                h, w, c, depth = _png_header(p, f.read(29))
+                _check_room(p, os.fstat(f.fileno()).st_size, h * (1 + (w * c * depth + 7) // 8), _DEFLATE)
                 f.seek(0)
                 data = f.read()
-            arr = _to_hwc(p, imagecodecs.png_decode(data))
+            arr = _to_hwc(p, _decode_png(data))
             if arr.shape[:2] != (h, w):
                 raise ImageError(f"{_show(p)}: PNG decodes to {arr.shape[1]} × {arr.shape[0]} px but "
                                  f"its header says {w} × {h}; the file is corrupt")

@@ -64,13 +64,14 @@ def tiff_header_only(width, height, bigtiff=False) -> bytes:
             out += struct.pack("<HHQ", tag, kind, n) + v
         return out + struct.pack("<Q", 0)
     out = b"II" + struct.pack("<HI", 42, 8) + struct.pack("<H", len(tags))
+    after_ifd = 8 + 2 + 12 * len(tags) + 4
     for tag, kind, value in tags:
-        if tag == 258:  # 3 SHORTs do not fit in 4 bytes: point past the IFD (not written)
-            out += struct.pack("<HHII", tag, kind, 3, 1 << 20)
+        if tag == 258:  # 3 SHORTs do not fit in 4 bytes: stored after the IFD
+            out += struct.pack("<HHII", tag, kind, 3, after_ifd)
         else:
             v = struct.pack("<I", value) if kind == 4 else struct.pack("<H", value).ljust(4, b"\0")
             out += struct.pack("<HHI", tag, kind, 1) + v
-    return out + struct.pack("<I", 0)
+    return out + struct.pack("<I", 0) + struct.pack("<HHH", 16, 16, 16)
 
 
 def exr_with_windows(path, data=None, display=None) -> None:
@@ -128,6 +129,31 @@ def test_real_png_bomb_and_the_budget_variable(tmp_path, monkeypatch):
     assert imageio.max_pixels() == imageio.MAX_PIXELS == 400_000_000
 
 
+SMALL_BOMB = 15_000  # px a side: 225 Mpx, within the budget, 1.35 GB as 16-bit RGB
+
+
+@pytest.mark.parametrize("name,make", [
+    ("cut.png", lambda: png_header_only(SMALL_BOMB, SMALL_BOMB, 16, 2)),
+    ("cut.tif", lambda: tiff_header_only(SMALL_BOMB, SMALL_BOMB)),
+    ("cut_big.tif", lambda: tiff_header_only(SMALL_BOMB, SMALL_BOMB, bigtiff=True)),
+])
+def test_headers_within_budget_but_without_the_data(tmp_path, name, make):
+    """A header within the budget whose file cannot hold its pixels, even at the codec's best
+    ratio, is refused before the decoder allocates them."""
+    path = tmp_path / name
+    path.write_bytes(make())
+    one_line_error(read_image, path, f"{name}: its header asks for 1.35e\\+03 MB of pixels, more than "
+                   "the file's .* bytes of data can hold; the file is truncated")
+
+
+def test_exr_data_window_within_budget_but_without_the_data(tmp_path):
+    path = tmp_path / "cut.exr"
+    exr_with_windows(path, data=(0, 0, SMALL_BOMB - 1, SMALL_BOMB - 1),
+                     display=(0, 0, SMALL_BOMB - 1, SMALL_BOMB - 1))
+    for fn in (read_image, probe_image, read_exr):
+        one_line_error(fn, path, "its header asks for 2.7e\\+03 MB of pixels")
+
+
 def test_bombs_allocate_nothing(tmp_path):
     """In a child whose address space is capped at what it had plus 1 GiB, every bomb is refused
     with an ImageError, not a MemoryError: nothing near the header's size is ever allocated."""
@@ -135,18 +161,21 @@ def test_bombs_allocate_nothing(tmp_path):
     (tmp_path / "b.tif").write_bytes(tiff_header_only(HUGE, HUGE))
     (tmp_path / "c.tif").write_bytes(tiff_header_only(HUGE, HUGE, bigtiff=True))
     exr_with_windows(tmp_path / "d.exr", data=(0, 0, HUGE - 1, HUGE - 1))
+    (tmp_path / "e.png").write_bytes(png_header_only(SMALL_BOMB, SMALL_BOMB, 16, 2))
+    (tmp_path / "f.tif").write_bytes(tiff_header_only(SMALL_BOMB, SMALL_BOMB))
+    exr_with_windows(tmp_path / "g.exr", data=(0, 0, SMALL_BOMB - 1, SMALL_BOMB - 1))
     code = f"""
 import resource, sys
 from glossscan_core.imageio import read_image, read_exr
 from glossscan_core.errors import ImageError
 used = int(open('/proc/self/statm').read().split()[0]) * resource.getpagesize()
 resource.setrlimit(resource.RLIMIT_AS, (used + (1 << 30), resource.RLIM_INFINITY))
-for name in ('a.png', 'b.tif', 'c.tif', 'd.exr'):
+for name in ('a.png', 'b.tif', 'c.tif', 'd.exr', 'e.png', 'f.tif', 'g.exr'):
     for fn in (read_image, read_exr) if name.endswith('.exr') else (read_image,):
         try:
             fn({str(tmp_path)!r} + '/' + name)
         except ImageError as exc:
-            assert 'pixel budget' in str(exc), exc
+            assert 'pixel budget' in str(exc) or 'is truncated' in str(exc), exc
         else:
             sys.exit('read ' + name)
 print('refused')
@@ -348,4 +377,16 @@ def test_truncated_exr_is_an_error_not_zeros(tmp_path, capfd, name):
     assert probe_image(path)[:2] == (10, 7)  # the header is intact
     for fn in (read_image, read_exr):
         one_line_error(fn, path, f"{name}: cannot read the EXR file .*corrupt or truncated")
+    assert capfd.readouterr() == ("", "")
+
+
+def test_damaged_ancillary_png_chunk_is_skipped_quietly(tmp_path, capfd):
+    """libpng skips an ancillary chunk whose CRC is wrong and prints a warning on stderr: the
+    pixels are whole, so the file is read, and nothing is printed."""
+    codes = RNG.integers(0, 256, (5, 4, 3)).astype(np.uint8)
+    good = imagecodecs.png_encode(codes)
+    text = png_chunk(b"tEXt", b"Comment\0scan")
+    text = text[:-4] + bytes(4)  # wrong CRC
+    (tmp_path / "a.png").write_bytes(good[:33] + text + good[33:])
+    np.testing.assert_array_equal(read_image(tmp_path / "a.png").array, codes)
     assert capfd.readouterr() == ("", "")
