@@ -42,8 +42,8 @@ import tifffile
 from .errors import ImageError
 
 __all__ = [
-    "RawImage", "read_image", "probe_image", "probe_layout", "max_pixels", "atomic_write_bytes", "atomic_write_text",
-    "write_exr", "read_exr", "write_png16", "write_png8", "SUPPORTED_EXTENSIONS",
+    "RawImage", "read_image", "probe_image", "probe_layout", "max_pixels", "atomic_write_bytes",
+    "atomic_write_text", "write_exr", "read_exr", "write_png16", "write_png8", "SUPPORTED_EXTENSIONS",
 ]
 
 SUPPORTED_EXTENSIONS = (".png", ".tif", ".tiff", ".exr")
@@ -223,9 +223,10 @@ def _drop_alpha(c: int) -> int:
 
 
 # PNG ------------------------------------------------------------------------------------------
-def _png_header(p: Path, head: bytes) -> tuple[int, int, int, int]:
-    """Parse the IHDR chunk: (height, width, stored samples, bit depth); refuse what we do not
-    read and sizes above the pixel budget."""
+def _png_header(p: Path, f) -> tuple[int, int, int, int]:
+    """Parse the IHDR chunk of the PNG open as ``f``: (height, width, stored samples, bit depth);
+    refuse what we do not read, sizes above the pixel budget and files too small for their size."""
+    head = f.read(29)
     if len(head) < 29 or head[:8] != _PNG_SIGNATURE or head[12:16] != b"IHDR":
         raise ImageError(f"{_show(p)}: not a PNG file (bad signature or IHDR chunk); the file is corrupt")
     width, height, depth, colour = struct.unpack(">IIBB", head[16:26])
@@ -235,7 +236,9 @@ def _png_header(p: Path, head: bytes) -> tuple[int, int, int, int]:
     if depth not in (8, 16):
         raise ImageError(f"{_show(p)}: {depth}-bit PNG is not supported; save as 8- or 16-bit grey or RGB")
     _check_size(p, height, width, "PNG")
-    return height, width, _PNG_COLOUR[colour][0], depth
+    samples = _PNG_COLOUR[colour][0]
+    _check_room(p, os.fstat(f.fileno()).st_size, height * (1 + (width * samples * depth + 7) // 8), _DEFLATE)
+    return height, width, samples, depth
 
 
 # TIFF -----------------------------------------------------------------------------------------
@@ -550,8 +553,8 @@ def _unexpected(p: Path, exc: Exception, what: str = "the image") -> ImageError:
     if isinstance(exc, OSError) and exc.errno is not None:
         return ImageError(f"{_show(p)}: cannot read {what}: {_os_problem(exc)}")
     if isinstance(exc, MemoryError):
-        return ImageError(f"{_show(p)}: not enough memory to decode {what}; lower "
-                          f"{MAX_PIXELS_ENV} or free memory")
+        return ImageError(f"{_show(p)}: not enough memory to decode {what}; free memory, or set "
+                          f"{MAX_PIXELS_ENV} to refuse images this large")
     return ImageError(f"{_show(p)}: cannot read {what} ({_reason(exc)}); "
                       "the file is corrupt or truncated")
 
@@ -573,8 +576,7 @@ def read_image(path) -> RawImage:
     try:
         if ext == ".png":
             with open(p, "rb") as f:
-                h, w, c, depth = _png_header(p, f.read(29))
-                _check_room(p, os.fstat(f.fileno()).st_size, h * (1 + (w * c * depth + 7) // 8), _DEFLATE)
+                h, w, _, _ = _png_header(p, f)
                 f.seek(0)
                 data = f.read()
             arr = _to_hwc(p, _decode_png(data))
@@ -609,7 +611,7 @@ def probe_layout(path) -> tuple[int, int, int, bool]:
     try:
         if ext == ".png":
             with open(p, "rb") as f:
-                h, w, c, _ = _png_header(p, f.read(29))
+                h, w, c, _ = _png_header(p, f)
             return h, w, _drop_alpha(c), False
         if ext == ".exr":
             part, names = _exr_pass(p)
