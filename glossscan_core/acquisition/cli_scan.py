@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+import functools
 import json
+import math
 import signal
 import sys
 import threading
 from pathlib import Path
 
-from ..errors import ScanPlanError
+from ..errors import AcquisitionError, ScanPlanError
 
 __all__ = ["add_scan_parser"]
 
@@ -18,13 +20,37 @@ def _area(text: str):
         parts = tuple(float(v) for v in text.split(","))
     except ValueError:
         parts = ()
-    if len(parts) != 4:
-        raise ScanPlanError(f"--area {text!r} must be LEFT,TOP,WIDTH,HEIGHT in millimetres, e.g. 0,0,100,80")
+    if len(parts) != 4 or not all(math.isfinite(v) for v in parts) or min(parts[:2]) < 0 or min(parts[2:]) <= 0:
+        raise ScanPlanError(f"--area {text!r} must be LEFT,TOP,WIDTH,HEIGHT in millimetres (left and top ≥ 0, "
+                            "width and height > 0), e.g. 0,0,100,80")
     return parts
+
+
+def _number(value, option: str, low: float, high: float):
+    """``value`` (None passes) if it is finite and within [low, high], else ScanPlanError."""
+    if value is not None and not (math.isfinite(value) and low <= value <= high):
+        raise ScanPlanError(f"{option} {value:g} must lie in {low:g}..{high:g}")
+    return value
+
+
+def _edge(command):
+    """Run a scan command so that file system errors end as one-line acquisition errors."""
+    @functools.wraps(command)
+    def run(args):
+        try:
+            return command(args)
+        except OSError as exc:
+            where = f"{exc.filename}: " if exc.filename else ""
+            raise AcquisitionError(f"{where}{exc.strerror or exc}; check the folder and the disk, then run the "
+                                   "command again (a scan session stays resumable)") from exc
+    return run
 
 
 def _backend(args):
     from .backends import make_backend
+    _number(args.seconds_per_pass, "--seconds-per-pass", 0, 3600)
+    _number(args.placement_error, "--placement-error", 0, 1000)
+    _number(args.scale_error, "--scale-error", 0, 0.1)
     if args.backend == "simulated":
         return make_backend({"backend": "simulated", "kind": args.kind, "size_px": [args.size, args.size],
                              "seed": args.seed, "seconds_per_pass": args.seconds_per_pass,
@@ -49,21 +75,29 @@ def _lights(args, backend):
     return Lights()
 
 
-def _printer(quiet):
-    if quiet:
-        return None
-    last = [None]
+class _Printer:
+    """Progress on one stderr line per pass (nothing with --quiet); ``done()`` ends the last line."""
 
-    def show(p):
+    def __init__(self, quiet: bool):
+        self.quiet, self.last = quiet, None
+
+    def __call__(self, p):
         key = (p.step, p.kind)
-        end = "\n" if key != last[0] and last[0] is not None else ""
-        last[0] = key
+        end = "\n" if key != self.last and self.last is not None else ""
+        self.last = key
         sys.stderr.write(f"{end}\r  {p}    ")
         sys.stderr.flush()
-    return show
+
+    def callback(self):
+        return None if self.quiet else self
+
+    def done(self):
+        if self.last is not None:
+            sys.stderr.write("\n")
+            self.last = None
 
 
-def _with_cancel(fn):
+def _with_cancel(fn, printer: _Printer):
     """Run fn(cancel) with Ctrl-C setting the cancel event (the session stays resumable)."""
     cancel = threading.Event()
     previous = signal.getsignal(signal.SIGINT)
@@ -81,28 +115,32 @@ def _with_cancel(fn):
             signal.signal(signal.SIGINT, previous)
         except ValueError:
             pass
-        sys.stderr.write("\n")
+        printer.done()
 
 
+@_edge
 def cmd_scan_run(args):
     from .manual import cli_prompt
     from .plan import load_plan, plan_from_geometry
-    from .runner import run_session
-    backend = _backend(args)
+    from .runner import run_session, session_folder
+    session_folder(args.out, must_exist=False)
     if args.plan:
         plan = load_plan(args.plan)
     else:
         plan = plan_from_geometry(args.geometry, args.dpi, args.bit_depth, device=args.device or "",
                                   area_mm=_area(args.area) if args.area else None, rotations=args.rotations,
-                                  dark=not args.no_dark, white=not args.no_white, drift=not args.no_drift,
+                                  external=not args.scanner_lamp_only, dark=not args.no_dark,
+                                  white=not args.no_white, drift=not args.no_drift,
                                   white_reflectance=args.white_reflectance)
     if args.print_plan:
         print(json.dumps(plan.to_json(), indent=2))
         return 0
+    backend = _backend(args)
     prompt = None if args.yes else cli_prompt
     lights = _lights(args, backend)
-    out = _with_cancel(lambda cancel: run_session(args.out, plan, backend, lights, prompt,
-                                                  _printer(args.quiet), cancel))
+    printer = _Printer(args.quiet)
+    out = _with_cancel(lambda cancel: run_session(args.out, plan, backend, lights, prompt, printer.callback(),
+                                                  cancel), printer)
     print(f"session written: {out} ({len(plan.steps())} scans); reconstruct it with "
           f"`glossscan reconstruct {out} --out MAPS`")
     _print_registration(out)
@@ -124,23 +162,34 @@ def _print_registration(folder):
         print(f"  {name}: {why}")
 
 
+@_edge
 def cmd_scan_resume(args):
     from .manual import cli_prompt
-    from .runner import resume_session, session_state
-    state = session_state(args.session)
-    if state["complete"]:
-        print(f"{args.session} is complete: nothing to resume")
-        return 0
-    print(f"resuming {args.session}: {len(state['done'])} scan(s) done, {len(state['pending'])} to go",
-          file=sys.stderr)
+    from .repair import RepairError
+    from .runner import resume_session
     prompt = None if args.yes else cli_prompt
-    lights = _lights(args, None)
-    out = _with_cancel(lambda cancel: resume_session(args.session, None, lights, prompt, _printer(args.quiet), cancel))
+    printer = _Printer(args.quiet)
+    said = []
+
+    def notify(line):
+        said.append(line)
+        print(line, file=sys.stderr)
+    try:
+        out = _with_cancel(lambda cancel: resume_session(args.session, None, _lights(args, None), prompt,
+                                                         printer.callback(), cancel, repair=args.repair,
+                                                         notify=notify), printer)
+    except RepairError as exc:   # one line per thing that cannot be recovered
+        for problem in exc.problems:
+            print(f"glossscan: error: cannot recover {problem}", file=sys.stderr)
+        return 2
+    if said and said[-1].endswith("nothing to resume"):
+        return 0
     print(f"session written: {out}")
     _print_registration(out)
     return 0
 
 
+@_edge
 def cmd_scan_status(args):
     from .runner import session_state
     state = session_state(args.session)
@@ -166,8 +215,12 @@ def cmd_scan_devices(args):
     return 0
 
 
+@_edge
 def cmd_scan_import(args):
     from .folder import import_folder
+    _number(args.dpi, "--dpi", 1e-3, 1e6)
+    _number(args.elevation, "--elevation", 0, 90)
+    _number(args.azimuth, "--azimuth", -360, 360)
     out = import_folder(args.source, args.out, sidecar=args.sidecar, pattern=args.pattern, dpi=args.dpi,
                         elevation=args.elevation, azimuth=args.azimuth, white_reflectance=args.white_reflectance)
     print(f"imported into {out}")
@@ -213,6 +266,8 @@ def add_scan_parser(sub) -> None:
     p.add_argument("--plan", help="scan plan JSON (else --geometry and the options below)")
     p.add_argument("--geometry", default="three-light", choices=list(GEOMETRIES))
     p.add_argument("--rotations", action="store_true", help="rotate-and-rescan under the scanner lamp (0/90/180/270°)")
+    p.add_argument("--scanner-lamp-only", action="store_true",
+                   help="only the passes the scanner's own lamp lights (no external lamp or reflector pass)")
     p.add_argument("--dpi", type=float, default=300.0)
     p.add_argument("--bit-depth", type=int, default=16, choices=(8, 16))
     p.add_argument("--area", help="LEFT,TOP,WIDTH,HEIGHT on the platen, millimetres")
@@ -225,6 +280,8 @@ def add_scan_parser(sub) -> None:
 
     p = ssub.add_parser("resume", help="go on with an interrupted session")
     p.add_argument("session")
+    p.add_argument("--repair", action="store_true", help="first rebuild a journal whose header is damaged, "
+                   "from scan-plan.json and the scans' checksums")
     lamp_options(p)
     p.set_defaults(func=cmd_scan_resume)
 

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import re
 import struct
 from pathlib import Path
@@ -33,8 +34,9 @@ from ..errors import FolderImportError, GlossScanError
 from ..geometry import direction_from_angles
 from ..imageio import SUPPORTED_EXTENSIONS, atomic_write_bytes, read_image
 from ..session import SESSION_FILE, session_document
-from .journal import Journal, sha256_file
-from .runner import write_registered_session
+from .base import shown_path
+from .journal import JOURNAL_FILE, PLAN_FILE, Journal, sha256_file
+from .runner import session_folder, session_lock, write_registered_session
 
 __all__ = ["import_folder", "file_dpi", "match_pattern"]
 
@@ -122,56 +124,75 @@ def import_folder(source, dest, sidecar=None, pattern: str | None = None, dpi: f
                   white_reflectance: float | None = None) -> Path:
     """Import the scans in ``source`` into a new session folder ``dest``; returns ``dest``.
 
-    Give ``sidecar`` (a JSON file) or ``pattern`` (see the module docstring). Raises
+    Give ``sidecar`` (a JSON file) or ``pattern`` (see the module docstring). Holds the session's
+    lock (:func:`.runner.session_lock`) while it writes ``dest``. Raises
     FolderImportError where files disagree in size, channels, bit depth or dpi, or where the
     description names a file that is missing or of an unsupported type.
     """
-    source, dest = Path(source), Path(dest)
     if (sidecar is None) == (pattern is None):
         raise FolderImportError("give exactly one of a sidecar file (--sidecar) or a name pattern (--pattern)")
-    if not source.is_dir():
-        raise FolderImportError(f"{source} is not a folder of scans")
-    if dest.exists() and any(dest.iterdir()):
-        raise FolderImportError(f"{dest} exists and is not empty; choose a new session folder")
+    if not Path(source).is_dir():
+        raise FolderImportError(f"{shown_path(source)} is not a folder of scans; give the folder that holds them")
+    source, dest = Path(source), session_folder(dest, must_exist=False)
     if sidecar is not None:
         try:
-            desc = json.loads(Path(sidecar).read_text("utf-8"))
-        except (OSError, json.JSONDecodeError) as exc:
-            raise FolderImportError(f"cannot read the sidecar {sidecar}: {exc}") from exc
-        if not isinstance(desc, dict) or not isinstance(desc.get("passes"), list) or not desc["passes"]:
-            raise FolderImportError(f"{sidecar}: the sidecar needs a \"passes\" list in the session.json format "
+            desc = json.loads(Path(sidecar).read_bytes())
+        except (OSError, ValueError, RecursionError) as exc:
+            raise FolderImportError(f"cannot read the sidecar {shown_path(sidecar)}: "
+                                    f"{getattr(exc, 'strerror', None) or exc}") from exc
+        if not isinstance(desc, dict) or not isinstance(desc.get("passes"), list) or not desc["passes"] \
+                or not all(isinstance(p, dict) and isinstance(p.get("file"), str) for p in desc["passes"]):
+            raise FolderImportError(f"{shown_path(sidecar)}: the sidecar needs a \"passes\" list of objects with a "
+                                    "\"file\" each, in the session.json format "
                                     "(glossscan_core/schemas/session-v1.schema.json)")
         base = Path(sidecar).parent
     else:
         desc = match_pattern(source, pattern, elevation, azimuth)
         base = source
+    try:
+        dest.absolute().parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise FolderImportError(f"cannot create the folder {shown_path(dest.absolute().parent)}: "
+                                f"{exc.strerror or exc}") from exc
+    with session_lock(dest):
+        if dest.exists() and any(dest.iterdir()):
+            raise FolderImportError(f"{shown_path(dest)} exists and is not empty; choose a new session folder")
+        return _import(source, dest, desc, base, dpi, white_reflectance)
+
+
+def _import(source: Path, dest: Path, desc: dict, base: Path, dpi, white_reflectance) -> Path:
     files = []  # relative names in the order they appear
-    for field in ("dark",):
-        if field in desc:
-            files.append(desc[field])
+    if isinstance(desc.get("dark"), str):
+        files.append(desc["dark"])
     for p in desc["passes"]:
         for field in ("file", "white", "dark"):
             if isinstance(p, dict) and isinstance(p.get(field), str) and p[field] not in files:
                 files.append(p[field])
     rename = {rel: Path(rel).name for rel in files}
-    if len(set(rename.values())) != len(rename) or any(n in (SESSION_FILE, "journal.jsonl") for n in rename.values()):
+    if len(set(rename.values())) != len(rename) or any(n in (SESSION_FILE, JOURNAL_FILE, PLAN_FILE) for n in rename.values()):
         raise FolderImportError("two files to import share a name in different sub-folders (or one is called "
-                                f"{SESSION_FILE}/journal.jsonl); give them distinct names")
+                                f"{SESSION_FILE}, {JOURNAL_FILE} or {PLAN_FILE}); give them distinct names")
     facts = {}
     for rel in files:
         path = base / rel
+        if not rel or not rel.isprintable() or len(os.fsencode(Path(rel).name)) > 200:
+            raise FolderImportError(f"{shown_path(rel)}: a file name to import must be printable and at most 200 "
+                                    "bytes long; rename the file")
         if Path(rel).is_absolute() or ".." in Path(rel).parts:
             raise FolderImportError(f"{rel}: give file names relative to the sidecar's folder, without '..'")
         if not path.is_file():
             raise FolderImportError(f"{path} is named in the description but does not exist")
         if path.suffix.lower() not in SUPPORTED_EXTENSIONS:
             raise FolderImportError(f"{path.name}: unsupported file type; export the scans as 16-bit PNG or TIFF")
+        if not os.access(path, os.R_OK):
+            raise FolderImportError(f"{path} cannot be read (permission denied); make it readable and import again")
         try:
             img = read_image(path)
-        except GlossScanError as exc:
-            raise FolderImportError(f"{path.name} cannot be read: {exc}") from exc
+            found_dpi = file_dpi(path)
+        except (GlossScanError, OSError, ValueError) as exc:
+            raise FolderImportError(f"{path.name} cannot be read: {getattr(exc, 'strerror', None) or exc}") from exc
         bits = {np.dtype(np.uint8): 8, np.dtype(np.uint16): 16}.get(img.array.dtype, 32)
-        facts[rel] = (img.shape, bits, file_dpi(path))
+        facts[rel] = (img.shape, bits, found_dpi)
     ref = files[0] if not desc["passes"] else desc["passes"][0]["file"]
     (rh, rw, rc), rbits, _ = facts[ref]
     dpis = {rel: f[2] for rel, f in facts.items() if f[2] is not None}

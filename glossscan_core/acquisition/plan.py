@@ -23,7 +23,7 @@ import numpy as np
 from ..errors import ScanPlanError
 from ..geometry import direction_from_angles
 from ..scanner import GEOMETRIES
-from .base import Light, ScanSettings
+from .base import Light, ScanSettings, shown_path
 
 __all__ = ["ScanPlan", "Step", "plan_from_geometry", "load_plan", "KINDS"]
 
@@ -74,6 +74,8 @@ class ScanPlan:
             if s.shape != (3,) or not np.isfinite(s).all() or abs(np.linalg.norm(s) - 1) > 1e-3 or s[2] <= 0:
                 raise ScanPlanError(f"light {light.name!r}: direction {list(light.direction)} must be a unit "
                                     "vector toward the light with z > 0 (docs/conventions.md)")
+            if not (np.isfinite(light.intensity) and light.intensity > 0):
+                raise ScanPlanError(f"light {light.name!r}: intensity {light.intensity} must be a positive number")
             if light.role not in ("diffuse", "specular"):
                 raise ScanPlanError(f"light {light.name!r}: role {light.role!r} is not 'diffuse' or 'specular'")
             if light.rotation not in (0, 90, 180, 270):
@@ -82,8 +84,13 @@ class ScanPlan:
                 raise ScanPlanError(f"light {light.name!r}: lamp levels {light.levels} must lie in [0, 1]")
         if self.settings.bit_depth not in (8, 16):
             raise ScanPlanError(f"bit depth {self.settings.bit_depth} must be 8 or 16")
-        if not self.settings.dpi > 0:
-            raise ScanPlanError(f"dpi {self.settings.dpi} must be positive")
+        if not (np.isfinite(self.settings.dpi) and self.settings.dpi > 0):
+            raise ScanPlanError(f"dpi {self.settings.dpi} must be a positive number")
+        area = self.settings.area_mm
+        if area is not None and (len(area) != 4 or not np.isfinite(area).all() or min(area[:2]) < 0
+                                 or min(area[2:]) <= 0):
+            raise ScanPlanError(f"scan area {list(area)} must be LEFT, TOP, WIDTH, HEIGHT in millimetres "
+                                "(left and top ≥ 0, width and height > 0)")
         if self.file_format not in ("png", "tiff"):
             raise ScanPlanError(f"file format {self.file_format!r} must be 'png' or 'tiff'")
         if not 0 < self.white_reflectance <= 1:
@@ -119,6 +126,8 @@ class ScanPlan:
     @classmethod
     def from_json(cls, raw: dict) -> "ScanPlan":
         try:
+            if not isinstance(raw, dict) or not isinstance(raw.get("settings", {}), dict):
+                raise TypeError("the plan and its settings must be JSON objects")
             st = raw.get("settings", {})
             area = st.get("area_mm")
             settings = ScanSettings(str(st.get("device", "")), float(st.get("dpi", 300.0)), int(st.get("bit_depth", 16)),
@@ -127,21 +136,22 @@ class ScanPlan:
             return cls(tuple(Light.from_json(light) for light in raw["lights"]), settings, bool(raw.get("dark", True)),
                        bool(raw.get("white", True)), bool(raw.get("drift", True)),
                        float(raw.get("white_reflectance", 1.0)), str(raw.get("file_format", "png")))
-        except (KeyError, TypeError, ValueError) as exc:
+        except (KeyError, TypeError, ValueError, AttributeError, OverflowError) as exc:
             raise ScanPlanError(f"the scan plan is malformed ({type(exc).__name__}: {exc}); see "
                                 "glossscan_core/acquisition/plan.py for its fields") from exc
 
 
 def plan_from_geometry(geometry: str = "three-light", dpi: float = 300.0, bit_depth: int = 16, *,
                        device: str = "", area_mm=None, lamp_channels: dict | None = None,
-                       rotations: bool = False, **options) -> ScanPlan:
+                       rotations: bool = False, external: bool = True, **options) -> ScanPlan:
     """A plan for one of the paper's scanner geometries (``synthetic.GEOMETRIES``, Figure 1).
 
     The first light is the scanner's own lamp; every other light is an external lamp, switched
     through lamp controller channel ``lamp_channels[name]`` (default: channel index = light
     index − 1) with the scanner's lamp off. With ``rotations`` the plan instead rescans the
     sheet under the scanner's own lamp turned by 0/90/180/270° (rotate-and-rescan), plus the
-    other lights of the geometry that are not a 45° lamp.
+    other lights of the geometry that are not a 45° lamp. ``external`` False keeps only the
+    passes the scanner's own lamp lights (a scanner without lamp-off-scan can do no other).
     """
     if geometry not in GEOMETRIES:
         raise ScanPlanError(f"unknown geometry {geometry!r}; choose one of {', '.join(GEOMETRIES)}")
@@ -154,6 +164,8 @@ def plan_from_geometry(geometry: str = "three-light", dpi: float = 300.0, bit_de
             # The direction stays in the scanner frame; session.Pass.sheet_direction turns it back.
             lights.append(Light(f"{name} sheet {r}°", d, role, True, {}, r))
         entries = [e for e in entries[1:] if e[0] == "specular"]
+    if not external:
+        entries = [] if rotations else entries[:1]
     for i, (role, elev, az, name) in enumerate(entries):
         d = tuple(round(float(c), 9) for c in direction_from_angles(elev, az))
         first = i == 0 and not rotations
@@ -167,9 +179,12 @@ def load_plan(path) -> ScanPlan:
     """Read a plan JSON file (the format of ScanPlan.to_json)."""
     p = Path(path)
     try:
-        return ScanPlan.from_json(json.loads(p.read_text("utf-8")))
-    except (OSError, json.JSONDecodeError) as exc:
-        raise ScanPlanError(f"cannot read the scan plan {p}: {exc}") from exc
+        raw = json.loads(p.read_bytes())
+    except (OSError, ValueError, RecursionError) as exc:
+        raise ScanPlanError(f"cannot read the scan plan {shown_path(p)}: "
+                            f"{getattr(exc, 'strerror', None) or type(exc).__name__}") from exc
+    # a session's scan-plan.json holds the plan beside the backend it was scanned with
+    return ScanPlan.from_json(raw["plan"] if isinstance(raw, dict) and isinstance(raw.get("plan"), dict) else raw)
 
 
 def with_settings(plan: ScanPlan, **changes) -> ScanPlan:

@@ -15,10 +15,12 @@ and with every pass registered to the first (:func:`write_registered_session`).
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import io
 import os
 import threading
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
@@ -27,16 +29,18 @@ import imagecodecs
 import numpy as np
 import tifffile
 
-from ..errors import AcquisitionError, JournalError, RegistrationError, ScanCancelledError, ScanPlanError
+from ..errors import AcquisitionError, BusyError, JournalError, RegistrationError, ScanCancelledError, ScanPlanError
 from ..imageio import atomic_write_bytes, read_image
 from ..registration import register, register_session
 from ..session import SESSION_FILE, load_session, open_pass, session_document, write_session
-from .base import Backend, Light, ScanResult, check_cancel
-from .journal import Journal, now_iso, sha256_file
+from .base import Backend, Light, ScanResult, check_cancel, shown_path
+from ..locks import exclusive_lock, lock_path
+from .journal import JOURNAL_FILE, PLAN_FILE, Journal, now_iso, sha256_file
 from .plan import ScanPlan, Step, with_settings
+from .repair import Header, header, repair_journal, write_plan_file
 
-__all__ = ["run_session", "resume_session", "SessionProgress", "Lights", "session_state", "encode_scan",
-           "write_registered_session"]
+__all__ = ["run_session", "resume_session", "SessionProgress", "Lights", "session_state", "session_folder",
+           "session_lock", "encode_scan", "write_registered_session"]
 
 
 @dataclass(frozen=True)
@@ -99,18 +103,79 @@ def _png_with_dpi(data: bytes, dpi: float) -> bytes:
 
 def session_state(folder) -> dict:
     """Done and pending steps of a session folder: {"plan", "backend", "done", "pending", "complete"}."""
+    folder = session_folder(folder, must_exist=True)
+    journal, records, head = _read_journal(folder)
+    done = {r["step"] for r in records if r["event"] == "pass"}
+    return {"plan": head.plan, "backend": head.backend, "done": sorted(done),
+            "pending": [s.index for s in head.plan.steps() if s.index not in done],
+            "complete": any(r["event"] == "complete" for r in records)}
+
+
+def _read_journal(folder: Path):
+    """(journal, records, checked header) of a session started by :func:`run_session`."""
     journal = Journal(folder)
     if not journal.exists():
-        raise JournalError(f"{folder} holds no journal.jsonl: no session was started there")
+        raise JournalError(f"{folder} holds no {JOURNAL_FILE}, so no session was started there; "
+                           "start one with `glossscan scan run`")
     records = journal.records()
-    if records[0].get("plan") is None:
-        raise JournalError(f"{folder} was imported from a folder of scans (no scan plan)")
-    plan = ScanPlan.from_json(records[0]["plan"])
-    done = {r["step"] for r in records if r["event"] == "pass"}
-    steps = plan.steps()
-    return {"plan": plan, "backend": records[0]["backend"], "done": sorted(done),
-            "pending": [s.index for s in steps if s.index not in done],
-            "complete": any(r["event"] == "complete" for r in records)}
+    if records[0].get("plan", {}) is None:
+        raise JournalError(f"{folder} was imported from a folder of scans, not scanned from a plan; there is "
+                           "nothing to resume (import again into a new folder if it was cut short)")
+    return journal, records, header(journal, records)
+
+
+def session_folder(path, must_exist: bool) -> Path:
+    """``path`` as a session folder, checked before anything touches it: a legal name (no NUL or
+    control characters, short enough for its lock file ``.NAME.lock`` beside it), a folder if it
+    exists, and existing when ``must_exist``. Raises AcquisitionError saying what is wrong."""
+    text = os.fspath(path)
+    shown = shown_path(text)
+    if not text or "\0" in text or not text.isprintable():
+        raise AcquisitionError(f"the session folder name {shown} is empty or holds a NUL or control character; "
+                               "choose a plain folder name")
+    folder = Path(text).absolute()
+    if folder.parent == folder:
+        raise AcquisitionError(f"{shown} is the root of the file system; choose a session folder below it")
+    if len(os.fsencode(f".{folder.name}.lock")) > 255:
+        raise AcquisitionError(f"the session folder name {folder.name[:40]}… is {len(os.fsencode(folder.name))} bytes "
+                               "long; choose a name of at most 249 bytes (its lock file .NAME.lock sits beside it)")
+    try:
+        is_dir = folder.is_dir()
+        exists = is_dir or folder.exists()
+    except OSError as exc:
+        raise AcquisitionError(f"cannot use {shown} as a session folder: {exc.strerror or exc}") from exc
+    if exists and not is_dir:
+        raise AcquisitionError(f"{shown} is a file, not a folder; give a session folder")
+    if must_exist and not exists:
+        raise AcquisitionError(f"{shown} does not exist; give the folder of a session started with "
+                               "`glossscan scan run`")
+    return Path(text)
+
+
+#: how long a session's lock is waited for (s): a process that only checks the folder and refuses
+#: holds it for milliseconds, one that scans holds it throughout
+LOCK_GRACE_S = 0.5
+
+
+@contextlib.contextmanager
+def session_lock(folder: Path):
+    """Hold the session's exclusive lock (:func:`glossscan_core.locks.exclusive_lock`, the file
+    ``.NAME.lock`` beside the folder); BusyError when another process holds it for LOCK_GRACE_S."""
+    deadline = time.monotonic() + LOCK_GRACE_S
+    with contextlib.ExitStack() as stack:
+        while True:
+            try:
+                stack.enter_context(exclusive_lock(folder, "the session"))
+                break
+            except BusyError:
+                if time.monotonic() > deadline:
+                    raise
+                time.sleep(0.02)
+            except OSError as exc:
+                raise AcquisitionError(f"cannot create the lock file {shown_path(lock_path(folder))}: "
+                                       f"{exc.strerror or exc}; the folder that holds the session must be "
+                                       "writable") from exc
+        yield
 
 
 def run_session(folder, plan: ScanPlan, backend: Backend, lights: Lights | None = None,
@@ -118,47 +183,65 @@ def run_session(folder, plan: ScanPlan, backend: Backend, lights: Lights | None 
                 cancel: threading.Event | None = None) -> Path:
     """Start a new session in ``folder`` (which must not exist or be empty) and scan the plan.
 
-    Returns the session folder once session.json is written. Raises ScanCancelledError on
-    cancel and AcquisitionError subclasses on device errors; the session then stays resumable.
+    Holds the session's lock (:func:`session_lock`) throughout. Returns the session folder once
+    session.json is written. Raises ScanCancelledError on cancel, BusyError when another process
+    is writing the folder, and AcquisitionError subclasses on device errors; the session then
+    stays resumable.
     """
-    folder = Path(folder)
+    folder = session_folder(folder, must_exist=False)
+    _check_plan(plan, backend)
+    try:
+        folder.absolute().parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise AcquisitionError(f"cannot create the folder {folder.absolute().parent}: {exc.strerror or exc}") from exc
+    with session_lock(folder):
+        _check_new(folder)
+        folder.mkdir(exist_ok=True)
+        head = Header(plan.to_json(), backend.config(), now_iso(), "the plan")
+        write_plan_file(folder, head)   # the header's second copy, before the journal starts
+        journal = Journal(folder)
+        journal.append("begin", **{k: v for k, v in head.record().items() if k not in ("event", "version")})
+        return _carry_out(folder, journal, head, backend, lights or Lights(), prompt, progress, cancel)
+
+
+def _check_new(folder: Path) -> None:
     if folder.exists() and any(folder.iterdir()):
         if Journal(folder).exists():
             raise ScanPlanError(f"{folder} already holds a session; resume it (`glossscan scan resume {folder}`) "
                                 "or choose another folder")
         raise ScanPlanError(f"{folder} exists and is not empty; choose a new folder for the session")
-    _check_plan(plan, backend)
-    folder.mkdir(parents=True, exist_ok=True)
-    journal = Journal(folder)
-    journal.append("begin", plan=plan.to_json(), backend=backend.config(), steps=len(plan.steps()))
-    return _carry_out(folder, journal, plan, backend, lights or Lights(), prompt, progress, cancel)
 
 
 def resume_session(folder, backend: Backend | None = None, lights: Lights | None = None,
                    prompt: Prompt | None = None, progress: Callable[[SessionProgress], None] | None = None,
-                   cancel: threading.Event | None = None) -> Path:
+                   cancel: threading.Event | None = None, repair: bool = False,
+                   notify: Callable[[str], None] | None = None) -> Path:
     """Go on with a session started by :func:`run_session`, after a crash, kill or cancel.
 
     ``backend`` None rebuilds the one the session was started with (:func:`make_backend`).
+    ``repair`` first rebuilds a journal whose header is damaged (:func:`.repair.repair_journal`;
+    RepairError lists what cannot be recovered). ``notify(line)`` hears what is being done. Holds
+    the session's lock throughout; a complete session is left as it is.
     """
-    folder = Path(folder)
-    journal = Journal(folder)
-    if not journal.exists():
-        raise JournalError(f"{folder} holds no journal.jsonl, so there is no session to resume; "
-                           "start one with `glossscan scan run`")
-    records = journal.records()
-    if records[0].get("plan") is None:
-        raise JournalError(f"{folder} was imported from a folder of scans, not scanned from a plan; "
-                           "there is nothing to resume (import again into a new folder if it was cut short)")
-    plan = ScanPlan.from_json(records[0]["plan"])
-    if backend is None:
-        from .backends import make_backend
-        backend = make_backend(records[0]["backend"])
-    elif backend.config().get("backend") != records[0]["backend"].get("backend"):
-        raise ScanPlanError(f"{folder} was started with the {records[0]['backend'].get('backend')!r} backend, "
-                            f"not {backend.name!r}; resume it with the same backend")
-    journal.append("resume", done=sorted(journal.passes()))
-    return _carry_out(folder, journal, plan, backend, lights or Lights(), prompt, progress, cancel)
+    folder = session_folder(folder, must_exist=True)
+    notify = notify or (lambda line: None)
+    with session_lock(folder):
+        if repair and (Journal(folder).exists() or (folder / PLAN_FILE).is_file()):
+            notify(repair_journal(folder))
+        journal, records, head = _read_journal(folder)
+        done = sorted({r["step"] for r in records if r["event"] == "pass"})
+        if any(r["event"] == "complete" for r in records):
+            notify(f"{folder} is complete: nothing to resume")
+            return folder
+        if backend is None:
+            from .backends import make_backend
+            backend = make_backend(head.backend)
+        elif backend.config().get("backend") != head.backend.get("backend"):
+            raise ScanPlanError(f"{folder} was started with the {head.backend.get('backend')!r} backend, "
+                                f"not {backend.name!r}; resume it with the same backend")
+        notify(f"resuming {folder}: {len(done)} scan(s) done, {len(head.plan.steps()) - len(done)} to go")
+        journal.append("resume", done=done)
+        return _carry_out(folder, journal, head, backend, lights or Lights(), prompt, progress, cancel)
 
 
 def _check_plan(plan: ScanPlan, backend: Backend) -> None:
@@ -207,7 +290,8 @@ def _placement(step: Step, plan: ScanPlan) -> str:
     return f"sheet@{light.rotation}"
 
 
-def _carry_out(folder, journal, plan, backend, lights, prompt, progress, cancel) -> Path:
+def _carry_out(folder, journal, head, backend, lights, prompt, progress, cancel) -> Path:
+    plan = head.plan
     steps = plan.steps()
     done = _recover(folder, journal, steps)
     n = len(steps)
@@ -241,7 +325,7 @@ def _carry_out(folder, journal, plan, backend, lights, prompt, progress, cancel)
             journal.append("pass", step=step.index, kind=step.kind, light=light.name, file=step.file,
                            sha256=hashlib.sha256(data).hexdigest(), bytes=len(data),
                            shape=list(result.image.shape), bit_depth=result.bit_depth, dpi=result.dpi,
-                           metadata=result.metadata)
+                           metadata=result.metadata, plan_sha256=head.digest)
     except ScanCancelledError as exc:
         journal.append("cancelled", message=str(exc))
         lights.off()

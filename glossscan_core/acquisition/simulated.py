@@ -45,6 +45,7 @@ __all__ = ["SimulatedBackend", "Renderer"]
 
 Renderer = Callable[[str, Light, tuple, float], np.ndarray]
 _BAND_ROWS = 32  # rows rendered between progress reports and cancel checks
+MAX_PIXELS = 1 << 26  # the largest simulated scan, pixels (67 Mpx: A4 at 1000 dpi)
 
 
 class SimulatedBackend(Backend):
@@ -75,7 +76,13 @@ class SimulatedBackend(Backend):
         self.seconds_per_pass, self.renderer = float(seconds_per_pass), renderer
         self.margin_px, self.placement_px = int(margin_px), float(placement_px)
         self.scale_error, self.angle_deg = float(scale_error), float(angle_deg)
-        if self.margin_px < 0 or self.placement_px < 0 or not 0 <= self.scale_error < 0.1 or abs(self.angle_deg) > 5:
+        if not (min(self.size_px) > 0 and self.size_px[0] * self.size_px[1] <= MAX_PIXELS):
+            raise ScanPlanError(f"simulated scanner: a {self.size_px[1]} × {self.size_px[0]} px sheet is outside "
+                                f"1..{MAX_PIXELS} pixels; give a size such as 128")
+        if self.seed < 0 or not np.isfinite([self.seconds_per_pass, self.exposure, self.sigma, self.k]).all():
+            raise ScanPlanError(f"simulated scanner: seed {seed} must be ≥ 0 and every number finite")
+        if (self.margin_px < 0 or not 0 <= self.placement_px <= 1000 or not 0 <= self.scale_error < 0.1
+                or not abs(self.angle_deg) <= 5 or self.seconds_per_pass < 0):
             raise ScanPlanError(f"simulated scanner: margin {margin_px} px, placement error {placement_px} px, scale "
                                 f"error {scale_error}, angle {angle_deg}°: give a margin and placement error ≥ 0, "
                                 "a scale error in [0, 0.1) and an angle within ±5°")
@@ -98,7 +105,11 @@ class SimulatedBackend(Backend):
         if settings.area_mm is None:
             return self.size_px
         _, _, w_mm, h_mm = settings.area_mm
-        return max(1, round(h_mm / 25.4 * settings.dpi)), max(1, round(w_mm / 25.4 * settings.dpi))
+        h, w = max(1, round(h_mm / 25.4 * settings.dpi)), max(1, round(w_mm / 25.4 * settings.dpi))
+        if h * w > MAX_PIXELS:
+            raise ScanPlanError(f"a {w_mm:g} × {h_mm:g} mm area at {settings.dpi:g} dpi is {w} × {h} px, more than "
+                                f"the simulated scanner's {MAX_PIXELS} pixels; scan a smaller area or at a lower dpi")
+        return h, w
 
     def _sheet(self, size, dpi, target) -> SheetMaps:
         key = (size, float(dpi), target)
