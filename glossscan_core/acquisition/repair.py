@@ -126,6 +126,12 @@ def repair_journal(folder) -> str:
     """
     folder = Path(folder)
     journal = Journal(folder)
+    if journal.exists():
+        try:
+            header(journal, journal.records())
+            return f"{journal.path} is whole: nothing to repair"
+        except JournalError:
+            pass
     records, damaged = journal.scan() if journal.exists() else ([], [])
     if records and records[0]["event"] == "begin" and records[0].get("plan", {}) is None:
         raise RepairError([f"{folder} was imported from a folder of scans, not scanned from a plan; import it again "
