@@ -26,6 +26,19 @@ def _area(text: str):
     return parts
 
 
+def _device_options(items) -> dict:
+    """--device-option NAME=VALUE pairs as the plan's extra device options (SANE option names)."""
+    out = {}
+    for item in items or ():
+        name, sep, value = item.partition("=")
+        name = name.strip().lstrip("-")
+        if not sep or not name or not name.replace("-", "").isalnum():
+            raise ScanPlanError(f"--device-option {item!r} must be NAME=VALUE with a device option's name, "
+                                "e.g. test-picture=Grid (see `scanimage -d DEVICE -A`)")
+        out[name] = value
+    return out
+
+
 def _number(value, option: str, low: float, high: float):
     """``value`` (None passes) if it is finite and within [low, high], else ScanPlanError."""
     if value is not None and not (math.isfinite(value) and low <= value <= high):
@@ -131,7 +144,8 @@ def cmd_scan_run(args):
                                   area_mm=_area(args.area) if args.area else None, rotations=args.rotations,
                                   external=not args.scanner_lamp_only, dark=not args.no_dark,
                                   white=not args.no_white, drift=not args.no_drift,
-                                  white_reflectance=args.white_reflectance)
+                                  white_reflectance=args.white_reflectance,
+                                  extra=_device_options(args.device_option))
     if args.print_plan:
         print(json.dumps(plan.to_json(), indent=2))
         return 0
@@ -166,7 +180,10 @@ def _print_registration(folder):
 def cmd_scan_resume(args):
     from .manual import cli_prompt
     from .repair import RepairError
-    from .runner import resume_session
+    from .runner import resume_session, session_state
+    if not args.repair and session_state(args.session)["complete"]:   # no lamps opened for nothing
+        print(f"{args.session} is complete: nothing to resume", file=sys.stderr)
+        return 0
     prompt = None if args.yes else cli_prompt
     printer = _Printer(args.quiet)
     said = []
@@ -267,11 +284,14 @@ def add_scan_parser(sub) -> None:
     p.add_argument("--geometry", default="three-light", choices=list(GEOMETRIES))
     p.add_argument("--rotations", action="store_true", help="rotate-and-rescan under the scanner lamp (0/90/180/270°)")
     p.add_argument("--scanner-lamp-only", action="store_true",
-                   help="only the passes the scanner's own lamp lights (no external lamp or reflector pass)")
+                   help="only the passes the scanner's own lamp lights: no external lamp, reflector "
+                   "pass or dark frame (a scanner without lamp-off-scan)")
     p.add_argument("--dpi", type=float, default=300.0)
     p.add_argument("--bit-depth", type=int, default=16, choices=(8, 16))
     p.add_argument("--area", help="LEFT,TOP,WIDTH,HEIGHT on the platen, millimetres")
     p.add_argument("--white-reflectance", type=float, default=1.0)
+    p.add_argument("--device-option", action="append", metavar="NAME=VALUE",
+                   help="a further device option for every pass (SANE: an option of `scanimage -A`), repeatable")
     p.add_argument("--no-dark", action="store_true")
     p.add_argument("--no-white", action="store_true")
     p.add_argument("--no-drift", action="store_true")

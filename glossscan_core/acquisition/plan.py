@@ -143,7 +143,8 @@ class ScanPlan:
 
 def plan_from_geometry(geometry: str = "three-light", dpi: float = 300.0, bit_depth: int = 16, *,
                        device: str = "", area_mm=None, lamp_channels: dict | None = None,
-                       rotations: bool = False, external: bool = True, **options) -> ScanPlan:
+                       rotations: bool = False, external: bool = True, extra: dict | None = None,
+                       **options) -> ScanPlan:
     """A plan for one of the paper's scanner geometries (``synthetic.GEOMETRIES``, Figure 1).
 
     The first light is the scanner's own lamp; every other light is an external lamp, switched
@@ -152,6 +153,7 @@ def plan_from_geometry(geometry: str = "three-light", dpi: float = 300.0, bit_de
     sheet under the scanner's own lamp turned by 0/90/180/270° (rotate-and-rescan), plus the
     other lights of the geometry that are not a 45° lamp. ``external`` False keeps only the
     passes the scanner's own lamp lights (a scanner without lamp-off-scan can do no other).
+    ``extra``: further device options for every pass (ScanSettings.extra).
     """
     if geometry not in GEOMETRIES:
         raise ScanPlanError(f"unknown geometry {geometry!r}; choose one of {', '.join(GEOMETRIES)}")
@@ -164,14 +166,16 @@ def plan_from_geometry(geometry: str = "three-light", dpi: float = 300.0, bit_de
             # The direction stays in the scanner frame; session.Pass.sheet_direction turns it back.
             lights.append(Light(f"{name} sheet {r}°", d, role, True, {}, r))
         entries = [e for e in entries[1:] if e[0] == "specular"]
-    if not external:
+    if not external:   # nor dark frames: they need the scanner's lamp off too
         entries = [] if rotations else entries[:1]
+        options["dark"] = False
     for i, (role, elev, az, name) in enumerate(entries):
         d = tuple(round(float(c), 9) for c in direction_from_angles(elev, az))
         first = i == 0 and not rotations
         channel = None if first else (lamp_channels or {}).get(name, len(lights) - (0 if rotations else 1))
         lights.append(Light(name, d, role, first, {} if channel is None else {int(channel): 1.0}))
-    settings = ScanSettings(device, float(dpi), int(bit_depth), True, None if area_mm is None else tuple(area_mm))
+    settings = ScanSettings(device, float(dpi), int(bit_depth), True, None if area_mm is None else tuple(area_mm),
+                            extra=dict(extra or {}))
     return ScanPlan(tuple(lights), settings, **options)
 
 
