@@ -24,7 +24,9 @@ import hashlib
 import json
 import os
 import re
+import shutil
 import struct
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -33,7 +35,7 @@ import tifffile
 from ..errors import FolderImportError, GlossScanError
 from ..geometry import direction_from_angles
 from ..imageio import SUPPORTED_EXTENSIONS, atomic_write_bytes, read_image
-from ..session import SESSION_FILE, session_document
+from ..session import SESSION_FILE, session_document, write_session
 from .base import shown_path
 from .journal import JOURNAL_FILE, PLAN_FILE, Journal, sha256_file
 from .runner import session_folder, session_lock, write_registered_session
@@ -160,13 +162,20 @@ def import_folder(source, dest, sidecar=None, pattern: str | None = None, dpi: f
         return _import(source, dest, desc, base, dpi, white_reflectance)
 
 
+def _one_line(text: str) -> str:
+    return " ".join(str(text).split())
+
+
 def _import(source: Path, dest: Path, desc: dict, base: Path, dpi, white_reflectance) -> Path:
+    """Check everything (files, sizes, dpi, the session document), then copy and write ``dest``;
+    a failure while writing leaves ``dest`` as empty as it was."""
     files = []  # relative names in the order they appear
-    if isinstance(desc.get("dark"), str):
-        files.append(desc["dark"])
-    for p in desc["passes"]:
-        for field in ("file", "white", "dark"):
-            if isinstance(p, dict) and isinstance(p.get(field), str) and p[field] not in files:
+    for i, p in enumerate([desc, *desc["passes"]]):
+        for field in ("file", "white", "dark") if i else ("dark",):
+            if field in p and not isinstance(p[field], str):
+                where = f"passes[{i - 1}].{field}" if i else field
+                raise FolderImportError(f"the description's {where} is {p[field]!r}; give a file name (a string)")
+            if isinstance(p.get(field), str) and p[field] not in files:
                 files.append(p[field])
     rename = {rel: Path(rel).name for rel in files}
     if len(set(rename.values())) != len(rename) or any(n in (SESSION_FILE, JOURNAL_FILE, PLAN_FILE) for n in rename.values()):
@@ -181,7 +190,7 @@ def _import(source: Path, dest: Path, desc: dict, base: Path, dpi, white_reflect
         if Path(rel).is_absolute() or ".." in Path(rel).parts:
             raise FolderImportError(f"{rel}: give file names relative to the sidecar's folder, without '..'")
         if not path.is_file():
-            raise FolderImportError(f"{path} is named in the description but does not exist")
+            raise FolderImportError(f"{path} is named in the description but is not a file there")
         if path.suffix.lower() not in SUPPORTED_EXTENSIONS:
             raise FolderImportError(f"{path.name}: unsupported file type; export the scans as 16-bit PNG or TIFF")
         if not os.access(path, os.R_OK):
@@ -189,14 +198,16 @@ def _import(source: Path, dest: Path, desc: dict, base: Path, dpi, white_reflect
         try:
             img = read_image(path)
             found_dpi = file_dpi(path)
+            digest = sha256_file(path)
         except (GlossScanError, OSError, ValueError) as exc:
-            raise FolderImportError(f"{path.name} cannot be read: {getattr(exc, 'strerror', None) or exc}") from exc
+            raise FolderImportError(f"{path.name} cannot be read: "
+                                    f"{_one_line(getattr(exc, 'strerror', None) or exc)}") from exc
         bits = {np.dtype(np.uint8): 8, np.dtype(np.uint16): 16}.get(img.array.dtype, 32)
-        facts[rel] = (img.shape, bits, found_dpi)
+        facts[rel] = (img.shape, bits, found_dpi, digest)
     ref = files[0] if not desc["passes"] else desc["passes"][0]["file"]
-    (rh, rw, rc), rbits, _ = facts[ref]
+    (rh, rw, rc), rbits, _, _ = facts[ref]
     dpis = {rel: f[2] for rel, f in facts.items() if f[2] is not None}
-    for rel, ((h, w, c), bits, _) in facts.items():
+    for rel, ((h, w, c), bits, _, _) in facts.items():
         if (h, w) != (rh, rw):
             raise FolderImportError(f"{rel} is {w} × {h} px but {ref} is {rw} × {rh} px; every pass must be "
                                     "scanned with the same area and resolution (rescan or crop alike)")
@@ -208,6 +219,8 @@ def _import(source: Path, dest: Path, desc: dict, base: Path, dpi, white_reflect
                                     "bit depth (16-bit preferred)")
     given = dpi if dpi is not None else desc.get("dpi")
     if given is not None:
+        if isinstance(given, bool) or not isinstance(given, (int, float)) or not 1e-3 <= given <= 1e6:
+            raise FolderImportError(f"the dpi {given!r} must be a number in 0.001..1e6")
         for rel, d in dpis.items():
             if abs(d - float(given)) > 0.5:
                 raise FolderImportError(f"{rel} records {d:g} dpi but the session is {float(given):g} dpi; "
@@ -221,24 +234,31 @@ def _import(source: Path, dest: Path, desc: dict, base: Path, dpi, white_reflect
         given = first
     else:
         raise FolderImportError("the files record no resolution; give the dpi (--dpi, or \"dpi\" in the sidecar)")
-    dest.mkdir(parents=True, exist_ok=True)
-    journal = Journal(dest)
-    journal.append("begin", plan=None, backend={"backend": "folder", "source": str(source.resolve())},
-                   steps=len(files))
-    checksums = {}
-    for i, rel in enumerate(files):
-        src = base / rel
-        data = src.read_bytes()
-        digest = hashlib.sha256(data).hexdigest()
-        target = dest / Path(rel).name
-        atomic_write_bytes(target, data)
-        if sha256_file(target) != digest or sha256_file(src) != digest:
-            raise FolderImportError(f"{rel}: the copy in {dest} does not match the source (the source changed "
-                                    "while importing, or the disk is failing); import again")
-        checksums[target.name] = digest
-        journal.append("pass", step=i, kind="import", file=target.name, source=str(src), sha256=digest,
-                       bytes=len(data), shape=list(facts[rel][0]), bit_depth=facts[rel][1], dpi=float(given),
-                       metadata={})
+    doc = _document(source, desc, rename, float(given), rbits, {rename[rel]: f[3] for rel, f in facts.items()},
+                    white_reflectance)
+    with tempfile.TemporaryDirectory(prefix=".glossscan-import-") as scratch:
+        try:
+            write_session(scratch, doc)   # the document must be one session.json takes, before any copy
+        except GlossScanError as exc:
+            why = str(exc).replace(str(Path(scratch) / SESSION_FILE), SESSION_FILE)
+            raise FolderImportError(f"the description does not make a valid session: {_one_line(why)}") from exc
+    made = not dest.exists()
+    try:
+        _copy_and_write(dest, source, base, files, facts, float(given), doc)
+    except BaseException:
+        # nothing of a failed import stays behind (the folder was empty, and the lock is held)
+        if made:
+            shutil.rmtree(dest, ignore_errors=True)
+        elif dest.is_dir():
+            for entry in dest.iterdir():
+                shutil.rmtree(entry, ignore_errors=True) if entry.is_dir() else entry.unlink(missing_ok=True)
+        raise
+    return dest
+
+
+def _document(source: Path, desc: dict, rename: dict, dpi: float, bits: int, checksums: dict,
+              white_reflectance) -> dict:
+    """The session.json document of an import, its files renamed into the session folder."""
     passes = []
     for p in desc["passes"]:
         q = dict(p)
@@ -246,8 +266,8 @@ def _import(source: Path, dest: Path, desc: dict, base: Path, dpi, white_reflect
             if field in q:
                 q[field] = rename[q[field]]
         passes.append(q)
-    doc = session_document(float(given), device={"backend": "folder", "source": str(source.resolve()), "bit_depth": rbits},
-                           passes=passes, metadata={"journal": journal.path.name, "checksums": checksums,
+    doc = session_document(dpi, device={"backend": "folder", "source": str(source.resolve()), "bit_depth": bits},
+                           passes=passes, metadata={"journal": JOURNAL_FILE, "checksums": checksums,
                                                     **({"import": desc["metadata"]} if isinstance(desc.get("metadata"), dict) else {})})
     for key in ("transfer", "white_reflectance", "created"):
         if key in desc:
@@ -256,9 +276,29 @@ def _import(source: Path, dest: Path, desc: dict, base: Path, dpi, white_reflect
         doc["white_reflectance"] = float(white_reflectance)
     if "dark" in desc:
         doc["dark"] = rename[desc["dark"]]
+    return doc
+
+
+def _copy_and_write(dest: Path, source: Path, base: Path, files: list, facts: dict, dpi: float, doc: dict) -> None:
+    dest.mkdir(parents=True, exist_ok=True)
+    journal = Journal(dest)
+    journal.append("begin", plan=None, backend={"backend": "folder", "source": str(source.resolve())},
+                   steps=len(files))
+    for i, rel in enumerate(files):
+        src = base / rel
+        data = src.read_bytes()
+        digest = hashlib.sha256(data).hexdigest()
+        target = dest / Path(rel).name
+        if digest != facts[rel][3]:
+            raise FolderImportError(f"{rel} changed while importing; import again once it is written")
+        atomic_write_bytes(target, data)
+        if sha256_file(target) != digest:
+            raise FolderImportError(f"{rel}: the copy in {dest} does not match the source (the disk is failing?); "
+                                    "import again")
+        journal.append("pass", step=i, kind="import", file=target.name, source=str(src), sha256=digest,
+                       bytes=len(data), shape=list(facts[rel][0]), bit_depth=facts[rel][1], dpi=dpi, metadata={})
     try:
         write_registered_session(dest, doc, journal)
     except GlossScanError as exc:
-        raise FolderImportError(f"the imported session does not load: {exc}") from exc
+        raise FolderImportError(f"the imported session does not load: {_one_line(exc)}") from exc
     journal.append("complete", session=SESSION_FILE)
-    return dest

@@ -149,6 +149,12 @@ def session_folder(path, must_exist: bool) -> Path:
     if must_exist and not exists:
         raise AcquisitionError(f"{shown} does not exist; give the folder of a session started with "
                                "`glossscan scan run`")
+    ancestor = folder.parent
+    while not ancestor.exists() and ancestor.parent != ancestor:
+        ancestor = ancestor.parent
+    if not ancestor.is_dir():
+        raise AcquisitionError(f"{shown_path(ancestor)} is a file, so no session folder can be made below it; "
+                               "give another folder")
     return Path(text)
 
 
