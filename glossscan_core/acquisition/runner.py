@@ -115,6 +115,9 @@ def _read_journal(folder: Path):
     """(journal, records, checked header) of a session started by :func:`run_session`."""
     journal = Journal(folder)
     if not journal.exists():
+        if (folder / PLAN_FILE).is_file():
+            raise JournalError(f"{folder} holds {PLAN_FILE} but no {JOURNAL_FILE}; run `glossscan scan resume "
+                               f"{folder} --repair` to rebuild the journal from it and the scans")
         raise JournalError(f"{folder} holds no {JOURNAL_FILE}, so no session was started there; "
                            "start one with `glossscan scan run`")
     records = journal.records()
@@ -168,6 +171,7 @@ def session_lock(folder: Path):
     """Hold the session's exclusive lock (:func:`glossscan_core.locks.exclusive_lock`, the file
     ``.NAME.lock`` beside the folder); BusyError when another process holds it for LOCK_GRACE_S."""
     deadline = time.monotonic() + LOCK_GRACE_S
+    folder = Path(folder).resolve()   # one lock for every path to the folder (symbolic links, '..')
     with contextlib.ExitStack() as stack:
         while True:
             try:
@@ -297,6 +301,20 @@ def _placement(step: Step, plan: ScanPlan) -> str:
 
 
 def _carry_out(folder, journal, head, backend, lights, prompt, progress, cancel) -> Path:
+    """Scan every step not done yet, then write session.json. A file system error (disk full,
+    read-only, the folder removed) becomes an AcquisitionError; the finished passes are kept."""
+    try:
+        return _scan_and_write(folder, journal, head, backend, lights, prompt, progress, cancel)
+    except OSError as exc:
+        lights.off()
+        error = AcquisitionError(f"writing the session {folder} failed: {exc.strerror or exc}; free space or fix "
+                                 f"the folder, then run `glossscan scan resume {folder}`")
+        with contextlib.suppress(OSError):
+            journal.append("error", error="OSError", message=str(error))
+        raise error from exc
+
+
+def _scan_and_write(folder, journal, head, backend, lights, prompt, progress, cancel) -> Path:
     plan = head.plan
     steps = plan.steps()
     done = _recover(folder, journal, steps)

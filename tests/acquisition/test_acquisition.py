@@ -369,3 +369,21 @@ def test_a_sheet_with_nothing_to_register_on_is_left_unregistered(tmp_path):
     assert set(why) == {p["file"] for p in doc["passes"][1:]}
     assert all("correlate only" in w and "fiducials" in w for w in why.values())
     assert load_session(folder).passes[1].registration is None
+
+
+def test_scanner_lamp_only_plan():
+    """What a scanner without lamp-off-scan can scan: its own lamp only, no dark frame."""
+    plan = plan_from_geometry("one-lamp", 300.0, rotations=True, external=False)
+    assert [light.rotation for light in plan.lights] == [0, 90, 180, 270]
+    assert all(light.scanner_lamp for light in plan.lights) and not plan.dark
+    assert [light.name for light in plan_from_geometry("three-light", 300.0, external=False).lights] == ["point light 1"]
+
+
+def test_a_sessions_plan_copy_is_a_plan_file(tmp_path, capsys):
+    """scan-plan.json (the header's second copy) can be given to `scan run --plan` as it is."""
+    from glossscan_core.cli import main
+    plan = plan_from_geometry("two-lamp", 150.0, drift=False)
+    out = run_session(tmp_path / "s", plan, SimulatedBackend(size_px=(16, 16)))
+    assert main(["scan", "run", "--out", str(tmp_path / "again"), "--plan", str(out / "scan-plan.json"),
+                 "--print-plan"]) == 0
+    assert json.loads(capsys.readouterr().out) == plan.to_json()

@@ -141,3 +141,37 @@ def test_unreadable_file_in_a_folder_import(tmp_path):
     assert len(res.stderr.splitlines()) == 1 and "cannot be read" in res.stderr and secret.name in res.stderr
     assert not (tmp_path / "s").exists()
     assert stat.S_IMODE(secret.stat().st_mode) == 0   # the source is left as it was
+
+
+@pytest.fixture
+def small_disk(tmp_path):
+    """A 200 KiB tmpfs (needs root and mount rights; skipped elsewhere), unmounted afterwards."""
+    mount = tmp_path / "disk"
+    mount.mkdir()
+    res = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=200k", "tmpfs", str(mount)], capture_output=True)
+    if res.returncode != 0:
+        pytest.skip(f"cannot mount a small tmpfs here: {res.stderr.decode().strip()}")
+    try:
+        yield mount
+    finally:
+        subprocess.run(["umount", str(mount)], check=True)
+
+
+def test_disk_full_mid_session_is_one_line_and_resumable(small_disk):
+    """Ten 64 px scans need ≈ 230 KiB: the disk fills up mid-session; with room again, the
+    session resumes to the passes of an uninterrupted run."""
+    out = small_disk / "s"
+    cmd = [sys.executable, "-m", "glossscan_core.cli", "scan", "run", "--out", str(out), "--geometry", "two-lamp",
+           "--size", "64", "--yes", "--quiet"]
+    res = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert res.returncode == 2 and len(res.stderr.splitlines()) == 1, res.stderr
+    assert "No space left on device" in res.stderr and "glossscan scan resume" in res.stderr
+    assert not list(out.glob(".*.tmp"))
+    subprocess.run(["mount", "-o", "remount,size=4m", str(small_disk)], check=True)
+    res = subprocess.run([sys.executable, "-m", "glossscan_core.cli", "scan", "resume", str(out), "--yes", "--quiet"],
+                         cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
+    reference = small_disk / "ref"
+    assert subprocess.run([*cmd[:6], str(reference), *cmd[7:]], cwd=ROOT, timeout=120).returncode == 0
+    pngs = lambda folder: {p.name: p.read_bytes() for p in folder.iterdir() if p.suffix == ".png"}  # noqa: E731
+    assert pngs(out) == pngs(reference)

@@ -138,3 +138,21 @@ def test_the_lock_lies_beside_the_folder_and_is_refused_in_process(tmp_path):
     deeper = tmp_path / "new" / "deeper" / "s"   # a parent not there yet is made, then the lock beside
     run_session(deeper, _plan(), SimulatedBackend(size_px=(SIZE, SIZE)))
     assert (deeper.parent / ".s.lock").is_file()
+
+
+def test_one_lock_for_every_path_to_the_session(tmp_path):
+    """A session reached through a symbolic link or '..' has the same lock as by its own path."""
+    out = tmp_path / "real" / "s"
+    cancel = threading.Event()
+    with pytest.raises(ScanCancelledError):
+        run_session(out, _plan(), SimulatedBackend(size_px=(SIZE, SIZE)), cancel=cancel,
+                    progress=lambda p: cancel.set())
+    (tmp_path / "link").symlink_to(out, target_is_directory=True)   # the session folder itself
+    from glossscan_core.acquisition import resume_session
+    from glossscan_core.acquisition.runner import session_lock
+    with session_lock(out):
+        for other in (tmp_path / "link", tmp_path / "real" / ".." / "real" / "s"):
+            with pytest.raises(BusyError, match=BUSY):
+                resume_session(other)
+    resume_session(tmp_path / "link")
+    load_session(out)
