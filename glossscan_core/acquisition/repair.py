@@ -38,17 +38,24 @@ class RepairError(JournalError):
 
 
 class Header:
-    """A session's plan and backend configuration, with their digest and the time it began."""
+    """A session's plan and backend configuration, with their digest and the time it began.
 
-    def __init__(self, raw_plan: dict, backend: dict, created: str, source: str):
+    source: where it was read, for messages (a file, or "the header of …").
+    """
+
+    def __init__(self, raw_plan: dict, backend: dict, created: str, source: str = "the plan"):
         self.raw_plan, self.backend, self.created, self.source = raw_plan, backend, created, source
         self.plan = ScanPlan.from_json(raw_plan)
         self.digest = plan_digest(raw_plan, backend)
 
+    def fields(self) -> dict:
+        """The fields of the journal's ``begin`` record (Journal.append adds event and version)."""
+        return {"time": self.created, "plan": self.raw_plan, "backend": self.backend,
+                "steps": len(self.plan.steps()), "plan_sha256": self.digest}
+
     def record(self) -> dict:
         """The journal's ``begin`` record of this header."""
-        return {"event": "begin", "time": self.created, "version": JOURNAL_VERSION, "plan": self.raw_plan,
-                "backend": self.backend, "steps": len(self.plan.steps()), "plan_sha256": self.digest}
+        return {"event": "begin", "version": JOURNAL_VERSION, **self.fields()}
 
     def mismatch(self, records: list[dict]) -> str | None:
         """Why the ``pass`` records were not scanned under this header, or None."""
@@ -137,11 +144,11 @@ def repair_journal(folder) -> str:
         raise RepairError([f"{folder} was imported from a folder of scans, not scanned from a plan; import it again "
                            "into a new folder"])
     passes = [r for r in records if r["event"] == "pass"]
-    tried, head = [], None
-    readers = [lambda: _read_plan_file(folder)]
+    tried, head, from_copy = [], None, True
+    readers = [(True, lambda: _read_plan_file(folder))]
     if records and records[0]["event"] == "begin":
-        readers.append(lambda: _header_of(records[0], f"the header of {journal.path}"))
-    for read in readers:
+        readers.append((False, lambda: _header_of(records[0], f"the header of {journal.path}")))
+    for is_copy, read in readers:
         try:
             candidate = read()
         except JournalError as exc:
@@ -149,7 +156,7 @@ def repair_journal(folder) -> str:
             continue
         why = candidate.mismatch(passes)
         if why is None:
-            head = candidate
+            head, from_copy = candidate, is_copy
             break
         tried.append(f"{candidate.source} does not belong to the recorded passes: {why}")
     if head is None:
@@ -171,12 +178,11 @@ def repair_journal(folder) -> str:
     if journal.exists():
         aside = journal.path.with_name(f"{journal.path.name}.damaged-{now_iso().replace(':', '')}")
         atomic_write_bytes(aside, journal.path.read_bytes())   # the damaged journal is never lost
-    if head.source != str(folder / PLAN_FILE):
+    if not from_copy:   # the copy was missing or damaged: the journal's own header makes it again
         write_plan_file(folder, head)
-    repair = {"event": "repair", "time": now_iso(), "header_from": Path(head.source).name
-              if head.source.endswith(PLAN_FILE) else "journal", "damaged_lines": damaged,
-              "damaged_copy": aside.name if aside else None}
+    repair = {"event": "repair", "time": now_iso(), "header_from": PLAN_FILE if from_copy else "journal",
+              "damaged_lines": damaged, "damaged_copy": aside.name if aside else None}
     atomic_write_bytes(journal.path, b"".join(encode_record(r) for r in [head.record(), *kept, repair]))
-    source = PLAN_FILE if head.source.endswith(PLAN_FILE) else "the journal's own header"
+    source = PLAN_FILE if from_copy else "the journal's own header"
     return (f"journal rebuilt: header from {source}, {len(latest)} recorded scan(s) verified by checksum, "
             f"{len(damaged)} damaged line(s) dropped" + (f" (the damaged journal is kept as {aside.name})" if aside else ""))

@@ -11,6 +11,11 @@ finished file that missed its journal record is moved aside (never overwritten, 
 for whole) and scanned again. When every step is done the runner writes session.json
 (format v1, :mod:`glossscan_core.session`) with the drift between the first pass and its repeat,
 and with every pass registered to the first (:func:`write_registered_session`).
+
+One process at a time writes a session: :func:`run_session` and :func:`resume_session` hold its
+lock (:func:`session_lock`) throughout. The session's header (plan and backend) is written to
+``scan-plan.json`` as well as to the journal, so that a damaged header can be rebuilt
+(:mod:`.repair`, ``resume_session(repair=True)``).
 """
 
 from __future__ import annotations
@@ -31,10 +36,10 @@ import tifffile
 
 from ..errors import AcquisitionError, BusyError, JournalError, RegistrationError, ScanCancelledError, ScanPlanError
 from ..imageio import atomic_write_bytes, read_image
+from ..locks import exclusive_lock, lock_path
 from ..registration import register, register_session
 from ..session import SESSION_FILE, load_session, open_pass, session_document, write_session
 from .base import Backend, Light, ScanResult, check_cancel, shown_path
-from ..locks import exclusive_lock, lock_path
 from .journal import JOURNAL_FILE, PLAN_FILE, Journal, now_iso, sha256_file
 from .plan import ScanPlan, Step, with_settings
 from .repair import Header, header, repair_journal, write_plan_file
@@ -133,7 +138,7 @@ def session_folder(path, must_exist: bool) -> Path:
     exists, and existing when ``must_exist``. Raises AcquisitionError saying what is wrong."""
     text = os.fspath(path)
     shown = shown_path(text)
-    if not text or "\0" in text or not text.isprintable():
+    if not text or not text.isprintable():
         raise AcquisitionError(f"the session folder name {shown} is empty or holds a NUL or control character; "
                                "choose a plain folder name")
     folder = Path(text).absolute()
@@ -207,10 +212,10 @@ def run_session(folder, plan: ScanPlan, backend: Backend, lights: Lights | None 
     with session_lock(folder):
         _check_new(folder)
         folder.mkdir(exist_ok=True)
-        head = Header(plan.to_json(), backend.config(), now_iso(), "the plan")
+        head = Header(plan.to_json(), backend.config(), now_iso())
         write_plan_file(folder, head)   # the header's second copy, before the journal starts
         journal = Journal(folder)
-        journal.append("begin", **{k: v for k, v in head.record().items() if k not in ("event", "version")})
+        journal.append("begin", **head.fields())
         return _carry_out(folder, journal, head, backend, lights or Lights(), prompt, progress, cancel)
 
 
