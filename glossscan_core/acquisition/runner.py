@@ -221,7 +221,7 @@ def run_session(folder, plan: ScanPlan, backend: Backend, lights: Lights | None 
 
 def _check_new(folder: Path) -> None:
     if folder.exists() and any(folder.iterdir()):
-        if Journal(folder).exists():
+        if Journal(folder).exists() or (folder / PLAN_FILE).exists():
             raise ScanPlanError(f"{folder} already holds a session; resume it (`glossscan scan resume {folder}`) "
                                 "or choose another folder")
         raise ScanPlanError(f"{folder} exists and is not empty; choose a new folder for the session")

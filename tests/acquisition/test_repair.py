@@ -162,3 +162,18 @@ def test_header_whole_but_plan_copy_gone_resumes_without_repair(killed, referenc
     res = _cli("resume", out, "--yes", "--quiet")
     assert res.returncode == 0, res.stderr
     assert _pngs(out) == _pngs(reference)
+
+
+def test_killed_before_the_journal_began(killed, reference, tmp_path):
+    """Only scan-plan.json was written (killed before the journal's first record): `scan run`
+    calls it a session, `scan resume` points to --repair, which scans the whole plan."""
+    out = tmp_path / "s"
+    out.mkdir()
+    shutil.copy(killed / PLAN_FILE, out / PLAN_FILE)
+    res = _cli("run", "--out", out, "--geometry", "two-lamp", "--size", SIZE, "--yes", "--quiet")
+    assert res.returncode == 2 and "already holds a session" in res.stderr
+    res = _cli("resume", out, "--yes", "--quiet")
+    assert res.returncode == 2 and "--repair" in res.stderr and len(res.stderr.splitlines()) == 1
+    res = _cli("resume", out, "--repair", "--yes", "--quiet")
+    assert res.returncode == 0, res.stderr
+    assert _pngs(out) == _pngs(reference) and _doc(out) == _doc(reference)

@@ -1,7 +1,7 @@
 """Two acquisition processes on one session folder: the session's lock lets exactly one proceed.
 
-Real `glossscan scan` processes started together on the simulated scanner (32 px, 0.25 s a pass, so
-that a session takes ≈ 2 s and the two overlap); the one refused exits 2 with one line of stderr,
+Real `glossscan scan` processes started together on the simulated scanner (32 px, 0.4 s a pass, so
+that a session takes ≈ 3 s and the two overlap); the one refused exits 2 with one line of stderr,
 and the surviving session holds the passes of one seed only, each matching its checksum.
 """
 
@@ -21,7 +21,7 @@ from glossscan_core.session import load_session
 from support import ROOT
 
 SIZE = 32
-SECONDS = 0.25
+SECONDS = 0.4
 BUSY = "is in use by another GlossScan process"
 
 
@@ -83,7 +83,7 @@ def test_two_runs_into_one_folder(tmp_path, references, trial):
 
 
 def _half_done(out, seed=1, steps=3):
-    """A session of ``seed`` stopped after ``steps`` passes (the saved backend scans 0.25 s a pass)."""
+    """A session of ``seed`` stopped after ``steps`` passes (the saved backend scans 0.4 s a pass)."""
     cancel = threading.Event()
     with pytest.raises(ScanCancelledError):
         run_session(out, _plan(), SimulatedBackend(size_px=(SIZE, SIZE), seed=seed, seconds_per_pass=SECONDS),
