@@ -178,7 +178,8 @@ def _import(source: Path, dest: Path, desc: dict, base: Path, dpi, white_reflect
             if isinstance(p.get(field), str) and p[field] not in files:
                 files.append(p[field])
     rename = {rel: Path(rel).name for rel in files}
-    if len(set(rename.values())) != len(rename) or any(n in (SESSION_FILE, JOURNAL_FILE, PLAN_FILE) for n in rename.values()):
+    reserved = (SESSION_FILE, JOURNAL_FILE, PLAN_FILE)
+    if len(set(rename.values())) != len(rename) or any(n in reserved for n in rename.values()):
         raise FolderImportError("two files to import share a name in different sub-folders (or one is called "
                                 f"{SESSION_FILE}, {JOURNAL_FILE} or {PLAN_FILE}); give them distinct names")
     facts = {}

@@ -185,4 +185,5 @@ def repair_journal(folder) -> str:
     atomic_write_bytes(journal.path, b"".join(encode_record(r) for r in [head.record(), *kept, repair]))
     source = PLAN_FILE if from_copy else "the journal's own header"
     return (f"journal rebuilt: header from {source}, {len(latest)} recorded scan(s) verified by checksum, "
-            f"{len(damaged)} damaged line(s) dropped" + (f" (the damaged journal is kept as {aside.name})" if aside else ""))
+            f"{len(damaged)} damaged line(s) dropped"
+            + (f" (the damaged journal is kept as {aside.name})" if aside else ""))

@@ -145,8 +145,9 @@ def session_folder(path, must_exist: bool) -> Path:
     if folder.parent == folder:
         raise AcquisitionError(f"{shown} is the root of the file system; choose a session folder below it")
     if len(os.fsencode(f".{folder.name}.lock")) > 255:
-        raise AcquisitionError(f"the session folder name {folder.name[:40]}… is {len(os.fsencode(folder.name))} bytes "
-                               "long; choose a name of at most 249 bytes (its lock file .NAME.lock sits beside it)")
+        raise AcquisitionError(f"the session folder name {folder.name[:40]}… is {len(os.fsencode(folder.name))} "
+                               "bytes long; choose a name of at most 249 bytes (its lock file .NAME.lock sits "
+                               "beside it)")
     try:
         is_dir = folder.is_dir()
         exists = is_dir or folder.exists()
