@@ -135,10 +135,17 @@ def repair_journal(folder) -> str:
     journal = Journal(folder)
     if journal.exists():
         try:
-            header(journal, journal.records())
-            return f"{journal.path} is whole: nothing to repair"
+            head = header(journal, journal.records())
         except JournalError:
             pass
+        else:
+            try:
+                if _read_plan_file(folder).digest == head.digest:
+                    return f"{journal.path} is whole: nothing to repair"
+            except JournalError:
+                pass
+            write_plan_file(folder, head)
+            return f"{journal.path} is whole; {PLAN_FILE} was missing or damaged and is written again from it"
     records, damaged = journal.scan() if journal.exists() else ([], [])
     if records and records[0]["event"] == "begin" and records[0].get("plan", {}) is None:
         raise RepairError([f"{folder} was imported from a folder of scans, not scanned from a plan; import it again "

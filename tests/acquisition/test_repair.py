@@ -162,6 +162,10 @@ def test_header_whole_but_plan_copy_gone_resumes_without_repair(killed, referenc
     res = _cli("resume", out, "--yes", "--quiet")
     assert res.returncode == 0, res.stderr
     assert _pngs(out) == _pngs(reference)
+    res = _cli("resume", out, "--repair", "--yes")   # the plan copy is made again from the whole header
+    assert res.returncode == 0 and "written again" in res.stderr, res.stderr
+    assert json.loads((out / PLAN_FILE).read_text())["plan"] == json.loads(
+        (reference / PLAN_FILE).read_text())["plan"]
 
 
 def test_killed_before_the_journal_began(killed, reference, tmp_path):
