@@ -3,7 +3,8 @@
 Records (every one has ``event`` and ``time``, ISO 8601 UTC):
 
 - ``begin`` (the header, first line): the plan and the backend configuration the session was
-  started with, and ``plan_sha256``, the digest of both (:func:`plan_digest`);
+  started with, ``plan_sha256``, the digest of both (:func:`plan_digest`), and ``lamps``, how
+  its lamps were switched (none, usb, manual);
 - ``pass``: a finished step — ``step``, ``kind``, ``file``, ``sha256``, ``bytes``, ``shape``,
   ``dpi``, ``metadata``, ``plan_sha256``; written only after the file was fsynced and renamed
   into place;

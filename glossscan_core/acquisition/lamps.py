@@ -278,6 +278,8 @@ class ControllerLights(Lights):
     dark frame); the controller is pinged during the scan and checked after it: if the lamps went
     off (watchdog) or the controller vanished, the pass is not kept."""
 
+    kind = "usb"
+
     def __init__(self, controller: LampController):
         self.controller = controller
         self._expected = None

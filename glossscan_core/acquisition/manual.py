@@ -33,6 +33,8 @@ def cli_prompt(message: str, stream_in=None, stream_out=None) -> None:
 class ManualLights(Lights):
     """Lamps switched by hand: asks once whenever the lamp set of the next pass differs."""
 
+    kind = "manual"
+
     def __init__(self, prompt=cli_prompt):
         self.prompt, self._current = prompt, object()
 

@@ -41,17 +41,21 @@ class Header:
     """A session's plan and backend configuration, with their digest and the time it began.
 
     source: where it was read, for messages (a file, or "the header of …").
+    lamps: how the lamps were switched (``Lights.kind``: none, usb, manual; None if not recorded).
     """
 
-    def __init__(self, raw_plan: dict, backend: dict, created: str, source: str = "the plan"):
+    def __init__(self, raw_plan: dict, backend: dict, created: str, source: str = "the plan",
+                 lamps: str | None = None):
         self.raw_plan, self.backend, self.created, self.source = raw_plan, backend, created, source
+        self.lamps = lamps
         self.plan = ScanPlan.from_json(raw_plan)
         self.digest = plan_digest(raw_plan, backend)
 
     def fields(self) -> dict:
         """The fields of the journal's ``begin`` record (Journal.append adds event and version)."""
         return {"time": self.created, "plan": self.raw_plan, "backend": self.backend,
-                "steps": len(self.plan.steps()), "plan_sha256": self.digest}
+                "steps": len(self.plan.steps()), "plan_sha256": self.digest,
+                **({"lamps": self.lamps} if self.lamps is not None else {})}
 
     def record(self) -> dict:
         """The journal's ``begin`` record of this header."""
@@ -82,7 +86,9 @@ def _header_of(raw: dict, source: str) -> Header:
     if not isinstance(raw.get("plan"), dict) or not isinstance(raw.get("backend"), dict):
         raise JournalError(f"{source} holds no plan and backend configuration")
     try:
-        head = Header(raw["plan"], raw["backend"], str(raw.get("time") or raw.get("created") or now_iso()), source)
+        lamps = raw.get("lamps") if isinstance(raw.get("lamps"), str) else None
+        head = Header(raw["plan"], raw["backend"], str(raw.get("time") or raw.get("created") or now_iso()), source,
+                      lamps)
     except ScanPlanError as exc:
         raise JournalError(f"{source}: {exc}") from exc
     if raw.get("plan_sha256", head.digest) != head.digest:
@@ -108,7 +114,7 @@ def header(journal: Journal, records: list[dict]) -> Header:
 def write_plan_file(folder: Path, head: Header) -> None:
     """Write ``scan-plan.json`` (atomically): the second copy of the header."""
     doc = {"format": _PLAN_FORMAT, "version": JOURNAL_VERSION, "created": head.created, "plan": head.raw_plan,
-           "backend": head.backend, "plan_sha256": head.digest}
+           "backend": head.backend, "plan_sha256": head.digest, "lamps": head.lamps}
     atomic_write_bytes(Path(folder) / PLAN_FILE, (json.dumps(doc, indent=1, sort_keys=True) + "\n").encode("utf-8"))
 
 

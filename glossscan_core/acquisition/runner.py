@@ -67,7 +67,10 @@ class SessionProgress:
 
 class Lights:
     """How the lamps of each step are switched. The base class does nothing (the scanner's own
-    lamp only, or the simulator); see :mod:`.lamps` (USB controller) and :mod:`.manual`."""
+    lamp only, or the simulator); see :mod:`.lamps` (USB controller) and :mod:`.manual`.
+    ``kind`` (the CLI's ``--lamps`` value) is kept in the session's header."""
+
+    kind = "none"
 
     def set(self, light: Light | None, step: Step) -> None:
         """Switch the lamps for ``step`` (``light`` None: every external lamp off, a dark frame)."""
@@ -213,11 +216,12 @@ def run_session(folder, plan: ScanPlan, backend: Backend, lights: Lights | None 
     with session_lock(folder):
         _check_new(folder)
         folder.mkdir(exist_ok=True)
-        head = Header(plan.to_json(), backend.config(), now_iso())
+        lights = lights or Lights()
+        head = Header(plan.to_json(), backend.config(), now_iso(), lamps=lights.kind)
         write_plan_file(folder, head)   # the header's second copy, before the journal starts
         journal = Journal(folder)
         journal.append("begin", **head.fields())
-        return _carry_out(folder, journal, head, backend, lights or Lights(), prompt, progress, cancel)
+        return _carry_out(folder, journal, head, backend, lights, prompt, progress, cancel)
 
 
 def _check_new(folder: Path) -> None:
@@ -255,9 +259,14 @@ def resume_session(folder, backend: Backend | None = None, lights: Lights | None
         elif backend.config().get("backend") != head.backend.get("backend"):
             raise ScanPlanError(f"{folder} was started with the {head.backend.get('backend')!r} backend, "
                                 f"not {backend.name!r}; resume it with the same backend")
+        lights = lights or Lights()
+        external = any(not light.scanner_lamp for light in head.plan.lights)
+        if external and head.lamps in ("usb", "manual") and lights.kind == "none":
+            raise ScanPlanError(f"{folder} was scanned with lamps switched ({head.lamps}), and its remaining passes "
+                                f"need them; resume it with `--lamps {head.lamps}` (or the other of usb and manual)")
         notify(f"resuming {folder}: {len(done)} scan(s) done, {len(head.plan.steps()) - len(done)} to go")
-        journal.append("resume", done=done)
-        return _carry_out(folder, journal, head, backend, lights or Lights(), prompt, progress, cancel)
+        journal.append("resume", done=done, lamps=lights.kind)
+        return _carry_out(folder, journal, head, backend, lights, prompt, progress, cancel)
 
 
 def _check_plan(plan: ScanPlan, backend: Backend) -> None:

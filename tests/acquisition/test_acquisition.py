@@ -387,3 +387,23 @@ def test_a_sessions_plan_copy_is_a_plan_file(tmp_path, capsys):
     assert main(["scan", "run", "--out", str(tmp_path / "again"), "--plan", str(out / "scan-plan.json"),
                  "--print-plan"]) == 0
     assert json.loads(capsys.readouterr().out) == plan.to_json()
+
+
+def test_resume_needs_the_lamps_the_session_was_scanned_with(tmp_path, capsys):
+    """A session whose passes need external lamps switched by hand is not resumed without them
+    (the passes would be scanned in the dark); with manual (or USB) lamps it goes on."""
+    from glossscan_core.cli import main
+    out = tmp_path / "s"
+    asked, cancel = [], threading.Event()
+    with pytest.raises(ScanCancelledError):
+        run_session(out, plan_from_geometry("two-lamp", 300.0, drift=False), SimulatedBackend(size_px=(16, 16)),
+                    lights=ManualLights(asked.append), progress=lambda p: p.step == 3 and cancel.set(), cancel=cancel)
+    assert Journal(out).records()[0]["lamps"] == "manual"
+    with pytest.raises(ScanPlanError, match="--lamps manual"):
+        resume_session(out)
+    assert main(["scan", "resume", str(out), "--yes", "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert len(err.splitlines()) == 1 and "--lamps manual" in err
+    assert sorted(Journal(out).passes()) == [0, 1]   # nothing scanned
+    resume_session(out, lights=ManualLights(asked.append))
+    load_session(out)
