@@ -59,6 +59,18 @@ REQUIRED = ("albedo", "normal")
 _PAIRED = ("sigma", "k")
 
 
+#: channel counts a map may have, by MapFile.channels (None: a colour map, grey or RGB)
+_CHANNELS = {None: (1, 3)}
+
+
+def _non_finite(array, half=False) -> int:
+    """Values of ``array`` that are NaN or infinite (with ``half``: or beyond float16's ±65504)."""
+    array = np.asarray(array)
+    if half:
+        return int(array.size - np.count_nonzero(np.abs(array) <= np.finfo(np.float16).max))
+    return int(array.size - np.count_nonzero(np.isfinite(array)))
+
+
 def _folder(folder) -> Path:
     folder = Path(folder)
     if not folder.is_dir():
@@ -81,9 +93,14 @@ def read_map(folder, key: str) -> np.ndarray:
         array, _ = read_exr(path)
     except ImageError as exc:
         raise MapSetError(f"{exc}; the map is damaged or not a GlossScan map, reconstruct the session again") from exc
-    if spec.channels == 3 and array.shape[2] != 3:
-        raise MapSetError(f"{path} has {array.shape[2]} channel(s), not 3 ({spec.meaning}); "
-                          "reconstruct the session again")
+    allowed = _CHANNELS.get(spec.channels, (spec.channels,))
+    if array.shape[2] not in allowed:
+        raise MapSetError(f"{path} has {array.shape[2]} channel(s), not {' or '.join(map(str, allowed))} "
+                          f"({spec.meaning}); reconstruct the session again")
+    bad = _non_finite(array)
+    if bad:
+        raise MapSetError(f"{path} holds {bad} non-finite value(s) (NaN or infinite) of {array.size} "
+                          f"({spec.meaning}); the map is damaged, reconstruct the session again")
     if spec.channels == 1:
         array = array[..., 0]
     return array.astype(np.int32) if key == "labels" else array
@@ -206,8 +223,15 @@ class MapSet:
         each file atomically; returns the file names written. The EXR headers get
         ``glossscan:dpi`` (when ``dpi`` is set), ``attributes`` (str → str) and ``glossscan:meaning``.
         ``durable`` False leaves the fsync to the caller (:func:`glossscan_core.imageio.sync_tree`).
-        report.json is the caller's."""
+        report.json is the caller's. Raises MapSetError, before writing any file, when a map holds
+        a non-finite value (no map set holds one: it is a bug in what computed the map)."""
         folder = Path(folder)
+        for key, array in self.maps.items():
+            bad = _non_finite(array, MAP_FILES[key].half)
+            if bad:
+                raise MapSetError(f"the {key} map ({MAP_FILES[key].file}) holds {bad} non-finite value(s) "
+                                  f"(NaN, infinite or beyond its float range) of {np.asarray(array).size}; nothing "
+                                  "was written — this is a bug in GlossScan, please report it with the session")
         head = {} if self.dpi is None else {"glossscan:dpi": str(self.dpi)}
         written = []
         for key, array in self.maps.items():

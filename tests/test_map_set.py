@@ -153,3 +153,69 @@ def test_report_dpi_must_be_a_number(folder):
     (folder / REPORT_FILE).write_text(json.dumps({"size_px": [W, H], "dpi": "high"}))
     with pytest.raises(MapSetError, match="dpi 'high' is not a number"):
         MapSet.read(folder)
+
+
+@pytest.mark.parametrize("key, bad", [("albedo", np.nan), ("normal", np.inf), ("height", -np.inf), ("sigma", np.nan),
+                                      ("normal_confidence", 1e6)])   # 1e6 is beyond the half float it is stored in
+def test_write_refuses_non_finite_maps(tmp_path, key, bad):
+    maps = map_set()
+    getattr(maps, key).reshape(-1)[[7, 20]] = bad               # two values (a view: the maps are contiguous)
+    with pytest.raises(MapSetError) as caught:
+        maps.write(tmp_path)
+    message = str(caught.value)
+    assert f"the {key} map ({MAP_FILES[key].file}) holds 2 non-finite value(s)" in message and "\n" not in message
+    assert not list(tmp_path.iterdir())                          # nothing written, not even the good maps
+
+
+@pytest.mark.parametrize("key, bad", [("albedo", np.nan), ("normal", np.inf), ("specular", -np.inf)])
+def test_non_finite_maps_are_refused_on_reading(folder, key, bad):
+    field = {"specular": "k"}.get(key, key)
+    array = read_map(folder, field)
+    array.reshape(-1)[5] = bad
+    write_exr(folder / f"{key}.exr", array)
+    with pytest.raises(MapSetError, match=f"{key}.exr holds 1 non-finite value"):
+        MapSet.read(folder)
+    with pytest.raises(MapSetError, match=f"{key}.exr holds 1 non-finite value"):
+        load_maps(folder)
+
+
+@pytest.mark.parametrize("key, channels, allowed", [("albedo", 2, "1 or 3"), ("albedo", 4, "1 or 3"),
+                                                    ("roughness", 3, "1"), ("height", 3, "1")])
+def test_wrong_channel_counts_are_refused(folder, key, channels, allowed):
+    write_exr(folder / f"{key}.exr", np.ones((H, W, channels), np.float32),
+              channels=[f"C{i}" for i in range(channels)])
+    with pytest.raises(MapSetError, match=f"{key}.exr has {channels} channel\\(s\\), not {allowed} "):
+        MapSet.read(folder)
+
+
+def test_grey_albedo_reads_back(tmp_path):
+    maps = map_set()
+    maps.albedo = maps.albedo[..., :1].copy()
+    maps.write(tmp_path)
+    assert MapSet.read(tmp_path).albedo.shape == (H, W, 1)
+
+
+def test_relight_refuses_maps_of_different_sizes(folder, tmp_path, capsys):
+    from glossscan_core.cli import main
+    write_exr(folder / "normal.exr", read_map(folder, "normal")[: H // 2, : W // 2])
+    with pytest.raises(MapSetError, match=f"normal.exr is {W // 2} × {H // 2} px .*albedo.exr is {W} × {H} px"):
+        load_maps(folder)
+    assert main(["relight", str(folder), "--out", str(tmp_path / "lit.png")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("glossscan: error: ") and err.count("\n") == 1 and "one size" in err
+    assert not (tmp_path / "lit.png").exists()
+
+
+def test_relight_checks_the_arrays_it_is_given():
+    from glossscan_core.relight import relight
+    m = map_set()
+    image = relight(m.albedo, m.normal, m.sigma, m.k, 45.0, 30.0)
+    assert image.shape == (H, W, 3) and np.isfinite(image).all()
+    for args, message in [((m.albedo, m.normal[:-1], m.sigma, m.k), "normal map is 13 × 8 px but the albedo is 13 × 9"),
+                          ((m.albedo, m.normal, m.sigma[:, :-1], m.k), "sigma map is 12 × 9 px"),
+                          ((m.albedo[..., :2], m.normal, m.sigma, m.k), r"albedo map has shape \(9, 13, 2\)"),
+                          ((m.albedo, m.normal[..., :2], None, None), "normal map has shape"),
+                          ((m.albedo, m.normal, m.sigma, None), "σ and k go together"),
+                          ((np.full_like(m.albedo, np.nan), m.normal, None, None), "albedo map holds non-finite")]:
+        with pytest.raises(MapSetError, match=message):
+            relight(*args, 45.0, 30.0)
