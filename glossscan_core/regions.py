@@ -42,14 +42,24 @@ def segment_albedo(albedo, mask=None, max_regions=6, tolerance=DEFAULT_TOLERANCE
     k-means in L*a*b* on a deterministic sample of ``sample_size`` pixels, for K = 1, 2, …
     ``max_regions``; the smallest K whose mean ΔE*ab to the centres is ≤ ``tolerance`` wins.
     Clusters holding less than ``min_fraction`` of the sample are merged into the nearest
-    other one. Pixels outside ``mask`` get the label of their nearest centre too.
+    other one. Pixels outside ``mask`` get the label of their nearest centre too. Only pixels
+    with a finite albedo are sampled (non-finite ones get label 0); every centre returned labels
+    at least one pixel. Raises GlossScanError when no pixel's albedo is finite.
     """
     if not 1 <= int(max_regions) <= MAX_REGIONS:
         raise GlossScanError(f"max_regions is {max_regions}; give a number of colour regions from 1 to {MAX_REGIONS}")
     h, w = albedo.shape[:2]
+    flat = albedo.reshape(-1, albedo.shape[-1])
+    finite = np.isfinite(flat).all(axis=1)
+    if not finite.all():
+        if not finite.any():
+            raise GlossScanError("no pixel of the albedo is finite, so it has no colour regions; the passes "
+                                 "hold no usable value (check the session's light intensities and files)")
+        inside = finite if mask is None else finite & np.asarray(mask, bool).ravel()
+        mask = inside if inside.any() else finite
     rng = np.random.default_rng(seed)
     pick = _sample_pixels(None if mask is None else np.asarray(mask, bool).ravel(), h * w, sample_size, rng)
-    sample = albedo_to_lab(albedo.reshape(-1, albedo.shape[-1])[pick])
+    sample = albedo_to_lab(flat[pick])
     centres = sample.mean(axis=0, keepdims=True)
     for k in range(1, max_regions + 1):
         if k > 1:
@@ -58,7 +68,18 @@ def segment_albedo(albedo, mask=None, max_regions=6, tolerance=DEFAULT_TOLERANCE
         if d.min(axis=1).mean() <= tolerance:
             break
     centres = _merge_small(sample, np.asarray(centres, np.float32), min_fraction)
-    return label_pixels(albedo, centres), centres
+    return compact_regions(label_pixels(albedo, centres), centres)
+
+
+def compact_regions(labels, centres):
+    """(labels, centres) without the centres that label no pixel, the others renumbered in order,
+    so that every label 0 … R − 1 of the map has pixels and ``labels.max() + 1 == len(centres)``."""
+    counts = np.bincount(labels.ravel(), minlength=len(centres))
+    keep = counts[:len(centres)] > 0
+    if keep.all():
+        return labels, centres
+    new = (np.cumsum(keep) - 1).astype(np.uint8)
+    return new[labels], centres[keep]
 
 
 def _sample_pixels(mask, size, count, rng):
@@ -89,7 +110,9 @@ def label_pixels(albedo, centres, band_pixels=1 << 18):
     """Label (H, W) uint8 of the nearest centre in L*a*b* for every pixel of ``albedo`` (H, W, C).
 
     Instead of converting every pixel to L*a*b*, the nearest centre is tabulated once on a
-    grid of LUT_LEVELS per channel and each pixel looks its cell up (two table reads).
+    grid of LUT_LEVELS per channel and each pixel looks its cell up (two table reads); a pixel
+    beyond the table (a channel above LUT_MAX) is converted and labelled exactly, one with a
+    non-finite channel gets label 0.
     """
     h, w, ch = albedo.shape
     grid = LUT_MAX * np.linspace(0.0, 1.0, LUT_LEVELS) ** 3  # the ρ of each level
@@ -108,11 +131,18 @@ def label_pixels(albedo, centres, band_pixels=1 << 18):
     scale = np.float32(_FINE_STEPS / LUT_MAX)
 
     def band(rows):
-        fine_idx = np.clip(flat[rows] * scale, 0, _FINE_STEPS - 1).astype(np.int32)
+        values = flat[rows]
+        # fmax/fmin take NaN to 0: a NaN cast to an index is undefined
+        fine_idx = np.fmin(np.fmax(values * scale, 0), _FINE_STEPS - 1).astype(np.int32)
         index = level_by_channel[0][fine_idx[:, 0]]
         for c in range(1, ch):
             index += level_by_channel[c][fine_idx[:, c]]
         labels[rows] = table[index]
+        if not values.max() <= LUT_MAX:   # beyond the table, or NaN
+            beyond = np.flatnonzero(~(values <= LUT_MAX).all(axis=1))
+            exact = values[beyond]
+            ok = np.isfinite(exact).all(axis=1)
+            labels[rows][beyond] = np.where(ok, _nearest(albedo_to_lab(np.where(ok[:, None], exact, 0)), centres), 0)
 
     map_chunks(band, h * w, band_pixels)
     return labels.reshape(h, w)

@@ -12,7 +12,7 @@ from ..gloss.separation import region_noise, specular_from_residual, specular_re
 from ..normals.photometric_stereo import COPLANAR_TOLERANCE, light_conditioning
 from ..parallel import map_chunks
 from ..reflectance import NEGLIGIBLE_LOBE, lobe_angles, torrance_sparrow
-from ..regions import albedo_to_lab, label_pixels, segment_albedo
+from ..regions import albedo_to_lab, compact_regions, label_pixels, segment_albedo
 from .passes import BAND_ROWS
 
 
@@ -212,7 +212,7 @@ def material_regions(albedo, usable, free, max_regions):
     kept = np.flatnonzero(keep)
     nearest = kept[np.argmin(((centres[:, None, :] - centres[kept][None]) ** 2).sum(axis=-1), axis=1)]
     keep |= (centres[:, 0] <= centres[nearest, 0]) | (pixels >= pixels[nearest])
-    return label_pixels(albedo, centres[keep]), centres[keep], len(centres)
+    return (*compact_regions(label_pixels(albedo, centres[keep]), centres[keep]), len(centres))
 
 
 def refine_and_segment(session, readers, maps, max_regions, window, progress, clipped_counts):

@@ -8,15 +8,18 @@ from ..parallel import map_chunks
 from .passes import BAND_ROWS
 
 
-def region_peak_albedo(session, readers, unsolved, labels):
-    """§3.1 albedo of each region, (R, C): the histogram peak of the first lamp pass, on a grid of
-    about 4 Mpx."""
+def region_peak_albedo(session, readers, unsolved, labels, regions):
+    """§3.1 albedo of each of the ``regions`` regions, (R, C): the histogram peak of the first lamp
+    pass, on a grid of about 4 Mpx; NaN for a region with no solved, unclipped pixel there."""
     first = session.diffuse_passes[0]
     step = max(1, int(np.ceil(np.sqrt(session.height * session.width / 4e6))))
     values, clipped = readers[first.index].read(slice(None, None, step))
     grid = (slice(None, None, step), slice(None, None, step))
-    return histogram_peak_albedo(values[:, ::step], first.light.direction,
+    peak = histogram_peak_albedo(values[:, ::step], first.light.direction,
                                  ~clipped[:, ::step] & ~unsolved[grid], labels[grid])
+    out = np.full((regions, peak.shape[1]), np.nan)
+    out[:min(regions, len(peak))] = peak[:regions]   # a region off the grid has no row
+    return out
 
 
 def build_report(session, method, reason, maps, gloss, labels, centres, peak_albedo, clipped_counts,
@@ -24,7 +27,7 @@ def build_report(session, method, reason, maps, gloss, labels, centres, peak_alb
     """The report dict (report.json without its timings and file list, which publishing adds).
 
     maps: NormalMaps; gloss: GlossMaps or None; centres: (R, 3) CIE L*a*b* of the regions;
-    peak_albedo: :func:`region_peak_albedo`; clipped_counts: clipped pixels per pass file.
+    peak_albedo: :func:`region_peak_albedo` (None in the report where NaN); clipped_counts: clipped pixels per pass file.
     """
     report = {
         "glossscan": __version__, "session": str(session.root), "method": method, "method_reason": reason,
@@ -41,7 +44,7 @@ def build_report(session, method, reason, maps, gloss, labels, centres, peak_alb
     pixels, albedo_sums = region_sums(labels, maps.albedo, len(centres))
     for r, lab in enumerate(centres):
         entry = {"label": r, "lab": [round(float(v), 2) for v in lab], "pixels": int(pixels[r]),
-                 "albedo_histogram_peak": [round(float(v), 5) for v in peak_albedo[r]],
+                 "albedo_histogram_peak": [round(float(v), 5) if np.isfinite(v) else None for v in peak_albedo[r]],
                  "albedo_mean": [round(float(v), 5) for v in albedo_sums[r] / max(pixels[r], 1)]}
         if gloss:
             entry.update(gloss.fits[r].as_dict())
