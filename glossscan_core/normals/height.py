@@ -9,6 +9,7 @@ periodic.
 import numpy as np
 from scipy import fft
 
+from ..errors import SessionError
 from ..geometry import gradients_from_normals
 
 
@@ -49,6 +50,18 @@ def integrate_gradients(p, q, pixel_pitch):
 
 
 def height_from_normals(normal, pixel_pitch_mm, min_nz=0.05):
-    """Height map in millimetres from unit normals (H, W, 3) and the pixel pitch (25.4/dpi mm)."""
+    """Height map in millimetres, float32, from unit normals (H, W, 3) and the pixel pitch (25.4/dpi mm).
+
+    Integrated in pixel units, then scaled by the pitch; raises SessionError when the pitch is not
+    finite and positive or the heights in millimetres would leave float32's range (an absurd dpi).
+    """
+    pitch = float(pixel_pitch_mm)
     p, q = gradients_from_normals(normal, min_nz)
-    return integrate_gradients(p, q, pixel_pitch_mm)
+    z = integrate_gradients(p, q, 1.0)
+    peak = float(np.abs(z).max()) if z.size else 0.0
+    f32 = np.finfo(np.float32)
+    if not (np.isfinite(pitch) and f32.tiny <= pitch <= f32.max / max(peak, 1.0)):
+        raise SessionError(f"a pixel pitch of {pitch:g} mm ({25.4 / pitch if pitch else float('inf'):g} dpi) gives "
+                           "heights outside a float32 map's range; give the scan's true dpi in session.json")
+    z *= np.float32(pitch)
+    return z
