@@ -141,7 +141,7 @@ def _normals_two_lamp(session, readers, clipped_counts, progress):
     pinv = np.linalg.pinv(lights @ basis).astype(np.float32)
     pseudo = np.linalg.norm(np.einsum("kn,nhwc->hwck", pinv, images), axis=-1)
     mask = valid.all(axis=0)
-    albedo_map, labels = _region_albedo(pseudo, pseudo, np.array([0.0, 0.0, 1.0]), mask)
+    albedo_map, labels = raw_regions = _region_albedo(pseudo, pseudo, np.array([0.0, 0.0, 1.0]), mask)
     del pseudo
     specular = specular_light = None
     lobes = None
@@ -162,6 +162,11 @@ def _normals_two_lamp(session, readers, clipped_counts, progress):
                                           specular_valid=specular_ok)
         except TwoLampError:
             lobes = None                      # reflector off the lamps' plane: passes taken as diffuse
+        if lobes is not None and not (np.isfinite(lobes.albedo).all() and (lobes.albedo > 0).all()):
+            # the lobes explain the passes with no positive albedo left (measured: identical passes under
+            # both lamps): no lobe model of this sheet; the passes are taken as diffuse
+            lobes = None
+            albedo_map, labels = raw_regions
         if lobes is not None:
             # where a lobe came off, |g_in| > ρ may be what the model left of it: not a varying albedo
             lobe_free = grey(images - lobes.images).max(axis=0) <= NEGLIGIBLE_LOBE
