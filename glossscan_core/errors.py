@@ -41,6 +41,11 @@ class BusyError(GlossScanError):
     """Another GlossScan process holds the lock of the output folder or session being written."""
 
 
+class UnsolvableSessionError(GlossScanError):
+    """The passes of a session cannot give a map set: clipped, black or unusable values, or too
+    few pixels solved."""
+
+
 class MapSetError(GlossScanError):
     """A map set folder is missing, incomplete, or holds unreadable or mismatched maps."""
 

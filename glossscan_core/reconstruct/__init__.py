@@ -4,7 +4,8 @@ Stages: calibrated passes → normals and albedo (:mod:`.normals`: photometric s
 lamps §4.1 or shape from shading §3.2) → regions by albedo colour → specular separation and σ, k
 per region and per pixel (:mod:`.gloss`, §3.3 eqs. 1–5), with the joint refinement → histogram-peak
 albedo per region (§3.1) → height → files (:mod:`.publish`). Passes are read in bands of rows
-(:mod:`.passes`) so that memory stays bounded on large scans.
+(:mod:`.passes`) so that memory stays bounded on large scans. A session whose passes cannot give a
+result is refused before the expensive stages (:mod:`.validate`).
 """
 import time
 from pathlib import Path
@@ -19,6 +20,7 @@ from .gloss import GlossMaps, estimate_gloss, refine_and_segment, refinement_blo
 from .normals import NormalMaps, estimate_normals
 from .publish import check_output, write_map_set
 from .report import build_report, region_peak_albedo
+from .validate import check_passes, check_solved, usable_values
 
 __all__ = ["reconstruct", "NormalMaps", "GlossMaps"]
 
@@ -44,6 +46,8 @@ def reconstruct(session_dir, out_dir, method="auto", force=False, window=31, max
 
     clock = time.perf_counter()
     readers = {p.index: open_pass(scan, p) for p in scan.passes}
+    check_passes(session, readers)    # every pass used holds a usable, lit pixel
+    readers = usable_values(readers)  # non-finite and overflowing values are skipped as clipped
     # turned passes turned back; passes registered at acquisition (or turned) warped onto the first
     readers, registration = register_passes(scan, readers)
     for entry in registration.values():
@@ -57,6 +61,9 @@ def reconstruct(session_dir, out_dir, method="auto", force=False, window=31, max
     maps = estimate_normals(session, readers, clipped_counts, progress, method=method, fallback=requested == "auto")
     method, reason = maps.fallback or (method, reason)
     timings["normals"] = time.perf_counter() - clock
+    warnings = check_solved(session, method, maps, clipped_counts)   # too few solved: an error here
+    for warning in warnings:
+        progress(f"warning: {warning}")
     clock = time.perf_counter()
     blocker = refinement_blocker(session, joint_refinement)
     if blocker:   # the albedo segmented as it is; the ps2 and sfs methods cleaned their passes of lobes
@@ -74,11 +81,12 @@ def reconstruct(session_dir, out_dir, method="auto", force=False, window=31, max
         timings["joint_refinement"] = time.perf_counter() - clock
 
     clock = time.perf_counter()
-    peak_albedo = region_peak_albedo(session, readers, maps.unsolved, labels)
+    peak_albedo = region_peak_albedo(session, readers, maps.unsolved, labels, len(centres))
     del readers
     report = build_report(session, method, reason, maps, gloss, labels, centres, peak_albedo, clipped_counts,
                           registration, refinement)
     report["segmentation"] = segmentation
+    report["warnings"] = warnings
     timings["report"] = time.perf_counter() - clock
 
     clock = time.perf_counter()
