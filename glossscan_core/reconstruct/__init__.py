@@ -31,7 +31,9 @@ def reconstruct(session_dir, out_dir, method="auto", force=False, window=31, max
 
     Everything is written into a temporary folder beside ``out_dir`` and moved into place at
     the end, so a failed run leaves no partial output; an existing non-empty ``out_dir`` is
-    replaced only with ``force``, and never when it holds the session itself.
+    replaced only with ``force``, and never when it holds the session itself. A session whose
+    passes cannot give a result (:mod:`.validate`) raises UnsolvableSessionError before the
+    expensive stages.
     """
     progress = progress or (lambda message: None)
     t_start = time.perf_counter()

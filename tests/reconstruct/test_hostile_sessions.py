@@ -231,6 +231,11 @@ def test_height_refuses_an_absurd_pixel_pitch(pitch):
 
 
 # --------------------------------------------------------------------------- solvable, however odd
+def test_a_plain_session_has_no_warnings(sessions, tmp_path):
+    maps = solved(sessions(), tmp_path)
+    assert maps.report["warnings"] == [] and maps.report["unsolved_pixels"] == 0
+
+
 @pytest.mark.parametrize("geometry", GEOMETRIES)
 @pytest.mark.parametrize("joint", [True, False], ids=["joint", "no-joint"])
 def test_small_intensity(sessions, tmp_path, geometry, joint):
