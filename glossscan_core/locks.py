@@ -3,8 +3,9 @@
 A lock is an advisory OS lock (``flock`` on POSIX, ``msvcrt.locking`` on Windows) held on a small
 file: ``.NAME.lock`` beside the folder, so a folder that does not exist yet can be locked and the
 lock file never ends up inside a published map set. The OS drops the lock when the process ends,
-however it ends (``kill -9`` included), so a stale lock file never blocks a later run; the file
-itself is left in place (removing it would race with a process that just opened it).
+however it ends (``kill -9`` included), so a stale lock file never blocks a later run. The holder
+removes the file when it is done; a process that opened it just before then finds, once it holds
+the lock, that the path no longer names the file it locked, and starts again on a fresh one.
 """
 from __future__ import annotations
 
@@ -48,11 +49,23 @@ def exclusive_lock(folder, what: str) -> Iterator[Path]:
     Raises :class:`BusyError` at once when another process holds it. The parent folder must exist.
     """
     path = lock_path(folder)
-    fd = os.open(path, os.O_RDWR | os.O_CREAT | getattr(os, "O_BINARY", 0), 0o644)
-    try:
+    while True:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT | getattr(os, "O_BINARY", 0), 0o644)
         if not _try_lock(fd):
+            os.close(fd)
             raise BusyError(f"{what} {Path(folder).absolute()} is in use by another GlossScan process "
                             f"(it holds {path}); wait for it to finish or choose another folder")
+        try:
+            current = os.stat(path)
+        except FileNotFoundError:
+            current = None
+        mine = os.fstat(fd)
+        if current is not None and (current.st_ino, current.st_dev) == (mine.st_ino, mine.st_dev):
+            break
+        os.close(fd)   # the holder before us removed the file after we opened it: lock the new one
+    try:
         yield path
     finally:
-        os.close(fd)   # closing the descriptor releases the lock
+        with contextlib.suppress(OSError):
+            os.unlink(path)   # while still held: nobody can hold the removed file after us
+        os.close(fd)          # closing the descriptor releases the lock

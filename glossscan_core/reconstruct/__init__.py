@@ -4,7 +4,8 @@ Stages: calibrated passes → normals and albedo (:mod:`.normals`: photometric s
 lamps §4.1 or shape from shading §3.2) → regions by albedo colour → specular separation and σ, k
 per region and per pixel (:mod:`.gloss`, §3.3 eqs. 1–5), with the joint refinement → histogram-peak
 albedo per region (§3.1) → height → files (:mod:`.publish`). Passes are read in bands of rows
-(:mod:`.passes`) so that memory stays bounded on large scans.
+(:mod:`.passes`) so that memory stays bounded on large scans. A session whose passes cannot give a
+result is refused before the expensive stages (:mod:`.validate`).
 """
 import time
 
@@ -18,6 +19,7 @@ from .gloss import GlossMaps, estimate_gloss, refine_and_segment, refinement_blo
 from .normals import NormalMaps, estimate_normals
 from .publish import claim_map_set, write_map_set
 from .report import build_report, region_peak_albedo
+from .validate import check_passes, check_solved, usable_values
 
 __all__ = ["reconstruct", "NormalMaps", "GlossMaps"]
 
@@ -29,7 +31,8 @@ def reconstruct(session_dir, out_dir, method="auto", force=False, window=31, max
     ``out_dir`` is locked for the run (BusyError for a second run); everything is written into a
     staging folder beside it and moved into place at the end, crash-safely, so a failed run leaves
     no partial output (:mod:`glossscan_core.outputs`); an existing non-empty ``out_dir`` is replaced
-    only with ``force``, and never when it is, holds or lies inside the session.
+    only with ``force``, and never when it is, holds or lies inside the session. A session whose passes
+    cannot give a result (:mod:`.validate`) raises UnsolvableSessionError before the expensive stages.
     """
     progress = progress or (lambda message: None)
     t_start = time.perf_counter()
@@ -48,6 +51,8 @@ def _reconstruct(plan, requested, output, window, max_regions, progress, joint_r
 
     clock = time.perf_counter()
     readers = {p.index: open_pass(scan, p) for p in scan.passes}
+    check_passes(session, readers)    # every pass used holds a usable, lit pixel
+    readers = usable_values(readers)  # non-finite and overflowing values are skipped as clipped
     # turned passes turned back; passes registered at acquisition (or turned) warped onto the first
     readers, registration = register_passes(scan, readers)
     for entry in registration.values():
@@ -61,6 +66,9 @@ def _reconstruct(plan, requested, output, window, max_regions, progress, joint_r
     maps = estimate_normals(session, readers, clipped_counts, progress, method=method, fallback=requested == "auto")
     method, reason = maps.fallback or (method, reason)
     timings["normals"] = time.perf_counter() - clock
+    warnings = check_solved(session, method, maps, clipped_counts)   # too few solved: an error here
+    for warning in warnings:
+        progress(f"warning: {warning}")
     clock = time.perf_counter()
     blocker = refinement_blocker(session, joint_refinement)
     if blocker:   # the albedo segmented as it is; the ps2 and sfs methods cleaned their passes of lobes
@@ -78,11 +86,12 @@ def _reconstruct(plan, requested, output, window, max_regions, progress, joint_r
         timings["joint_refinement"] = time.perf_counter() - clock
 
     clock = time.perf_counter()
-    peak_albedo = region_peak_albedo(session, readers, maps.unsolved, labels)
+    peak_albedo = region_peak_albedo(session, readers, maps.unsolved, labels, len(centres))
     del readers
     report = build_report(session, method, reason, maps, gloss, labels, centres, peak_albedo, clipped_counts,
                           registration, refinement)
     report["segmentation"] = segmentation
+    report["warnings"] = warnings
     timings["report"] = time.perf_counter() - clock
 
     clock = time.perf_counter()

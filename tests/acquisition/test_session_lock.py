@@ -132,12 +132,16 @@ def test_the_lock_lies_beside_the_folder_and_is_refused_in_process(tmp_path):
             run_session(out, _plan(), SimulatedBackend(size_px=(SIZE, SIZE)))
         assert time.monotonic() - t0 < 2     # fails fast (the grace is 0.5 s)
     assert not out.exists()
-    run_session(out, _plan(), SimulatedBackend(size_px=(SIZE, SIZE)))   # released: it proceeds
-    assert (tmp_path / ".s.lock").is_file()
+    seen = []
+    run_session(out, _plan(), SimulatedBackend(size_px=(SIZE, SIZE)),   # released: it proceeds
+                progress=lambda p: seen.append((tmp_path / ".s.lock").is_file()))
+    assert seen and all(seen) and not (tmp_path / ".s.lock").exists()   # held beside it, removed after
     assert not any(p.name.endswith(".lock") for p in out.iterdir())     # nothing of the lock in the session
     deeper = tmp_path / "new" / "deeper" / "s"   # a parent not there yet is made, then the lock beside
-    run_session(deeper, _plan(), SimulatedBackend(size_px=(SIZE, SIZE)))
-    assert (deeper.parent / ".s.lock").is_file()
+    seen.clear()
+    run_session(deeper, _plan(), SimulatedBackend(size_px=(SIZE, SIZE)),
+                progress=lambda p: seen.append((deeper.parent / ".s.lock").is_file()))
+    assert seen and all(seen)
 
 
 def test_one_lock_for_every_path_to_the_session(tmp_path):

@@ -67,7 +67,7 @@ def _everything(folder):
 
 
 def _leftovers(parent, name="maps"):
-    """What GlossScan left beside the output ``name`` apart from its lock file."""
+    """What GlossScan left beside the output ``name`` apart from its lock file (a killed run's stays)."""
     return sorted(p.name for p in Path(parent).iterdir()
                   if p.name.startswith(f".{name}.") and p.name != f".{name}.lock")
 
@@ -344,7 +344,7 @@ def test_a_file_system_filling_up_during_the_writes_leaves_nothing(session, old_
     assert "exit 2" in run.stdout, run.stdout + run.stderr
     line = _one_line(run.stderr)
     assert f"cannot write {disk}/maps" in line and os.strerror(28) in line
-    assert run.stdout.split()[-1] == ".maps.lock"    # no staging folder, no map set
+    assert run.stdout.split() == ["exit", "2"]    # nothing left on the disk: no staging folder, map set or lock
 
 
 def test_an_empty_mount_point_is_refused(session, tmp_path):
@@ -391,7 +391,7 @@ def test_synth_publishes_whole_sessions_and_shares_the_checks(tmp_path, capsys):
     assert main(["synth", "--size", "16", "--out", str(tmp_path / "s")]) == 0
     assert main(["synth", "--size", "16", "--out", str(tmp_path / "s")]) == 2
     assert "not empty" in _one_line(capsys.readouterr().err)
-    assert sorted(p.name for p in tmp_path.iterdir()) == [".s.lock", "notes.txt", "s"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["notes.txt", "s"]
 
 
 def test_spectral_and_correction_outputs_never_replace_a_scan(session, tmp_path, capsys):
