@@ -195,12 +195,17 @@ def summarise_report(report):
              f"size: {report['size_px'][0]}×{report['size_px'][1]} px = "
              f"{report['size_mm'][0]:.1f}×{report['size_mm'][1]:.1f} mm at {report['dpi']:g} dpi",
              "clipped pixels: " + ", ".join(f"{f} {n}" for f, n in report["clipped_pixels"].items())]
+    def number(value, digits=4):
+        return "n/a" if value is None else f"{value:.{digits}f}"
+
     for r in report["regions"]:
         line = f"region {r['label']}: {r['pixels']} px, albedo {r['albedo_mean']}"
         if "sigma" in r:
-            line += (f", σ {r['sigma']:.4f} rad, k {r['k']:.4f} (paper's linear fit σ {r['sigma_linear']:.4f}, "
-                     f"k {r['k_linear']:.4f}; confidence {r['confidence']:.2f})" if not r["matte"] else ", matte")
+            line += (f", σ {number(r['sigma'])} rad, k {number(r['k'])} (paper's linear fit σ "
+                     f"{number(r['sigma_linear'])}, k {number(r['k_linear'])}; confidence "
+                     f"{number(r['confidence'], 2)})" if not r["matte"] else ", matte")
         lines.append(line)
+    lines += [f"warning: {w}" for w in report.get("warnings", ())]
     if report.get("gloss") is None:
         lines.append("gloss: no specular (reflector) pass, σ and k not estimated")
     lines.append(f"time: {report['timings_s']['total']:.2f} s")

@@ -28,6 +28,18 @@ def claim_map_set(session, out_dir, force, progress):
                         need_bytes=BYTES_PER_PIXEL * session.width * session.height)
 
 
+def json_ready(value):
+    """``value`` with every non-finite float (a matte region's linear fit, say) as None: report.json
+    is strict JSON, which has no NaN or Infinity."""
+    if isinstance(value, dict):
+        return {key: json_ready(v) for key, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [json_ready(v) for v in value]
+    if isinstance(value, (float, np.floating)):
+        return float(value) if np.isfinite(value) else None
+    return value
+
+
 def _preview(image, edge=PREVIEW_EDGE):
     step = max(1, int(np.ceil(max(image.shape[:2]) / edge)))
     return image[::step, ::step]
@@ -70,6 +82,7 @@ def write_map_set(output, session, maps, height, gloss, labels, report, timings,
         timings["total"] = time.perf_counter() - t_start
         report["timings_s"] = {key: round(v, 3) for key, v in timings.items()}
         report["files"] = sorted(str(p.relative_to(tmp)) for p in tmp.rglob("*") if p.is_file()) + [REPORT_FILE]
-        atomic_write_text(tmp / REPORT_FILE, json.dumps(report, indent=2) + "\n")
+        report.update(json_ready(report))   # the caller's report is the file's
+        atomic_write_text(tmp / REPORT_FILE, json.dumps(report, indent=2, allow_nan=False) + "\n")
     output.publish(tmp)   # moved into place with a journal (glossscan_core.outputs)
     return report["files"]

@@ -100,3 +100,18 @@ def test_demo_runs_the_main_job(tmp_path, capsys):
     assert "normal error" in text and "relit PSNR" in text
     assert main(["demo", "--out", str(out), "--size", "64", "--quiet"]) == 2    # no silent overwrite
     assert main(["demo", "--out", str(out), "--size", "64", "--quiet", "--force"]) == 0
+
+
+def test_report_json_is_strict_json_with_a_matte_region(tmp_path, capsys):
+    """A matte sheet's region has no linear fit: report.json says null (JSON has no NaN), the
+    summary says n/a."""
+    sheet = synthetic_sheet("print", (48, 48), 300, seed=2)
+    sheet.k[:] = 0.0   # no lobe at all: the fit finds the region matte
+    session = write_synthetic_session(sheet, tmp_path / "session", "three-light", 16, seed=2)
+    out = tmp_path / "maps"
+    assert main(["reconstruct", str(session), "--out", str(out), "--quiet"]) == 0
+    text = (out / "report.json").read_text()
+    report = json.loads(text, parse_constant=lambda name: pytest.fail(f"report.json holds {name}"))
+    matte = [r for r in report["regions"] if r.get("matte")]
+    assert matte and all(r["sigma_linear"] is None for r in matte), report["regions"]
+    assert "matte" in capsys.readouterr().out
