@@ -1,5 +1,6 @@
 """The ``glossscan`` command line: one subcommand per task (``glossscan --help`` lists them)."""
 import argparse
+import contextlib
 import shutil
 import sys
 import time
@@ -299,13 +300,175 @@ def build_parser():
     return parser
 
 
-def main(argv=None):
-    args = build_parser().parse_args(argv)
+#: what to do about an OSError, by errno name
+_OS_ADVICE = {
+    "ENOSPC": "free some space on that disk or choose a folder on another one",
+    "EDQUOT": "free some of your disk quota or choose a folder on another disk",
+    "EFBIG": "the file is larger than this file system or your limits allow; choose another folder",
+    "EROFS": "that file system is read-only; choose a folder on a writable disk",
+    "EACCES": "check the permissions of that file and its folders, or choose another place",
+    "EPERM": "check the permissions of that file and its folders, or choose another place",
+    "ENAMETOOLONG": "choose a shorter name (at most 255 bytes a name, 4096 a path)",
+    "ENOTDIR": "a part of that path is a file, not a folder; choose another path",
+    "EISDIR": "that is a folder; give the name of a file",
+    "ENOENT": "check that the path and its parent folders exist",
+    "EEXIST": "something is already there; choose another name",
+    "ENOTEMPTY": "that folder is not empty; choose another one",
+    "ELOOP": "that path runs through a loop of symbolic links; fix the links or choose another path",
+    "EXDEV": "input and output are on different file systems; choose an output folder on the same disk",
+    "EMFILE": "too many files are open; close other programs or raise the limit (ulimit -n)",
+    "EIO": "the disk or device reported an input/output error; check it and try again",
+    "EBUSY": "the file or folder is in use (a mount point?); choose another one",
+}
+
+
+def _one_line(message) -> str:
+    """``message`` as one line: its lines joined by "; ", other control characters escaped."""
+    parts = [part.strip() for part in str(message).splitlines()]
+    text = "; ".join(part for part in parts if part) or "(no message)"
+    return "".join(ch if ch.isprintable() else ch.encode("unicode_escape", "backslashreplace").decode("ascii")
+                   for ch in text)
+
+
+def _fail(message) -> int:
+    print(f"glossscan: error: {_one_line(message)}", file=sys.stderr, flush=True)
+    return 2
+
+
+def os_error_message(exc: OSError) -> str:
+    """What went wrong with which path, in words, and what to do (for an OSError no layer turned into a
+    GlossScanError: disk full, read-only file system, permissions, a name too long, …)."""
+    import errno
+    import os
+    name = errno.errorcode.get(exc.errno, "")
+    text = exc.strerror or (os.strerror(exc.errno) if exc.errno else str(exc) or type(exc).__name__)
+    paths = [os.fsdecode(p) for p in (exc.filename, exc.filename2) if p is not None]
+    where = " → ".join(repr(p) if len(p) <= 200 else repr(p[:100] + "…" + p[-60:]) for p in paths)
+    advice = _OS_ADVICE.get(name, "check the path and the disk, then try again")
+    return f"{where + ': ' if where else ''}{text}{f' ({name})' if name else ''}; {advice}"
+
+
+def _input_size(args) -> str:
+    """The size on disk of the command's input folder or file, for an out-of-memory message."""
+    import os
+    for key in ("session", "maps"):
+        value = getattr(args, key, None)
+        if not value:
+            continue
+        try:
+            path = Path(value)
+            files = [path] if path.is_file() else [p for p in path.iterdir() if p.is_file()]
+            total = sum(os.stat(p).st_size for p in files)
+        except (OSError, ValueError):
+            return f"of {value}"
+        return f"with {value} ({len(files)} file(s), {total / 1e6:.1f} MB on disk)"
+    return "for this input"
+
+
+def _quiet_libraries() -> None:
+    """Only our own messages on stderr: the libraries' Python warnings (numpy, tifffile, OpenEXR,
+    colour-science, numba) and log records are not shown. ``python -W …`` or ``PYTHONWARNINGS``
+    still choose which warnings to see."""
+    import logging
+    import warnings
+    if not sys.warnoptions:
+        warnings.simplefilter("ignore")
+    logging.getLogger().addHandler(logging.NullHandler())   # no "last resort" printing of records
+    for stream in (sys.stdout, sys.stderr):     # a file name that is not valid UTF-8 prints escaped
+        if hasattr(stream, "reconfigure"):
+            stream.reconfigure(errors="backslashreplace")
+
+
+@contextlib.contextmanager
+def _native_output_held():
+    """While a command runs, what C libraries write straight to file descriptors 1 and 2 goes to a
+    temporary file instead of the terminal (OpenEXR's core prints every decoding error to stderr, and
+    its Python module a warning to stdout, before the exception that we turn into our one line);
+    sys.stdout and sys.stderr keep writing to the terminal. Yields the file; main() shows what it
+    holds only before the traceback of a bug. Nothing is changed when the streams are not the
+    process's own descriptors 1 and 2 (a caller that captures them, as pytest does)."""
+    import io
+    import os
+    import tempfile
     try:
-        return args.func(args)
+        fds = sys.stdout.fileno(), sys.stderr.fileno()
+    except (AttributeError, OSError, ValueError):
+        fds = None
+    if fds != (1, 2):
+        yield None
+        return
+    streams = sys.stdout, sys.stderr
+    for stream in streams:
+        stream.flush()
+    saved = [os.dup(1), os.dup(2)]
+    held = tempfile.TemporaryFile()
+    mine = [io.TextIOWrapper(io.FileIO(fd, "w", closefd=False), encoding=stream.encoding, errors="backslashreplace",
+                             line_buffering=stream.line_buffering, write_through=stream.write_through)
+            for fd, stream in zip(saved, streams)]
+    os.dup2(held.fileno(), 1)
+    os.dup2(held.fileno(), 2)
+    sys.stdout, sys.stderr = mine
+    try:
+        yield held
+    finally:
+        _flush_c_streams()
+        os.dup2(saved[0], 1)
+        os.dup2(saved[1], 2)
+        sys.stdout, sys.stderr = streams
+        try:
+            for stream in mine:
+                stream.close()      # flushes (a closed pipe raises BrokenPipeError here)
+        finally:
+            for fd in saved:
+                os.close(fd)
+            held.close()
+
+
+def _flush_c_streams() -> None:
+    """fflush(NULL): C stdio keeps what a library printed to a pipe until the process exits."""
+    import ctypes
+    with contextlib.suppress(OSError, AttributeError):
+        ctypes.CDLL(None).fflush(None)
+
+
+def _show_held(held) -> None:
+    """Replay what the C libraries wrote (a bug is on its way: keep everything for its report)."""
+    if held is not None:
+        held.seek(0)
+        text = held.read().decode("utf-8", "backslashreplace")
+        if text:
+            sys.stderr.write(text if text.endswith("\n") else text + "\n")
+
+
+def main(argv=None):
+    """Run the command of ``argv``; returns the exit status. Every failure that is the input's or the
+    machine's (a GlossScanError, an OSError, running out of memory) is one line on stderr and status 2;
+    Ctrl-C is status 130. Anything else is a bug and keeps its traceback."""
+    _quiet_libraries()
+    args = None
+    try:
+        args = build_parser().parse_args(argv)
+        with _native_output_held() as held:
+            try:
+                return args.func(args)
+            except Exception as exc:
+                if not isinstance(exc, (GlossScanError, OSError, MemoryError)):
+                    _show_held(held)
+                raise
     except GlossScanError as exc:
-        print(f"glossscan: error: {exc}", file=sys.stderr)
-        return 2
+        return _fail(exc)
+    except BrokenPipeError:       # glossscan info … | head: the reader left; say nothing more
+        import os
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141
+    except OSError as exc:
+        return _fail(os_error_message(exc))
+    except MemoryError:
+        return _fail(f"ran out of memory {_input_size(args)}; try a smaller input (fewer pixels: a lower dpi "
+                     "or a crop) or a machine with more memory")
+    except KeyboardInterrupt:
+        print("glossscan: interrupted", file=sys.stderr, flush=True)
+        return 130
 
 
 if __name__ == "__main__":
