@@ -98,7 +98,8 @@ class Case:
 
     @property
     def command(self):
-        parts = [os.fsdecode(a) if isinstance(a, bytes) else a for a in self.argv]
+        parts = [(os.fsdecode(a) if isinstance(a, bytes) else a).encode("utf-8", "backslashreplace").decode("utf-8")
+                 for a in self.argv]     # a name that is not UTF-8 shows its bytes escaped
         text = "glossscan " + " ".join(shlex.quote(p if len(p) <= 80 else p[:40] + "…" + p[-20:]) for p in parts)
         return text + (f"  (file size limit {self.fsize} bytes)" if self.fsize >= 0 else "")
 
@@ -420,6 +421,9 @@ def family_session_json(rng, bases: Bases, folder: Path) -> Case:
     return Case("session-json", 0, f"{base}: {what}", _session_cmd(rng), folder)
 
 
+EXR_CHANNELS = {1: ["Y"], 2: ["Y", "A"], 3: ["R", "G", "B"], 4: ["R", "G", "B", "A"]}
+
+
 def _pixels_variant(rng, session: Path, base: str):
     """Rewrite passes of ``session`` with hostile pixel values (valid files); returns what."""
     import numpy as np
@@ -427,16 +431,20 @@ def _pixels_variant(rng, session: Path, base: str):
     from glossscan_core.imageio import read_image, write_exr
     doc = json.loads((session / "session.json").read_text())
     files = [session / p["file"] for p in doc["passes"]]
+    def pixels(path):      # a copy: an uncompressed TIFF is read memory-mapped, and is rewritten here
+        return np.array(read_image(path).array)
+
     first = read_image(files[0])
     h, w, c = first.array.shape
     top = first.max_code or 1.0
     dtype = first.array.dtype
+    del first
 
     def put(path, array):
         array = np.asarray(array)
         if path.suffix == ".exr":
             write_exr(path, array.astype(np.float32) / (1 if array.dtype.kind == "f" else top),
-                      ["R", "G", "B"][:array.shape[2]] if array.shape[2] == 3 else ["Y"])
+                      EXR_CHANNELS[array.shape[2]])
         elif path.suffix == ".png":
             import imagecodecs
             path.write_bytes(imagecodecs.png_encode(array.astype(dtype) if array.dtype.kind != "f" else array))
@@ -453,22 +461,23 @@ def _pixels_variant(rng, session: Path, base: str):
         for f in (files if rng.random() < 0.6 else [target]):
             put(f, np.full((h, w, c), value, dtype))
     elif choice == "identical":
-        for f in files:
-            shutil.copyfile(files[0], f) if f.suffix == files[0].suffix else None
+        for f in files[1:]:
+            if f.suffix == files[0].suffix and f != files[0]:
+                shutil.copyfile(files[0], f)
     elif choice in ("1x1", "2x2", "one column"):
         shape = {"1x1": (1, 1), "2x2": (2, 2), "one column": (h, 1)}[choice]
         for f in files:
-            put(f, read_image(f).array[:shape[0], :shape[1]])
+            put(f, pixels(f)[:shape[0], :shape[1]])
     elif choice == "other size":
-        put(target, read_image(target).array[:h - 1])
+        put(target, pixels(target)[:h - 1])
     elif choice == "grey":
-        put(target, read_image(target).array[..., :1])
+        put(target, pixels(target)[..., :1])
     elif choice == "rgba":
-        a = read_image(target).array
+        a = pixels(target)
         put(target, np.concatenate([a, a[..., :1]], axis=2))
     elif choice == "8-bit" and dtype == np.uint16:
         import imagecodecs
-        a = (read_image(target).array >> 8).astype(np.uint8)
+        a = (pixels(target) >> 8).astype(np.uint8)
         if target.suffix == ".png":
             target.write_bytes(imagecodecs.png_encode(a))
         else:
@@ -486,17 +495,17 @@ def _pixels_variant(rng, session: Path, base: str):
         _write_doc(session, doc)
     elif choice.endswith("float"):
         value = {"huge float": 1e30, "tiny float": 1e-30, "negative float": -0.5, "nan float": np.nan}[choice]
-        a = read_image(target).array.astype(np.float32) / top
+        a = pixels(target).astype(np.float32) / top
         a[: h // 2] = value
         exr = target.with_suffix(".exr")
-        write_exr(exr, a, ["R", "G", "B"][:c] if c == 3 else ["Y"])
+        write_exr(exr, a, EXR_CHANNELS[c])
         if exr != target:
             os.unlink(target)
             for p in doc["passes"]:
                 p["file"] = exr.name if session / p["file"] == target else p["file"]
             _write_doc(session, doc)
     elif choice == "multi-page" or choice.startswith("tiff "):
-        a = read_image(target).array
+        a = pixels(target)
         tif = target.with_suffix(".tif")
         if choice == "multi-page":
             tifffile.imwrite(tif, np.stack([a, a[::-1]]), photometric="rgb" if c == 3 else "minisblack")
@@ -664,6 +673,7 @@ def family_paths(rng, bases: Bases, folder: Path) -> Case:
         else:
             shutil.rmtree(session)
             bases.session("chart", folder)
+            case.what = case.what.replace(base, "chart", 1)
             case.argv = ["spectral", "session", "--out", "out"]
     elif scenario == "out replaces an earlier map set":
         bases.maps("two-lamp" if base == "two-lamp" else "three-light", folder, "out")
@@ -717,16 +727,19 @@ def family_paths(rng, bases: Bases, folder: Path) -> Case:
     elif scenario == "spectral out is the session":
         shutil.rmtree(session)
         bases.session("chart", folder)
+        case.what = case.what.replace(base, "chart", 1)
         case.argv, case.outputs = ["spectral", "session", "--out", "session", *force], ["session"]
     elif scenario == "spectral out is a map set":
         shutil.rmtree(session)
         bases.session("chart", folder)
+        case.what = case.what.replace(base, "chart", 1)
         bases.maps("three-light", folder)
         case.argv, case.inputs, case.outputs = (["spectral", "session", "--out", "maps", *force],
                                                 ["session", "maps"], ["maps"])
     elif scenario.startswith("characterise"):
         shutil.rmtree(session)
         bases.session("chart", folder)
+        case.what = case.what.replace(base, "chart", 1)
         if scenario == "characterise out is a scan":
             case.argv = ["characterise", "session", "--out", "session/chart_01.png", *force]
         elif scenario == "characterise attach a file":
@@ -808,7 +821,8 @@ def family_arguments(rng, bases: Bases, folder: Path) -> Case:
         argv = ["characterise", "session", "--out", "cc.json"]
         if rng.random() < 0.6:
             corners = rng.choice(["nan," * 7 + "nan", "1e400," * 7 + "1e400", "-1e6," * 7 + "-1e6",
-                                  "1,2,3,4,5,6,7,8", "5,5," * 3 + "5,5", "1,2,3,4,5,6,7", "0,0,10000,0,10000,10000,0,10000",
+                                  "1,2,3,4,5,6,7,8", "5,5," * 3 + "5,5", "1,2,3,4,5,6,7",
+                                  "0,0,10000,0,10000,10000,0,10000",
                                   "10,10,200,10,200,140,10,140", "a,b,c,d,e,f,g,h", ""])
             argv += ["--corners", corners]
         if rng.random() < 0.3:
@@ -950,7 +964,8 @@ def judge(case: Case, returncode, stdout: str, stderr: str, timed_out: bool) -> 
     if returncode == 2:
         if len(lines) == 1 and lines[0].startswith(CLEAN_PREFIX):
             if any(mark in lines[0] for mark in MEMORY_MARKS):
-                return crash("memory", "out of the memory budget: " + _mask(lines[0][len(CLEAN_PREFIX):]))
+                where = ", reading an image" if "cannot read the image" in lines[0] else ""
+                return crash("memory", f"MemoryError under the budget ({case.argv[0]}{where})")
             return {"outcome": "clean error", "last_line": last[:300]}
         if lines and lines[0].startswith("usage: ") and USAGE_ERROR.match(last):
             return {"outcome": "clean error", "kind": "usage", "last_line": last[:300]}
@@ -1011,7 +1026,9 @@ def run_case(case: Case, env: dict, memory_bytes: int, timeout_s: float) -> dict
         os.killpg(proc.pid, signal.SIGKILL)
         out, err = proc.communicate()
     seconds = time.perf_counter() - t0
-    stdout, stderr = out.decode("utf-8", "backslashreplace"), err.decode("utf-8", "backslashreplace")
+    # paths relative to the case folder: the messages read as they would where the command was typed
+    stdout, stderr = (text.decode("utf-8", "backslashreplace").replace(f"{case.folder}{os.sep}", "")
+                      for text in (out, err))
     record = {"case": case.name, "family": case.family, "what": case.what, "command": case.command,
               "exit": proc.returncode, "seconds": round(seconds, 2)}
     record.update(judge(case, proc.returncode, stdout, stderr, timed_out))
@@ -1113,7 +1130,8 @@ def summarise(records, **config) -> dict:
 def table(results) -> str:
     rows = ["| family | cases | ok | clean errors | crashes | data lost |", "|---|---:|---:|---:|---:|---:|"]
     for family, c in list(results["families"].items()) + [("**all**", results["total"])]:
-        rows.append(f"| {family} | {c['cases']} | {c['ok']} | {c['clean_errors']} | {c['crashes']} | {c['data_lost']} |")
+        rows.append(f"| {family} | {c['cases']} | {c['ok']} | {c['clean_errors']} | {c['crashes']} "
+                    f"| {c['data_lost']} |")
     return "\n".join(rows)
 
 
@@ -1138,15 +1156,16 @@ def main(argv=None):
     results = fuzz(args.seed, args.cases, families, args.workers, args.memory_mb, args.timeout, args.keep, args.case,
                    log=lambda m: print(m, file=sys.stderr, flush=True), command=["benchmarks/hostile.py", *(
                        sys.argv[1:] if argv is None else argv)])
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_bytes((json.dumps(results, indent=1, ensure_ascii=False) + "\n")
+                                    .encode("utf-8", "backslashreplace"))
     print(table(results))
     for s in results["signatures"]:
         print(f"crash ×{s['count']}: {s['signature']}\n    {s['case']}: {s['what']}\n    {s['command']}\n"
               f"    {s['last_line']}")
     for r in results["data_lost"]:
         print(f"data lost: {r['case']}: {r['what']}: {r['command']} → {', '.join(r['data_lost'])}")
-    if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(results, indent=1, ensure_ascii=False) + "\n", encoding="utf-8")
     bad = results["total"]["crashes"] or results["total"]["data_lost"]
     return 1 if args.strict and bad else 0
 

@@ -1,6 +1,7 @@
 """The ``glossscan`` command line: one subcommand per task (``glossscan --help`` lists them)."""
 import argparse
 import contextlib
+import os
 import shutil
 import sys
 import time
@@ -339,7 +340,6 @@ def os_error_message(exc: OSError) -> str:
     """What went wrong with which path, in words, and what to do (for an OSError no layer turned into a
     GlossScanError: disk full, read-only file system, permissions, a name too long, …)."""
     import errno
-    import os
     name = errno.errorcode.get(exc.errno, "")
     text = exc.strerror or (os.strerror(exc.errno) if exc.errno else str(exc) or type(exc).__name__)
     paths = [os.fsdecode(p) for p in (exc.filename, exc.filename2) if p is not None]
@@ -350,7 +350,6 @@ def os_error_message(exc: OSError) -> str:
 
 def _input_size(args) -> str:
     """The size on disk of the command's input folder or file, for an out-of-memory message."""
-    import os
     for key in ("session", "maps"):
         value = getattr(args, key, None)
         if not value:
@@ -387,8 +386,8 @@ def _native_output_held():
     sys.stdout and sys.stderr keep writing to the terminal. Yields the file; main() shows what it
     holds only before the traceback of a bug. Nothing is changed when the streams are not the
     process's own descriptors 1 and 2 (a caller that captures them, as pytest does)."""
+    import faulthandler
     import io
-    import os
     import tempfile
     try:
         fds = sys.stdout.fileno(), sys.stderr.fileno()
@@ -408,6 +407,9 @@ def _native_output_held():
     os.dup2(held.fileno(), 1)
     os.dup2(held.fileno(), 2)
     sys.stdout, sys.stderr = mine
+    dumps = faulthandler.is_enabled()       # python -X faulthandler: a fatal error still reaches the terminal
+    if dumps:
+        faulthandler.enable(file=saved[1])
     try:
         yield held
     finally:
@@ -415,6 +417,8 @@ def _native_output_held():
         os.dup2(saved[0], 1)
         os.dup2(saved[1], 2)
         sys.stdout, sys.stderr = streams
+        if dumps:
+            faulthandler.enable(file=2)
         try:
             for stream in mine:
                 stream.close()      # flushes (a closed pipe raises BrokenPipeError here)
@@ -458,7 +462,6 @@ def main(argv=None):
     except GlossScanError as exc:
         return _fail(exc)
     except BrokenPipeError:       # glossscan info … | head: the reader left; say nothing more
-        import os
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 141
     except OSError as exc:

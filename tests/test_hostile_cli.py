@@ -121,7 +121,8 @@ def test_os_errors_say_the_path_the_reason_and_what_to_do(tmp_path):
     note.write_text("x")
     below = _real_os_error(lambda: os.mkdir(note / "out"))
     line = cli.os_error_message(below)
-    assert str(note / "out") in line and "Not a directory" in line and "ENOTDIR" in line and "file, not a folder" in line
+    assert str(note / "out") in line and "Not a directory" in line and "ENOTDIR" in line
+    assert "file, not a folder" in line
     long = _real_os_error(lambda: open(tmp_path / ("n" * 300), "w"))
     assert "ENAMETOOLONG" in cli.os_error_message(long) and "shorter name" in cli.os_error_message(long)
     assert "…" in cli.os_error_message(long)          # a 300-character name is shortened in the message
@@ -166,7 +167,8 @@ def test_out_of_memory_is_one_clean_line(tmp_path):
 def test_ctrl_c_exits_130_with_one_line(tmp_path):
     env = {**hostile.child_env(), "PYTHONUNBUFFERED": "1"}
     proc = subprocess.Popen([sys.executable, "-m", "glossscan_core.cli", "demo", "--size", "128", "--out",
-                             str(tmp_path / "demo")], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                             str(tmp_path / "demo")], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
     first = proc.stdout.readline()              # the scan is simulated: reconstruct runs now
     assert first.startswith("1. "), first + proc.stderr.read()
     time.sleep(0.2)
@@ -174,3 +176,14 @@ def test_ctrl_c_exits_130_with_one_line(tmp_path):
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 130, err
     assert err.strip().split("\n")[-1] == "glossscan: interrupted" and "Traceback" not in err
+
+
+def test_a_reader_that_leaves_the_pipe_gets_no_traceback():
+    read, write = os.pipe()
+    os.close(read)                                  # glossscan illuminants | head -0
+    try:
+        run = subprocess.run([sys.executable, "-m", "glossscan_core.cli", "illuminants"], stdout=write,
+                             stderr=subprocess.PIPE, env=hostile.child_env(), text=True, timeout=120)
+    finally:
+        os.close(write)
+    assert run.returncode == 141 and run.stderr == ""

@@ -75,6 +75,9 @@ MEASUREMENTS = {m.name: m for m in (
                 "out/speed.json", "speed.json", "a few minutes, ≈ 4 GB of memory"),
     Measurement("colour", ["benchmarks/colour.py", "--json", "out/colour.json"],
                 "out/colour.json", "colour.json", "≈ 1–2 min"),
+    Measurement("hostile", ["benchmarks/hostile.py", "--json", "out/hostile.json"],
+                "out/hostile.json", "hostile.json", "≈ 10 min on 2 cores",
+                note="the hostile-input fuzzer, seed 0"),
     Measurement("corpus", ["render_scripts/corpus.py", "--out", "out/corpus-check", "--split", "check", "--jobs", "2",
                            "--relight", "three-light"],
                 "out/corpus-check/results.json", "corpus.json", "≈ 30–45 min on 2 cores (renders kept in out/corpus-cache)",
@@ -450,6 +453,31 @@ def render_peer(data, ctx):
     return "\n".join(lines)
 
 
+def _cell(text):
+    """Text for a markdown table cell."""
+    return text.replace("|", "\\|").replace("\n", " ")
+
+
+def render_hostile(data, ctx):
+    """The fuzzer's table per family, then each distinct crash with a case that shows it."""
+    c = data["config"]
+    t = data["total"]
+    lines = [f"`{_command(data['command'])}` (seed {data['seed']}): {t['cases']} cases, each a `glossscan` child "
+             f"process limited to "
+             f"{c['memory_mb']} MiB of address space and {c['timeout_s']:g} s, {c['workers']} at a time "
+             f"({data['elapsed_s']:.0f} s).", "",
+             "| family | cases | ok | clean errors | crashes | data lost |", "|---|---:|---:|---:|---:|---:|"]
+    for family, n in [*data["families"].items(), ("**all**", t)]:
+        lines.append(f"| {family} | {n['cases']} | {n['ok']} | {n['clean_errors']} | {n['crashes']} | {n['data_lost']} |")
+    if data["signatures"]:
+        lines += ["", f"{len(data['signatures'])} distinct crashes:", "", "| crash | cases | for example |", "|---|---:|---|"]
+        for sig in data["signatures"]:
+            lines.append(f"| {_cell(sig['signature'])} | {sig['count']} | {sig['case']}: {_cell(sig['what'][:80])} |")
+    if data["data_lost"]:
+        lines += ["", "Data lost: " + "; ".join(f"{r['case']} (`{r['command']}`)" for r in data["data_lost"]) + "."]
+    return "\n".join(lines)
+
+
 SPEED_STAGE = {"sync": "sync (every map fsynced before the folder is published)", "write_exr": "write EXR",
                "write_previews": "write previews", "joint_refinement": "joint refinement"}
 
@@ -542,6 +570,7 @@ RENDERERS = {
     "diligent": render_diligent,
     "peer": render_peer,
     "speed": render_speed,
+    "hostile": render_hostile,
 }
 
 
