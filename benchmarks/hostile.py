@@ -585,24 +585,23 @@ def family_bombs(rng, bases: Bases, folder: Path) -> Case:
     every = rng.random() < 0.3
     targets = [session / p["file"] for p in doc["passes"]] if every else [_pass_file(rng, session)]
     colour, depth = rng.choice([(0, 8), (2, 16), (6, 16), (2, 8)])
+    if kind == "png header":         # one file for every target: a bomb of every pass has one size
+        data = png_bytes(width, height, colour, depth, rows=bytes(rng.choice([0, 64, 4096])))
+    elif kind == "png deflate":
+        width, height = rng.choice([(20000, 20000), (16000, 16000), (8000, 8000)])
+        data = png_deflate_bomb(width, height)
+    elif kind == "tiff header":
+        data = tiff_bytes(width, height, samples=rng.choice([1, 3]), bits=rng.choice([8, 16]),
+                          compression=rng.choice([1, 1, 8]))
+    elif kind == "tiff pages":
+        width = height = 32
+        data = tiff_bytes(32, 32, data=bytes(32 * 32 * 6), pages=rng.choice([2, 1000, 20000]))
+    elif kind == "tiff loop":
+        width = height = 32
+        data = tiff_bytes(32, 32, data=bytes(32 * 32 * 6), pages=rng.choice([1, 2]), loop=True)
     for target in targets:
-        if kind == "png header":
-            data = png_bytes(width, height, colour, depth, rows=bytes(rng.choice([0, 64, 4096])))
-        elif kind == "png deflate":
-            width, height = rng.choice([(20000, 20000), (16000, 16000), (8000, 8000)])
-            data = png_deflate_bomb(width, height)
-        elif kind == "tiff header":
-            data = tiff_bytes(width, height, samples=rng.choice([1, 3]), bits=rng.choice([8, 16]),
-                              compression=rng.choice([1, 1, 8]))
-        elif kind == "tiff pages":
-            width = height = 32
-            data = tiff_bytes(32, 32, data=bytes(32 * 32 * 6), pages=rng.choice([2, 1000, 20000]))
-        elif kind == "tiff loop":
-            width = height = 32
-            data = tiff_bytes(32, 32, data=bytes(32 * 32 * 6), pages=rng.choice([1, 2]), loop=True)
-        else:
-            data = exr_with_window(target, min(width, 2 ** 30), min(height, 2 ** 30))
-        target.write_bytes(data)
+        target.write_bytes(data if kind != "exr header" else
+                           exr_with_window(target, min(width, 2 ** 30), min(height, 2 ** 30)))
     what = f"{kind} {width}×{height} px in {'every pass' if every else targets[0].name}"
     return Case("bombs", 0, f"{base}: {what}", _session_cmd(rng, 0.3), folder)
 
@@ -1073,8 +1072,8 @@ def fuzz(seed=0, cases=80, families=FAMILIES, workers=2, memory_mb=DEFAULT_MEMOR
         bases = bases or Bases(work / "base", env, log, workers)
         wanted = [(f, i) for f in families for i in range(cases)]
         if only:
-            wanted = [tuple(o.split("/")) for o in only]
-            wanted = [(f, int(i)) for f, i in wanted]
+            wanted = [(o.split("/")[0], int(o.split("/")[1])) for o in only]
+            families = list(dict.fromkeys(f for f, _ in wanted))
         built = [make_case(seed, f, i, bases, work / f / f"{i:03d}") for f, i in wanted]
         log(f"{len(built)} cases built in {time.perf_counter() - t0:.1f} s; running with {workers} workers")
         records = []
