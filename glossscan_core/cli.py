@@ -1,12 +1,13 @@
 """The ``glossscan`` command line: one subcommand per task (``glossscan --help`` lists them)."""
 import argparse
+import os
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-from .errors import GlossScanError
+from .errors import GlossScanError, SessionError
 
 DEMO_MARKER = ".glossscan-demo"
 
@@ -39,7 +40,7 @@ def cmd_simulate(args):
 
 def cmd_info(args):
     """What a session holds, the method and registration ``reconstruct`` would use, and every problem
-    (one line each); exit status 2 when there is any."""
+    (one line each, on stdout); with any problem, one error line on stderr and exit status 2."""
     from .normals import plan_reconstruction
     from .session import check_session, describe_session, load_session, one_line_each
     problems = check_session(args.session)
@@ -52,9 +53,11 @@ def cmd_info(args):
             print(describe_session(plan.scan))
             print(one_line_each([f"method auto: {plan.method} ({plan.reason})",
                                  *plan.registration.describe(plan.scan)]))
-    if problems:
-        print(one_line_each([f"problem: {p}" for p in problems]))
-    return 2 if problems else 0
+    if not problems:
+        return 0
+    print(one_line_each([f"problem: {p}" for p in problems]), flush=True)
+    count = f"{len(problems)} problems" if len(problems) > 1 else "a problem"
+    raise SessionError(f"{args.session} has {count} (listed above); fix them before reconstructing")
 
 
 def cmd_synth(args):
@@ -212,10 +215,17 @@ def summarise_report(report):
     return "\n".join(lines)
 
 
+class OneLineParser(argparse.ArgumentParser):
+    """argparse whose usage errors are one line, as every other error is (the usage is in --help)."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {_one_line(message)} (see {self.prog} --help)\n")
+
+
 def build_parser():
     from .normals import METHODS
     from .scanner import FORWARD_MODEL_SHEETS, GEOMETRIES
-    parser = argparse.ArgumentParser(prog="glossscan", description="Flat-bed gloss scanning: passes in, maps out.")
+    parser = OneLineParser(prog="glossscan", description="Flat-bed gloss scanning: passes in, maps out.")
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("reconstruct", help="estimate the maps of a session folder")
@@ -313,13 +323,105 @@ def build_parser():
     return parser
 
 
+#: what to do about an OSError, by errno name
+_OS_ADVICE = {
+    "ENOSPC": "free some space on that disk or choose a folder on another one",
+    "EDQUOT": "free some of your disk quota or choose a folder on another disk",
+    "EFBIG": "the file is larger than this file system or your limits allow; choose another folder",
+    "EROFS": "that file system is read-only; choose a folder on a writable disk",
+    "EACCES": "check the permissions of that file and its folders, or choose another place",
+    "EPERM": "check the permissions of that file and its folders, or choose another place",
+    "ENAMETOOLONG": "choose a shorter name (at most 255 bytes a name, 4096 a path)",
+    "ENOTDIR": "a part of that path is a file, not a folder; choose another path",
+    "EISDIR": "that is a folder; give the name of a file",
+    "ENOENT": "check that the path and its parent folders exist",
+    "EEXIST": "something is already there; choose another name",
+    "ENOTEMPTY": "that folder is not empty; choose another one",
+    "ELOOP": "that path runs through a loop of symbolic links; fix the links or choose another path",
+    "EXDEV": "input and output are on different file systems; choose an output folder on the same disk",
+    "EMFILE": "too many files are open; close other programs or raise the limit (ulimit -n)",
+    "EIO": "the disk or device reported an input/output error; check it and try again",
+    "EBUSY": "the file or folder is in use (a mount point?); choose another one",
+}
+
+
+def _one_line(message) -> str:
+    """``message`` as one line: its lines joined by "; ", other control characters escaped."""
+    parts = [part.strip() for part in str(message).splitlines()]
+    text = "; ".join(part for part in parts if part) or "(no message)"
+    return "".join(ch if ch.isprintable() else ch.encode("unicode_escape", "backslashreplace").decode("ascii")
+                   for ch in text)
+
+
+def _fail(message) -> int:
+    print(f"glossscan: error: {_one_line(message)}", file=sys.stderr, flush=True)
+    return 2
+
+
+def os_error_message(exc: OSError) -> str:
+    """What went wrong with which path, in words, and what to do (for an OSError no layer turned into a
+    GlossScanError: disk full, read-only file system, permissions, a name too long, …)."""
+    import errno
+    name = errno.errorcode.get(exc.errno, "")
+    text = exc.strerror or (os.strerror(exc.errno) if exc.errno else str(exc) or type(exc).__name__)
+    paths = [os.fsdecode(p) for p in (exc.filename, exc.filename2) if p is not None]
+    where = " → ".join(repr(p) if len(p) <= 200 else repr(p[:100] + "…" + p[-60:]) for p in paths)
+    advice = _OS_ADVICE.get(name, "check the path and the disk, then try again")
+    return f"{where + ': ' if where else ''}{text}{f' ({name})' if name else ''}; {advice}"
+
+
+def _input_size(args) -> str:
+    """The size on disk of the command's input folder or file, for an out-of-memory message."""
+    for key in ("session", "maps"):
+        value = getattr(args, key, None)
+        if not value:
+            continue
+        try:
+            path = Path(value)
+            files = [path] if path.is_file() else [p for p in path.iterdir() if p.is_file()]
+            total = sum(os.stat(p).st_size for p in files)
+        except (OSError, ValueError):
+            return f"of {value}"
+        return f"with {value} ({len(files)} file(s), {total / 1e6:.1f} MB on disk)"
+    return "for this input"
+
+
+def _quiet_libraries() -> None:
+    """Only our own messages on stderr: the libraries' Python warnings (numpy, tifffile, OpenEXR,
+    colour-science, numba) and log records are not shown. ``python -W …`` or ``PYTHONWARNINGS``
+    still choose which warnings to see."""
+    import logging
+    import warnings
+    if not sys.warnoptions:
+        warnings.simplefilter("ignore")
+    logging.getLogger().addHandler(logging.NullHandler())   # no "last resort" printing of records
+    for stream in (sys.stdout, sys.stderr):     # a file name that is not valid UTF-8 prints escaped
+        if hasattr(stream, "reconfigure"):
+            stream.reconfigure(errors="backslashreplace")
+
+
 def main(argv=None):
-    args = build_parser().parse_args(argv)
+    """Run the command of ``argv``; returns the exit status. Every failure that is the input's or the
+    machine's (a GlossScanError, an OSError, running out of memory) is one line on stderr and status 2;
+    Ctrl-C is status 130. Anything else is a bug and keeps its traceback."""
+    _quiet_libraries()
+    args = None
     try:
+        args = build_parser().parse_args(argv)
         return args.func(args)
     except GlossScanError as exc:
-        print(f"glossscan: error: {exc}", file=sys.stderr)
-        return 2
+        return _fail(exc)
+    except BrokenPipeError:       # glossscan info … | head: the reader left; say nothing more
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141
+    except OSError as exc:
+        return _fail(os_error_message(exc))
+    except MemoryError:
+        return _fail(f"ran out of memory {_input_size(args)}; try a smaller input (fewer pixels: a lower dpi "
+                     "or a crop) or a machine with more memory")
+    except KeyboardInterrupt:
+        print("glossscan: interrupted", file=sys.stderr, flush=True)
+        return 130
 
 
 if __name__ == "__main__":

@@ -154,7 +154,22 @@ def _check_place(path: Path, kind: str, need_bytes: int) -> None:
                           "choose an --out you may write to")
 
 
+def _session_around(path: Path) -> Path | None:
+    """The session folder (one holding session.json) that is ``path`` or holds it, or None."""
+    for folder in (path, *path.parents):
+        with contextlib.suppress(OSError):
+            if (folder / "session.json").is_file():
+                return folder
+    return None
+
+
 def _check_existing(path: Path, kind: str, force: bool, names, replaceable) -> None:
+    if force and os.path.lexists(path) and (kind == "file" or path.is_dir() and any(path.iterdir())):
+        session = _session_around(path if kind != "file" else path.parent)
+        if session is not None and not (replaceable is not None and replaceable(path)):
+            raise OutputExistsError(f"the output {path} {'is' if path == session else 'lies inside'} the session "
+                                    f"{session}, and --force never replaces what a session holds (its scans); "
+                                    "choose an --out outside it")
     if kind == "file":
         if os.path.lexists(path) and not force:
             raise OutputExistsError(f"{path} exists; choose another --out or pass --force to replace it")

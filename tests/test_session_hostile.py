@@ -159,7 +159,8 @@ def test_hostile_session_is_refused_on_one_line(session, tmp_path, capsys, damag
 
     assert main(["info", str(session)]) == 2
     out, err = capsys.readouterr()
-    assert err == "" and "Traceback" not in out
+    assert err.startswith("glossscan: error: ") and err.count("\n") == 1 and "listed above" in err
+    assert "Traceback" not in out
     problems = [line for line in out.splitlines() if line.startswith("problem: ")]
     assert problems and problems == out.splitlines(), out      # nothing described for a broken session
     assert all(one_line(line) for line in problems)

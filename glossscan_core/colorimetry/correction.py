@@ -209,13 +209,17 @@ def write_correction(path, correction: ColourCorrection, force=False) -> Path:
     only when it is a colour correction itself (never a scan or another file)."""
     from ..errors import OutputExistsError
     from ..outputs import check_output, writing
-    path = check_output(path, kind="file", force=force)
-    if path.exists():
+    def is_correction(existing):
         try:
-            load_correction(path)
+            load_correction(existing)
         except ColourCorrectionError:
-            raise OutputExistsError(f"{path} exists and is not a colour correction; --force replaces only a "
-                                    "correction file: choose another --out") from None
+            return False
+        return True
+
+    path = check_output(path, kind="file", force=force, replaceable=is_correction)   # in a session too
+    if path.exists() and not is_correction(path):
+        raise OutputExistsError(f"{path} exists and is not a colour correction; --force replaces only a "
+                                "correction file: choose another --out")
     with writing(path):
         atomic_write_text(path, json.dumps(correction.to_dict(), indent=2) + "\n")
     return path

@@ -400,9 +400,15 @@ def test_spectral_and_correction_outputs_never_replace_a_scan(session, tmp_path,
     scan = session / "pass_01.png"
     before = scan.read_bytes()
     correction = ColourCorrection("matrix", np.eye(3))
-    with pytest.raises(OutputExistsError, match="not a colour correction"):
+    with pytest.raises(OutputExistsError, match="never replaces what a session holds"):
         write_correction(scan, correction, force=True)
     assert scan.read_bytes() == before
+    (tmp_path / "notes.txt").write_text("mine")
+    with pytest.raises(OutputExistsError, match="not a colour correction"):
+        write_correction(tmp_path / "notes.txt", correction, force=True)
+    own = write_correction(session / "colour_correction.json", correction)   # a session's own correction
+    assert write_correction(own, correction, force=True) == own              # may be replaced
+    own.unlink()
     with pytest.raises(OutputError, match="does not exist"):
         write_correction(tmp_path / "no" / "c.json", correction)
     target = write_correction(tmp_path / "c.json", correction)
@@ -423,3 +429,22 @@ def test_the_study_folder_is_locked_and_checked(tmp_path, capsys):
         holder.kill()
         holder.wait()
         holder.stdout.close()
+
+
+def test_force_never_replaces_what_a_session_holds(session, tmp_path, capsys):
+    """--force replaces an earlier output, never a scan: not by relight's file, not by a folder output
+    inside a session, whichever command writes it."""
+    scan = session / "pass_01.png"
+    before = scan.read_bytes()
+    maps = tmp_path / "maps"
+    assert main(["reconstruct", str(session), "--out", str(maps), "--quiet"]) == 0
+    assert main(["relight", str(maps), "--out", str(scan), "--force"]) == 2
+    assert "--force never replaces what a session holds" in _one_line(capsys.readouterr().err)
+    other = tmp_path / "other"
+    shutil.copytree(session, other)
+    (other / "notes").mkdir()
+    (other / "notes" / "keep.txt").write_text("mine")
+    assert main(["reconstruct", str(session), "--out", str(other / "notes"), "--force", "--quiet"]) == 2
+    assert "lies inside the session" in _one_line(capsys.readouterr().err)
+    assert scan.read_bytes() == before and (other / "notes" / "keep.txt").read_text() == "mine"
+    assert main(["relight", str(maps), "--out", str(session / "lit.png")]) == 0   # a new file there is fine
