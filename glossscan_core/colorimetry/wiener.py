@@ -117,8 +117,14 @@ def spectral_maps(session_dir, out_dir, normal=None, noise=5e-4, space="rec709",
     out = check_output(out_dir, **claim)
     responses, labels, used = session_band_responses(session)
     targets = [out / SPECTRAL_FILE, out / SPECTRAL_ALBEDO_FILE]
-    if normal is not None and not isinstance(normal, np.ndarray):
-        normal = read_exr(normal)[0][..., :3]
+    if normal is not None:
+        named, normal_arg = not isinstance(normal, np.ndarray), normal
+        normal = read_exr(normal)[0][..., :3] if named else normal
+        if normal.shape != (session.height, session.width, 3):
+            raise SpectralError(f"the normals{' ' + str(normal_arg) if named else ''} are "
+                                f"{'×'.join(map(str, normal.shape[:2][::-1]))} px, the session's passes "
+                                f"{session.width}×{session.height} px; give the normal.exr reconstructed from "
+                                "this session (or none: the sheet is taken as flat)")
     bands, clipped = [], np.zeros((session.height, session.width), bool)
     for p in used:
         values, clip = open_pass(session, p).read()

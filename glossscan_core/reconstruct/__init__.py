@@ -21,7 +21,23 @@ from .publish import claim_map_set, write_map_set
 from .report import build_report, region_peak_albedo
 from .validate import check_passes, check_solved, usable_values
 
-__all__ = ["reconstruct", "NormalMaps", "GlossMaps"]
+__all__ = ["reconstruct", "check_options", "NormalMaps", "GlossMaps", "MAX_WINDOW"]
+
+#: the widest window of the per-pixel gloss fit, pixels (1.6 mm at 600 dpi; 31 is the default)
+MAX_WINDOW = 1001
+
+
+def check_options(window, max_regions):
+    """GlossScanError unless ``window`` is an odd whole number of pixels from 3 to MAX_WINDOW and
+    ``max_regions`` a whole number from 1 to regions.MAX_REGIONS (checked before any work)."""
+    from ..errors import GlossScanError
+    from ..regions import MAX_REGIONS
+    if isinstance(window, bool) or not isinstance(window, int) or not (3 <= window <= MAX_WINDOW and window % 2):
+        raise GlossScanError(f"the gloss window is {window!r} px; give an odd number of pixels from 3 to "
+                             f"{MAX_WINDOW} (default 31)")
+    if isinstance(max_regions, bool) or not isinstance(max_regions, int) or not 1 <= max_regions <= MAX_REGIONS:
+        raise GlossScanError(f"max_regions is {max_regions!r}; give a number of colour regions from 1 to "
+                             f"{MAX_REGIONS} (default 6)")
 
 
 def reconstruct(session_dir, out_dir, method="auto", force=False, window=31, max_regions=6,
@@ -36,6 +52,7 @@ def reconstruct(session_dir, out_dir, method="auto", force=False, window=31, max
     """
     progress = progress or (lambda message: None)
     t_start = time.perf_counter()
+    check_options(window, max_regions)
     # method and registration as `glossscan info` reports them; scan: lights in the scanner frame, rotated
     # passes as scanned; session: what the estimators see, lights in the sheet frame
     plan = plan_reconstruction(load_session(session_dir), method)

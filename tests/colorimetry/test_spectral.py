@@ -267,3 +267,12 @@ def test_cli_spectral_and_relight_under_illuminant(multiband, tmp_path):
     assert "light RGB" in done.stdout and (tmp_path / "a.png").is_file()
     bad = run("relight", maps, "--out", tmp_path / "b.png", "--illuminant", "D66")
     assert bad.returncode == 2 and "unknown illuminant" in bad.stderr
+
+
+def test_normals_of_another_size_are_refused(multiband, tmp_path):
+    folder, _ = multiband
+    normals = tmp_path / "normal.exr"
+    write_exr(normals, np.dstack([np.zeros((32, 32, 2), np.float32), np.ones((32, 32), np.float32)]))
+    with pytest.raises(SpectralError, match=r"the normals .*normal.exr are 32×32 px, the session's passes \d+×\d+ px"):
+        sp.spectral_maps(folder, tmp_path / "out", normal=normals)
+    assert not (tmp_path / "out").exists()

@@ -115,3 +115,17 @@ def test_report_json_is_strict_json_with_a_matte_region(tmp_path, capsys):
     matte = [r for r in report["regions"] if r.get("matte")]
     assert matte and all(r["sigma_linear"] is None for r in matte), report["regions"]
     assert "matte" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("option, value, phrase", [
+    ("--window", "1000001", "odd number of pixels from 3 to 1001"),
+    ("--window", "30", "odd number of pixels"),
+    ("--window", "1", "odd number of pixels"),
+    ("--max-regions", "0", "from 1 to"),
+])
+def test_options_are_checked_before_any_work(print_session, tmp_path, capsys, option, value, phrase):
+    session, _ = print_session
+    out = tmp_path / "maps"
+    assert main(["reconstruct", str(session), "--out", str(out), "--quiet", option, value]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and phrase in err and not out.exists()
