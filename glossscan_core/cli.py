@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import GlossScanError, SessionError
+from .errors import GlossScanError, SessionError, one_line
 
 DEMO_MARKER = ".glossscan-demo"
 
@@ -219,7 +219,7 @@ class OneLineParser(argparse.ArgumentParser):
     """argparse whose usage errors are one line, as every other error is (the usage is in --help)."""
 
     def error(self, message):
-        self.exit(2, f"{self.prog}: error: {_one_line(message)} (see {self.prog} --help)\n")
+        self.exit(2, f"{self.prog}: error: {one_line(message)} (see {self.prog} --help)\n")
 
 
 def build_parser():
@@ -345,16 +345,8 @@ _OS_ADVICE = {
 }
 
 
-def _one_line(message) -> str:
-    """``message`` as one line: its lines joined by "; ", other control characters escaped."""
-    parts = [part.strip() for part in str(message).splitlines()]
-    text = "; ".join(part for part in parts if part) or "(no message)"
-    return "".join(ch if ch.isprintable() else ch.encode("unicode_escape", "backslashreplace").decode("ascii")
-                   for ch in text)
-
-
 def _fail(message) -> int:
-    print(f"glossscan: error: {_one_line(message)}", file=sys.stderr, flush=True)
+    print(f"glossscan: error: {one_line(message)}", file=sys.stderr, flush=True)
     return 2
 
 

@@ -1,8 +1,27 @@
-"""Exceptions raised by glossscan_core.
+"""Exceptions raised by glossscan_core, and the text of their messages.
 
 Every error says what was wrong and what to do; the CLI prints the message
-without a traceback and exits with status 2.
+without a traceback, on one line, and exits with status 2. Names and values from
+the user's files go into a message through :func:`printable`.
 """
+import re
+
+#: C0 and C1 control characters, DEL, and the Unicode line and paragraph separators
+CONTROL_CHARACTERS = re.compile("[\x00-\x1f\x7f-\x9f\u2028\u2029]")
+
+
+def printable(text, limit: int | None = None) -> str:
+    """``text`` (a path, a name, a library's message) fit for a one-line message: control characters
+    (line breaks included) and lone surrogates escaped; beyond ``limit`` characters shortened in the middle."""
+    s = str(text).encode("utf-8", "backslashreplace").decode("utf-8")
+    s = CONTROL_CHARACTERS.sub(lambda m: ascii(m.group())[1:-1], s)
+    return s if limit is None or len(s) <= limit else f"{s[:limit * 2 // 5]}…{s[-(limit // 2):]}"
+
+
+def one_line(message) -> str:
+    """``message`` as one line: its lines joined by "; ", the rest :func:`printable`."""
+    parts = [part.strip() for part in str(message).splitlines()]
+    return printable("; ".join(part for part in parts if part) or "(no message)")
 
 
 class GlossScanError(Exception):

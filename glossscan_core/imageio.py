@@ -23,7 +23,6 @@ import io
 import logging
 import math
 import os
-import re
 import secrets
 import stat
 import struct
@@ -39,7 +38,7 @@ import numpy as np
 import OpenEXR
 import tifffile
 
-from .errors import ImageError
+from .errors import ImageError, printable
 
 __all__ = [
     "RawImage", "read_image", "probe_image", "probe_layout", "max_pixels", "atomic_write_bytes",
@@ -99,7 +98,6 @@ that is smaller): noise around a subtracted dark level. Anything lower is refuse
 _MAX_TIFF_PREVIEWS = 8      # reduced-resolution pages (thumbnails) tolerated after the image
 _EXR_MAGIC = b"\x76\x2f\x31\x01"
 _EXR_TYPES = {0: "uint", 1: "half", 2: "float"}
-_CONTROL = re.compile(r"[\x00-\x1f\x7f]")
 _EXR_NOISE = ("Warning: Exception raised reading pixel data", "EXR_ERR_")
 # Most bytes a codec can unpack from one stored byte (deflate's limit is 1032; LZW's, with its
 # 4096-entry table, < 3000; PackBits' and EXR RLE's 64; PXR24 stores 3 bytes of a float's 4 before
@@ -124,23 +122,15 @@ def max_pixels() -> int:
     except ValueError:
         value = math.nan
     if not (math.isfinite(value) and value >= 1):
-        raise ImageError(f"{MAX_PIXELS_ENV}={_show(raw)!r} is not a positive number of pixels; "
+        raise ImageError(f"{MAX_PIXELS_ENV}={printable(raw, 200)!r} is not a positive number of pixels; "
                          "set it to e.g. 1000000000 or unset it")
     return int(value)
-
-
-def _show(p) -> str:
-    """A file name (or any text) fit for a one-line message: control characters and lone
-    surrogates escaped, very long names shortened in the middle."""
-    s = str(p).encode("utf-8", "backslashreplace").decode("utf-8")
-    s = _CONTROL.sub(lambda m: repr(m.group())[1:-1], s)
-    return s if len(s) <= 200 else f"{s[:80]}...{s[-100:]}"
 
 
 def _reason(exc: BaseException) -> str:
     """A library's exception as one short line."""
     text = " ".join(str(exc).split())
-    text = _show(text if len(text) <= 200 else text[:200] + "...")
+    text = printable(text if len(text) <= 200 else text[:200] + "...", 200)
     return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
 
 
@@ -157,7 +147,7 @@ def _os_problem(exc: OSError) -> str:
         return "a folder in the path is a file; check the path"
     if code in (errno.EACCES, errno.EPERM):
         return "permission denied; make the file readable"
-    return f"cannot access the file ({_show(exc.strerror or exc)}); check the path"
+    return f"cannot access the file ({printable(exc.strerror or exc, 200)}); check the path"
 
 
 def _regular_file(path) -> Path:
@@ -166,20 +156,20 @@ def _regular_file(path) -> Path:
     p = Path(path)
     name = str(p)
     if "\x00" in name:
-        raise ImageError(f"{_show(p)}: the file name contains a NUL byte; rename the file")
+        raise ImageError(f"{printable(p, 200)}: the file name contains a NUL byte; rename the file")
     try:
         os.fsencode(name)
     except UnicodeEncodeError:
-        raise ImageError(f"{_show(p)}: the file name is not valid text (a lone surrogate); "
+        raise ImageError(f"{printable(p, 200)}: the file name is not valid text (a lone surrogate); "
                          "rename the file") from None
     try:
         st = os.stat(p)
     except OSError as exc:
-        raise ImageError(f"{_show(p)}: {_os_problem(exc)}") from None
+        raise ImageError(f"{printable(p, 200)}: {_os_problem(exc)}") from None
     if stat.S_ISDIR(st.st_mode):
-        raise ImageError(f"{_show(p)}: is a folder, not an image file; name the image inside it")
+        raise ImageError(f"{printable(p, 200)}: is a folder, not an image file; name the image inside it")
     if not stat.S_ISREG(st.st_mode):
-        raise ImageError(f"{_show(p)}: is not a regular file (a FIFO, device or socket); "
+        raise ImageError(f"{printable(p, 200)}: is not a regular file (a FIFO, device or socket); "
                          "copy the image into an ordinary file")
     return p
 
@@ -189,7 +179,7 @@ def _check_file(path) -> tuple[Path, str]:
     p = Path(path)
     ext = p.suffix.lower()
     if ext not in SUPPORTED_EXTENSIONS:
-        raise ImageError(f"{_show(p)}: unsupported file type '{_show(p.suffix)}'; "
+        raise ImageError(f"{printable(p, 200)}: unsupported file type '{printable(p.suffix, 200)}'; "
                          f"save the image as {', '.join(SUPPORTED_EXTENSIONS)}")
     return _regular_file(p), ext
 
@@ -197,12 +187,12 @@ def _check_file(path) -> tuple[Path, str]:
 def _check_size(p: Path, height: int, width: int, what: str = "image") -> None:
     """Refuse an empty image, or one above the pixel budget, from the size in its header."""
     if height <= 0 or width <= 0:
-        raise ImageError(f"{_show(p)}: {what} of size {width} × {height} px is empty; "
+        raise ImageError(f"{printable(p, 200)}: {what} of size {width} × {height} px is empty; "
                          "the file is corrupt")
     budget = max_pixels()
     if height * width > budget:
         raise ImageError(
-            f"{_show(p)}: {what} of {width} × {height} px ({height * width / 1e6:.0f} Mpx) is above "
+            f"{printable(p, 200)}: {what} of {width} × {height} px ({height * width / 1e6:.0f} Mpx) is above "
             f"the pixel budget of {budget / 1e6:g} Mpx per image; if the scan is real, raise the "
             f"budget with {MAX_PIXELS_ENV}=<pixels>")
 
@@ -212,7 +202,7 @@ def _check_room(p: Path, stored: int, raw: int, ratio: float | None) -> None:
     file holds even at the codec's best ratio: a cut file or a damaged size, found before the
     decoder allocates its output. Codecs without a known ratio (None) are not checked."""
     if ratio is not None and raw > ratio * stored + 65536:
-        raise ImageError(f"{_show(p)}: its header asks for {raw / 1e6:.3g} MB of pixels, more than the "
+        raise ImageError(f"{printable(p, 200)}: its header asks for {raw / 1e6:.3g} MB of pixels, more than the "
                          f"file's {stored} bytes of data can hold; the file is truncated or its header "
                          "is corrupt")
 
@@ -228,13 +218,13 @@ def _png_header(p: Path, f) -> tuple[int, int, int, int]:
     refuse what we do not read, sizes above the pixel budget and files too small for their size."""
     head = f.read(29)
     if len(head) < 29 or head[:8] != _PNG_SIGNATURE or head[12:16] != b"IHDR":
-        raise ImageError(f"{_show(p)}: not a PNG file (bad signature or IHDR chunk); the file is corrupt")
+        raise ImageError(f"{printable(p, 200)}: not a PNG file (bad signature or IHDR chunk); the file is corrupt")
     width, height, depth, colour = struct.unpack(">IIBB", head[16:26])
     if colour not in _PNG_COLOUR:
-        raise ImageError(f"{_show(p)}: PNG colour type {colour} (palette or invalid) is not supported; "
+        raise ImageError(f"{printable(p, 200)}: PNG colour type {colour} (palette or invalid) is not supported; "
                          "save as grey or RGB, 8 or 16 bits")
     if depth not in (8, 16):
-        raise ImageError(f"{_show(p)}: {depth}-bit PNG is not supported; save as 8- or 16-bit grey or RGB")
+        raise ImageError(f"{printable(p, 200)}: {depth}-bit PNG is not supported; save as 8- or 16-bit grey or RGB")
     _check_size(p, height, width, "PNG")
     samples = _PNG_COLOUR[colour][0]
     _check_room(p, os.fstat(f.fileno()).st_size, height * (1 + (width * samples * depth + 7) // 8), _DEFLATE)
@@ -253,33 +243,33 @@ def _tiff_page(p: Path, tif: tifffile.TiffFile):
         extra = count - 1 > _MAX_TIFF_PREVIEWS or any(
             not int(getattr(tif.pages[i], "subfiletype", 0)) & 1 for i in range(1, count))
         if extra:
-            raise ImageError(f"{_show(p)}: TIFF with {count} pages; GlossScan reads one image per "
+            raise ImageError(f"{printable(p, 200)}: TIFF with {count} pages; GlossScan reads one image per "
                              "file: save each pass as its own file")
     if depth != 1:
-        raise ImageError(f"{_show(p)}: TIFF with an image depth of {depth} is not a single 2-D image")
+        raise ImageError(f"{printable(p, 200)}: TIFF with an image depth of {depth} is not a single 2-D image")
     dtype = np.dtype(page.dtype) if page.dtype is not None else None
     if dtype not in _MAX_CODE and dtype not in _FLOATS:
         what = "1-bit" if dtype == np.bool_ else f"{page.bitspersample}-bit {dtype}"
-        raise ImageError(f"{_show(p)}: {what} TIFF samples are not supported; "
+        raise ImageError(f"{printable(p, 200)}: {what} TIFF samples are not supported; "
                          "save as 8/16-bit unsigned integer or float")
     photometric = int(page.photometric)
     if photometric not in (1, 2, 6):  # MINISBLACK, RGB, YCBCR (decoded to RGB)
-        raise ImageError(f"{_show(p)}: TIFF photometric {page.photometric!r} (e.g. palette, CMYK, "
+        raise ImageError(f"{printable(p, 200)}: TIFF photometric {page.photometric!r} (e.g. palette, CMYK, "
                          "min-is-white) is not supported; save as grey or RGB")
     size = tif.filehandle.size
     offsets = np.asarray(page.dataoffsets, np.int64)
     counts = np.asarray(page.databytecounts, np.int64)
     if offsets.shape != counts.shape:
-        raise ImageError(f"{_show(p)}: TIFF strip offsets and byte counts disagree; the file is corrupt")
+        raise ImageError(f"{printable(p, 200)}: TIFF strip offsets and byte counts disagree; the file is corrupt")
     stored = int(np.clip(np.minimum(counts, size - offsets), 0, None).sum())
     _check_room(p, stored, int(np.prod(page.shape, dtype=np.int64)) * dtype.itemsize,
                 _TIFF_RATIO.get(int(page.compression)))
     axes, shape = page.axes, page.shape
     if set(axes) - set("YXS") or len(axes) != len(shape):
-        raise ImageError(f"{_show(p)}: TIFF page with axes {axes!r} is not a single 2-D image")
+        raise ImageError(f"{printable(p, 200)}: TIFF page with axes {axes!r} is not a single 2-D image")
     dims = dict(zip(axes, shape))
     if dims.get("S", 1) not in (1, 2, 3, 4) or (dims["Y"], dims["X"]) != (page.imagelength, page.imagewidth):
-        raise ImageError(f"{_show(p)}: TIFF image of shape {shape} is not grey or RGB")
+        raise ImageError(f"{printable(p, 200)}: TIFF image of shape {shape} is not grey or RGB")
     return page, axes, dims
 
 
@@ -301,7 +291,7 @@ class _ExrReader:
         self.p, self.f = p, f
 
     def corrupt(self, what: str) -> ImageError:
-        return ImageError(f"{_show(self.p)}: cannot read the EXR file: its header is corrupt ({what}); "
+        return ImageError(f"{printable(self.p, 200)}: cannot read the EXR file: its header is corrupt ({what}); "
                           "the file is damaged or truncated")
 
     def take(self, n: int) -> bytes:
@@ -328,11 +318,11 @@ def _exr_header(p: Path) -> list[_ExrPart]:
             r = _ExrReader(p, f)
             head = f.read(8)
             if len(head) < 8 or head[:4] != _EXR_MAGIC:
-                raise ImageError(f"{_show(p)}: cannot read the EXR file: not an OpenEXR file (bad magic "
+                raise ImageError(f"{printable(p, 200)}: cannot read the EXR file: not an OpenEXR file (bad magic "
                                  "number); the file is corrupt")
             flags = int.from_bytes(head[4:8], "little")
             if flags & 0x800:
-                raise ImageError(f"{_show(p)}: deep EXR images are not supported; save a flat image")
+                raise ImageError(f"{printable(p, 200)}: deep EXR images are not supported; save a flat image")
             parts, count = [], 0
             while True:
                 attrs = {}
@@ -343,7 +333,7 @@ def _exr_header(p: Path) -> list[_ExrPart]:
                     kind = r.cstr()
                     n = int.from_bytes(r.take(4), "little", signed=True)
                     if n < 0 or f.tell() + n > size:
-                        raise r.corrupt(f"attribute {_show(name.decode('latin-1'))!r} runs past the end")
+                        raise r.corrupt(f"attribute {printable(name.decode('latin-1'), 200)!r} runs past the end")
                     if name in (b"channels", b"compression", b"dataWindow", b"displayWindow", b"type"):
                         attrs[name.decode()] = (kind, r.take(n))
                     else:
@@ -353,7 +343,7 @@ def _exr_header(p: Path) -> list[_ExrPart]:
                     return parts
                 f.seek(-1, 1)
     except OSError as exc:
-        raise ImageError(f"{_show(p)}: {_os_problem(exc)}") from None
+        raise ImageError(f"{printable(p, 200)}: {_os_problem(exc)}") from None
 
 
 def _exr_part(r: _ExrReader, attrs: dict, size: int) -> _ExrPart:
@@ -363,7 +353,7 @@ def _exr_part(r: _ExrReader, attrs: dict, size: int) -> _ExrPart:
             raise r.corrupt(f"no {key} attribute")
     kind = attrs.get("type", (b"", b""))[1].rstrip(b"\x00")
     if kind.startswith(b"deep"):
-        raise ImageError(f"{_show(r.p)}: deep EXR images are not supported; save a flat image")
+        raise ImageError(f"{printable(r.p, 200)}: deep EXR images are not supported; save a flat image")
     windows = {}
     for key, what in (("dataWindow", "EXR data window"), ("displayWindow", "EXR display window")):
         t, v = attrs[key]
@@ -398,10 +388,10 @@ def _exr_channels_ok(p: Path, part: _ExrPart, names: Sequence[str], uint: bool =
     for n in names:
         ptype, xs, ys = part.channels[n]
         if ptype not in ((0, 1, 2) if uint else (1, 2)):
-            raise ImageError(f"{_show(p)}: EXR channel {_show(n)!r} holds {_EXR_TYPES.get(ptype, 'unknown')} "
+            raise ImageError(f"{printable(p, 200)}: EXR channel {printable(n, 200)!r} holds {_EXR_TYPES.get(ptype, 'unknown')} "
                              "samples; save the pass as half or float")
         if (xs, ys) != (1, 1):
-            raise ImageError(f"{_show(p)}: EXR channel {_show(n)!r} is subsampled ({xs} × {ys}); "
+            raise ImageError(f"{printable(p, 200)}: EXR channel {printable(n, 200)!r} is subsampled ({xs} × {ys}); "
                              "save every channel at full resolution")
 
 
@@ -457,20 +447,22 @@ def _decode_exr(p: Path, part_index: int, part: _ExrPart):
     with _library_output(_EXR_NOISE) as noise:
         try:
             exr = OpenEXR.File(str(p), separate_channels=True, num_threads=_threads())
+        except NameError:
+            raise
         except Exception as exc:
             failure = exc
     if failure is not None or noise:
         said = _reason(failure) if failure is not None else \
-            _show(" ".join(noise[0].split(" - ", 1)[-1].split())[:200])
-        raise ImageError(f"{_show(p)}: cannot read the EXR file ({said}); "
+            printable(" ".join(noise[0].split(" - ", 1)[-1].split())[:200])
+        raise ImageError(f"{printable(p, 200)}: cannot read the EXR file ({said}); "
                          "the file is corrupt or truncated")
     if part_index >= len(exr.parts):
-        raise ImageError(f"{_show(p)}: cannot read part {part_index} of the EXR file; "
+        raise ImageError(f"{printable(p, 200)}: cannot read part {part_index} of the EXR file; "
                          "the file is corrupt or truncated")
     chans = exr.parts[part_index].channels
     for name, ch in chans.items():
         if ch.pixels is None or ch.pixels.shape != (part.height, part.width):
-            raise ImageError(f"{_show(p)}: EXR channel {_show(name)!r} does not fill the data window "
+            raise ImageError(f"{printable(p, 200)}: EXR channel {printable(name, 200)!r} does not fill the data window "
                              f"{part.width} × {part.height} px; the file is corrupt")
     return exr.parts[part_index]
 
@@ -487,16 +479,16 @@ def _check_floats(p: Path, arr: np.ndarray) -> None:
     pixels = arr.shape[0] * arr.shape[1]
     if not (math.isfinite(lo) and math.isfinite(hi)):
         bad = np.count_nonzero(~np.isfinite(arr).all(axis=2))
-        raise ImageError(f"{_show(p)}: {bad} of {pixels} pixels hold non-finite values "
+        raise ImageError(f"{printable(p, 200)}: {bad} of {pixels} pixels hold non-finite values "
                          "(NaN or infinity); re-export the image")
     if hi > FLOAT_CEILING:
         bad = np.count_nonzero((arr > FLOAT_CEILING).any(axis=2))
-        raise ImageError(f"{_show(p)}: {bad} of {pixels} pixels hold values above {FLOAT_CEILING:g} "
+        raise ImageError(f"{printable(p, 200)}: {bad} of {pixels} pixels hold values above {FLOAT_CEILING:g} "
                          f"(largest {hi:.3g}), not the scale of a scan (reflectance ≈ 0–1 or raw "
                          "levels up to 65535); re-export the scan linear and unscaled")
     floor = -NEGATIVE_ALLOWANCE * max(1.0, hi)
     bad = np.count_nonzero((arr < floor).any(axis=2))
-    raise ImageError(f"{_show(p)}: {bad} of {pixels} pixels hold negative values down to {lo:.3g}, "
+    raise ImageError(f"{printable(p, 200)}: {bad} of {pixels} pixels hold negative values down to {lo:.3g}, "
                      f"below the noise allowance of {floor:.3g} (1 % of full scale); light cannot be "
                      "negative: re-export without offsets and give the dark frame to the session")
 
@@ -511,7 +503,7 @@ def _to_hwc(p: Path, arr: np.ndarray, axes: str = "") -> np.ndarray:
     elif arr.ndim == 2:
         arr = arr[..., None]
     if arr.ndim != 3 or arr.shape[2] not in (1, 2, 3, 4):
-        raise ImageError(f"{_show(p)}: image of shape {arr.shape} is not grey or RGB")
+        raise ImageError(f"{printable(p, 200)}: image of shape {arr.shape} is not grey or RGB")
     if arr.shape[2] in (2, 4):
         arr = arr[..., :-1]
     dtype = arr.dtype
@@ -521,7 +513,7 @@ def _to_hwc(p: Path, arr: np.ndarray, axes: str = "") -> np.ndarray:
     elif dtype.newbyteorder("=") in _MAX_CODE:
         arr = arr.astype(dtype.newbyteorder("="), copy=False)
     else:
-        raise ImageError(f"{_show(p)}: pixel type {dtype} is not supported; "
+        raise ImageError(f"{printable(p, 200)}: pixel type {dtype} is not supported; "
                          "use 8/16-bit unsigned integers or float")
     return np.ascontiguousarray(arr)
 
@@ -533,7 +525,7 @@ def _exr_select(p: Path, names: Sequence[str]) -> list[str]:
     colour = [n for n in names if n != "A"]
     if len(colour) == 1:
         return colour
-    raise ImageError(f"{_show(p)}: EXR channels {_show(sorted(names))} are neither R, G, B nor a "
+    raise ImageError(f"{printable(p, 200)}: EXR channels {printable(sorted(names), 200)} are neither R, G, B nor a "
                      "single channel such as Y; save the pass as RGB or one channel")
 
 
@@ -541,7 +533,7 @@ def _exr_pass(p: Path) -> tuple[_ExrPart, list[str]]:
     """The header of a single-part EXR pass and the channels read from it."""
     parts = _exr_header(p)
     if len(parts) > 1:
-        raise ImageError(f"{_show(p)}: EXR with {len(parts)} parts; GlossScan reads one image per "
+        raise ImageError(f"{printable(p, 200)}: EXR with {len(parts)} parts; GlossScan reads one image per "
                          "file: save each pass as its own single-part file")
     names = _exr_select(p, list(parts[0].channels))
     _exr_channels_ok(p, parts[0], names)
@@ -551,11 +543,11 @@ def _exr_pass(p: Path) -> tuple[_ExrPart, list[str]]:
 def _unexpected(p: Path, exc: Exception, what: str = "the image") -> ImageError:
     """An ImageError for a decoder's or the OS's exception, one line."""
     if isinstance(exc, OSError) and exc.errno is not None:
-        return ImageError(f"{_show(p)}: cannot read {what}: {_os_problem(exc)}")
+        return ImageError(f"{printable(p, 200)}: cannot read {what}: {_os_problem(exc)}")
     if isinstance(exc, MemoryError):
-        return ImageError(f"{_show(p)}: not enough memory to decode {what}; free memory, or set "
+        return ImageError(f"{printable(p, 200)}: not enough memory to decode {what}; free memory, or set "
                           f"{MAX_PIXELS_ENV} to refuse images this large")
-    return ImageError(f"{_show(p)}: cannot read {what} ({_reason(exc)}); "
+    return ImageError(f"{printable(p, 200)}: cannot read {what} ({_reason(exc)}); "
                       "the file is corrupt or truncated")
 
 
@@ -581,7 +573,7 @@ def read_image(path) -> RawImage:
                 data = f.read()
             arr = _to_hwc(p, _decode_png(data))
             if arr.shape[:2] != (h, w):
-                raise ImageError(f"{_show(p)}: PNG decodes to {arr.shape[1]} × {arr.shape[0]} px but "
+                raise ImageError(f"{printable(p, 200)}: PNG decodes to {arr.shape[1]} × {arr.shape[0]} px but "
                                  f"its header says {w} × {h}; the file is corrupt")
         elif ext == ".exr":
             part, names = _exr_pass(p)
@@ -595,7 +587,7 @@ def read_image(path) -> RawImage:
                 mapped = page.is_memmappable and page.dtype.isnative
                 pixels = tifffile.memmap(p, page=0, mode="r") if mapped else page.asarray(maxworkers=_threads())
                 arr = _to_hwc(p, pixels, axes)
-    except ImageError:
+    except (ImageError, NameError):   # ours, and a bug of ours, are not the file's fault
         raise
     except Exception as exc:  # decoder errors come in many classes
         raise _unexpected(p, exc) from exc
@@ -619,7 +611,7 @@ def probe_layout(path) -> tuple[int, int, int, bool]:
         with tifffile.TiffFile(p) as tif:
             page, _, dims = _tiff_page(p, tif)
             return dims["Y"], dims["X"], _drop_alpha(dims.get("S", 1)), page.dtype in _FLOATS
-    except ImageError:
+    except (ImageError, NameError):   # ours, and a bug of ours, are not the file's fault
         raise
     except Exception as exc:
         raise _unexpected(p, exc, "the image header") from exc
@@ -769,7 +761,7 @@ def read_exr(path, part: int = 0) -> tuple[np.ndarray, list[str]]:
     try:
         parts = _exr_header(p)
         if not 0 <= part < len(parts):
-            raise ImageError(f"{_show(p)}: the EXR file has {len(parts)} part(s), not a part {part}")
+            raise ImageError(f"{printable(p, 200)}: the EXR file has {len(parts)} part(s), not a part {part}")
         _exr_channels_ok(p, parts[part], list(parts[part].channels), uint=True)
         decoded = _decode_exr(p, part, parts[part])
         chans = decoded.channels
@@ -778,7 +770,7 @@ def read_exr(path, part: int = 0) -> tuple[np.ndarray, list[str]]:
         if sorted(order) == sorted(names):
             names = order
         arr = np.stack([chans[n].pixels.astype(np.float32, copy=False) for n in names], axis=-1)
-    except ImageError:
+    except (ImageError, NameError):   # ours, and a bug of ours, are not the file's fault
         raise
     except Exception as exc:
         raise _unexpected(p, exc, "the EXR file") from exc

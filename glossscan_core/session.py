@@ -33,7 +33,8 @@ from pathlib import Path, PurePosixPath, PureWindowsPath
 import jsonschema
 import numpy as np
 
-from .errors import GlossScanError, ImageError, ImageMismatchError, LightDirectionError, SessionError
+from .errors import (CONTROL_CHARACTERS, GlossScanError, ImageError, ImageMismatchError, LightDirectionError,
+                     SessionError, one_line)
 from .imageio import RawImage, probe_layout, atomic_write_text, read_image
 
 __all__ = ["Light", "Pass", "Session", "PassReader", "load_session", "open_pass",
@@ -194,15 +195,6 @@ def show(value, limit: int = 60) -> str:
     surrogates escaped), cut to ``limit`` characters."""
     text = ascii(value)
     return text if len(text) <= limit else f"{text[:limit - 5]}…{text[-4:]} ({len(text)} characters)"
-
-
-def one_line(message: str) -> str:
-    """``message`` on one printable line: line breaks, other control characters and lone surrogates escaped."""
-    text = message.encode("utf-8", "backslashreplace").decode("utf-8")
-    return _CONTROL.sub(lambda m: ascii(m.group())[1:-1], text)
-
-
-_CONTROL = re.compile("[\x00-\x1f\x7f-\x9f\u2028\u2029]")   # C0, DEL, C1, line and paragraph separators
 
 
 def _listed(lines: list[str]) -> str:
@@ -398,7 +390,7 @@ def _name_problem(rel: str) -> str | None:
     """Why ``rel`` cannot be a file name of a session (NUL or control characters, too long), or None."""
     if "\x00" in rel:
         return "holds a NUL byte"
-    if _CONTROL.search(rel):
+    if CONTROL_CHARACTERS.search(rel):
         return "holds a control character (a line break, tab, ...)"
     try:
         size = len(rel.encode("utf-8"))

@@ -18,7 +18,7 @@ import pytest
 from support import ROOT
 
 from glossscan_core import cli
-from glossscan_core.errors import GlossScanError
+from glossscan_core.errors import GlossScanError, one_line
 from glossscan_core.session import load_session
 
 _spec = importlib.util.spec_from_file_location("hostile", ROOT / "benchmarks" / "hostile.py")
@@ -103,9 +103,9 @@ def test_a_multi_line_message_is_printed_as_one_line(tmp_path, capsys):
 
 
 def test_one_line_joins_lines_and_escapes_control_characters():
-    assert cli._one_line("first\n  second\r\n\nthird\u2028fourth") == "first; second; third; fourth"
-    assert cli._one_line("bell\x07 and nul\x00") == "bell\\x07 and nul\\x00"
-    assert cli._one_line("\n") == "(no message)"
+    assert one_line("first\n  second\r\n\nthird\u2028fourth") == "first; second; third; fourth"
+    assert one_line("bell\x07 and nul\x00") == "bell\\x07 and nul\\x00"
+    assert one_line("\n") == "(no message)"
 
 
 def _real_os_error(action):

@@ -22,7 +22,7 @@ import numpy as np
 from ..errors import ScanCancelledError
 
 __all__ = ["Backend", "Capabilities", "DeviceInfo", "Light", "ScanResult", "ScanSettings",
-           "ScanProgress", "TARGETS", "check_cancel", "shown_path"]
+           "ScanProgress", "TARGETS", "check_cancel"]
 
 #: What lies on the platen during a scan.
 TARGETS = ("sheet", "white", "dark")
@@ -147,12 +147,6 @@ class ScanResult:
     @property
     def bit_depth(self) -> int:
         return 16 if self.image.dtype == np.uint16 else 8
-
-
-def shown_path(path) -> str:
-    """``path`` as one printable line for a message (escaped where it holds control characters)."""
-    text = str(path)
-    return text if text.isprintable() else ascii(text)
 
 
 def check_cancel(cancel: threading.Event | None) -> None:

@@ -10,8 +10,7 @@ import sys
 import threading
 from pathlib import Path
 
-from ..errors import AcquisitionError, ScanPlanError
-from .base import shown_path
+from ..errors import AcquisitionError, ScanPlanError, printable
 
 __all__ = ["add_scan_parser"]
 
@@ -54,7 +53,7 @@ def _edge(command):
         try:
             return command(args)
         except OSError as exc:
-            where = f"{shown_path(exc.filename)}: " if exc.filename else ""
+            where = f"{printable(exc.filename)}: " if exc.filename else ""
             raise AcquisitionError(f"{where}{exc.strerror or exc}; check the folder and the disk, then run the "
                                    "command again (a scan session stays resumable)") from exc
     return run

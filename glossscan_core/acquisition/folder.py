@@ -32,11 +32,10 @@ from pathlib import Path
 import numpy as np
 import tifffile
 
-from ..errors import FolderImportError, GlossScanError
+from ..errors import FolderImportError, GlossScanError, one_line, printable
 from ..geometry import direction_from_angles
 from ..imageio import SUPPORTED_EXTENSIONS, atomic_write_bytes, read_image
 from ..session import SESSION_FILE, session_document, write_session
-from .base import shown_path
 from .journal import JOURNAL_FILE, PLAN_FILE, Journal, sha256_file
 from .runner import session_folder, session_lock, write_registered_session
 
@@ -134,17 +133,17 @@ def import_folder(source, dest, sidecar=None, pattern: str | None = None, dpi: f
     if (sidecar is None) == (pattern is None):
         raise FolderImportError("give exactly one of a sidecar file (--sidecar) or a name pattern (--pattern)")
     if not Path(source).is_dir():
-        raise FolderImportError(f"{shown_path(source)} is not a folder of scans; give the folder that holds them")
+        raise FolderImportError(f"{printable(source)} is not a folder of scans; give the folder that holds them")
     source, dest = Path(source), session_folder(dest, must_exist=False)
     if sidecar is not None:
         try:
             desc = json.loads(Path(sidecar).read_bytes())
         except (OSError, ValueError, RecursionError) as exc:
-            raise FolderImportError(f"cannot read the sidecar {shown_path(sidecar)}: "
+            raise FolderImportError(f"cannot read the sidecar {printable(sidecar)}: "
                                     f"{getattr(exc, 'strerror', None) or exc}") from exc
         if not isinstance(desc, dict) or not isinstance(desc.get("passes"), list) or not desc["passes"] \
                 or not all(isinstance(p, dict) and isinstance(p.get("file"), str) for p in desc["passes"]):
-            raise FolderImportError(f"{shown_path(sidecar)}: the sidecar needs a \"passes\" list of objects with a "
+            raise FolderImportError(f"{printable(sidecar)}: the sidecar needs a \"passes\" list of objects with a "
                                     "\"file\" each, in the session.json format "
                                     "(glossscan_core/schemas/session-v1.schema.json)")
         base = Path(sidecar).parent
@@ -154,16 +153,12 @@ def import_folder(source, dest, sidecar=None, pattern: str | None = None, dpi: f
     try:
         dest.absolute().parent.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
-        raise FolderImportError(f"cannot create the folder {shown_path(dest.absolute().parent)}: "
+        raise FolderImportError(f"cannot create the folder {printable(dest.absolute().parent)}: "
                                 f"{exc.strerror or exc}") from exc
     with session_lock(dest):
         if dest.exists() and any(dest.iterdir()):
-            raise FolderImportError(f"{shown_path(dest)} exists and is not empty; choose a new session folder")
+            raise FolderImportError(f"{printable(dest)} exists and is not empty; choose a new session folder")
         return _import(source, dest, desc, base, dpi, white_reflectance)
-
-
-def _one_line(text: str) -> str:
-    return " ".join(str(text).split())
 
 
 def _import(source: Path, dest: Path, desc: dict, base: Path, dpi, white_reflectance) -> Path:
@@ -186,7 +181,7 @@ def _import(source: Path, dest: Path, desc: dict, base: Path, dpi, white_reflect
     for rel in files:
         path = base / rel
         if not rel or not rel.isprintable() or len(os.fsencode(Path(rel).name)) > 200:
-            raise FolderImportError(f"{shown_path(rel)}: a file name to import must be printable and at most 200 "
+            raise FolderImportError(f"{printable(rel)}: a file name to import must be printable and at most 200 "
                                     "bytes long; rename the file")
         if Path(rel).is_absolute() or ".." in Path(rel).parts:
             raise FolderImportError(f"{rel}: give file names relative to the sidecar's folder, without '..'")
@@ -202,7 +197,7 @@ def _import(source: Path, dest: Path, desc: dict, base: Path, dpi, white_reflect
             digest = sha256_file(path)
         except (GlossScanError, OSError, ValueError) as exc:
             raise FolderImportError(f"{path.name} cannot be read: "
-                                    f"{_one_line(getattr(exc, 'strerror', None) or exc)}") from exc
+                                    f"{one_line(getattr(exc, 'strerror', None) or exc)}") from exc
         bits = {np.dtype(np.uint8): 8, np.dtype(np.uint16): 16}.get(img.array.dtype, 32)
         facts[rel] = (img.shape, bits, found_dpi, digest)
     ref = files[0] if not desc["passes"] else desc["passes"][0]["file"]
@@ -242,7 +237,7 @@ def _import(source: Path, dest: Path, desc: dict, base: Path, dpi, white_reflect
             write_session(scratch, doc)   # the document must be one session.json takes, before any copy
         except GlossScanError as exc:
             why = str(exc).replace(str(Path(scratch) / SESSION_FILE), SESSION_FILE)
-            raise FolderImportError(f"the description does not make a valid session: {_one_line(why)}") from exc
+            raise FolderImportError(f"the description does not make a valid session: {one_line(why)}") from exc
     made = not dest.exists()
     try:
         _copy_and_write(dest, source, base, files, facts, float(given), doc)
@@ -301,5 +296,5 @@ def _copy_and_write(dest: Path, source: Path, base: Path, files: list, facts: di
     try:
         write_registered_session(dest, doc, journal)
     except GlossScanError as exc:
-        raise FolderImportError(f"the imported session does not load: {_one_line(exc)}") from exc
+        raise FolderImportError(f"the imported session does not load: {one_line(exc)}") from exc
     journal.append("complete", session=SESSION_FILE)

@@ -20,10 +20,10 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import ScanPlanError
+from ..errors import ScanPlanError, printable
 from ..geometry import direction_from_angles
 from ..scanner import GEOMETRIES
-from .base import Light, ScanSettings, shown_path
+from .base import Light, ScanSettings
 
 __all__ = ["ScanPlan", "Step", "plan_from_geometry", "load_plan", "KINDS"]
 
@@ -185,7 +185,7 @@ def load_plan(path) -> ScanPlan:
     try:
         raw = json.loads(p.read_bytes())
     except (OSError, ValueError, RecursionError) as exc:
-        raise ScanPlanError(f"cannot read the scan plan {shown_path(p)}: "
+        raise ScanPlanError(f"cannot read the scan plan {printable(p)}: "
                             f"{getattr(exc, 'strerror', None) or type(exc).__name__}") from exc
     # a session's scan-plan.json holds the plan beside the backend it was scanned with
     return ScanPlan.from_json(raw["plan"] if isinstance(raw, dict) and isinstance(raw.get("plan"), dict) else raw)

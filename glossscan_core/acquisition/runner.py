@@ -34,12 +34,13 @@ import imagecodecs
 import numpy as np
 import tifffile
 
-from ..errors import AcquisitionError, BusyError, JournalError, RegistrationError, ScanCancelledError, ScanPlanError
+from ..errors import (AcquisitionError, BusyError, JournalError, RegistrationError, ScanCancelledError, ScanPlanError,
+                      printable)
 from ..imageio import atomic_write_bytes, read_image
 from ..locks import exclusive_lock, lock_path
 from ..registration import register, register_session
 from ..session import SESSION_FILE, load_session, open_pass, session_document, write_session
-from .base import Backend, Light, ScanResult, check_cancel, shown_path
+from .base import Backend, Light, ScanResult, check_cancel
 from .journal import JOURNAL_FILE, PLAN_FILE, Journal, now_iso, sha256_file
 from .plan import ScanPlan, Step, with_settings
 from .repair import Header, header, repair_journal, write_plan_file
@@ -140,7 +141,7 @@ def session_folder(path, must_exist: bool) -> Path:
     control characters, short enough for its lock file ``.NAME.lock`` beside it), a folder if it
     exists, and existing when ``must_exist``. Raises AcquisitionError saying what is wrong."""
     text = os.fspath(path)
-    shown = shown_path(text)
+    shown = printable(text)
     if not text or not text.isprintable():
         raise AcquisitionError(f"the session folder name {shown} is empty or holds a NUL or control character; "
                                "choose a plain folder name")
@@ -165,7 +166,7 @@ def session_folder(path, must_exist: bool) -> Path:
     while not ancestor.exists() and ancestor.parent != ancestor:
         ancestor = ancestor.parent
     if not ancestor.is_dir():
-        raise AcquisitionError(f"{shown_path(ancestor)} is a file, so no session folder can be made below it; "
+        raise AcquisitionError(f"{printable(ancestor)} is a file, so no session folder can be made below it; "
                                "give another folder")
     return Path(text)
 
@@ -191,7 +192,7 @@ def session_lock(folder: Path):
                     raise
                 time.sleep(0.02)
             except OSError as exc:
-                raise AcquisitionError(f"cannot create the lock file {shown_path(lock_path(folder))}: "
+                raise AcquisitionError(f"cannot create the lock file {printable(lock_path(folder))}: "
                                        f"{exc.strerror or exc}; the folder that holds the session must be "
                                        "writable") from exc
         yield

@@ -122,7 +122,7 @@ def test_bad_argument_is_one_line_and_exit_2(place, argv, capsys):
 
 def test_odd_names_are_shown_escaped(place, capsys):
     assert main([*RUN, "--out", "s\nx"]) == 2
-    assert "'s\\nx'" in capsys.readouterr().err
+    assert "name s\\nx is" in capsys.readouterr().err
 
 
 def test_unreadable_file_in_a_folder_import(tmp_path):
