@@ -50,8 +50,8 @@ def segment_albedo(albedo, mask=None, max_regions=6, tolerance=DEFAULT_TOLERANCE
         raise GlossScanError(f"max_regions is {max_regions}; give a number of colour regions from 1 to {MAX_REGIONS}")
     h, w = albedo.shape[:2]
     flat = albedo.reshape(-1, albedo.shape[-1])
-    finite = np.isfinite(flat).all(axis=1)
-    if not finite.all():
+    if not (np.isfinite(flat.min()) and np.isfinite(flat.max())):   # two reductions; NaN fails both
+        finite = np.isfinite(flat).all(axis=1)
         if not finite.any():
             raise GlossScanError("no pixel of the albedo is finite, so it has no colour regions; the passes "
                                  "hold no usable value (check the session's light intensities and files)")

@@ -23,7 +23,7 @@ WARN_SOLVED_FRACTION = 0.5
 #: a median albedo above this is reported as a warning: no surface reflects more than it receives,
 #: so a light.intensity or white_reflectance in session.json is wrong
 MAX_PLAUSIBLE_ALBEDO = 1.5
-#: pixels looked at per pass by :func:`check_passes` and per map by the albedo check (a regular grid)
+#: pixels looked at per pass by :func:`check_passes` (evenly spaced rows) and per map by the albedo check
 CHECK_PIXELS = 1 << 20
 
 
@@ -51,6 +51,12 @@ def _grid_step(session):
     return max(1, int(np.ceil(np.sqrt(session.height * session.width / CHECK_PIXELS))))
 
 
+def _row_step(session):
+    """Every how many rows :func:`check_passes` reads one (whole rows: a strided read of columns
+    would cost as much as the whole row)."""
+    return max(1, int(np.ceil(session.height * session.width / CHECK_PIXELS)))
+
+
 def _name(session, p):
     try:
         return p.file.relative_to(session.root).as_posix()
@@ -60,9 +66,7 @@ def _name(session, p):
 
 def _pass_problem(session, p, reader):
     """Why pass ``p`` can give no pixel (a phrase), or None when some pixel is usable and lit."""
-    step = _grid_step(session)
-    values, clipped = reader.read(slice(None, None, step))
-    values, clipped = values[:, ::step], clipped[:, ::step]
+    values, clipped = reader.read(slice(None, None, _row_step(session)))
     unusable = ~(np.abs(values) <= MAX_PIXEL_VALUE).all(axis=-1)
     if (~clipped & ~unusable & (values.max(axis=-1) > 0)).any():
         return None
@@ -81,7 +85,7 @@ def _pass_problem(session, p, reader):
 def check_passes(session, readers):
     """Raise UnsolvableSessionError when a pass the stages use (every diffuse pass and the first
     reflector pass) holds no usable, lit pixel; ``readers`` as :func:`glossscan_core.session.open_pass`
-    gives them. Looks at a grid of about CHECK_PIXELS pixels per pass."""
+    gives them. Looks at about CHECK_PIXELS pixels per pass, in evenly spaced rows."""
     problems = {}
     for p in (*session.diffuse_passes, *session.specular_passes[:1]):
         problem = _pass_problem(session, p, readers[p.index])
