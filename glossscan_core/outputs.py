@@ -5,6 +5,8 @@ characterise) checks its output with :func:`check_output` before any work: the p
 resolved, must not be, lie inside or contain one of the command's inputs (a session, a map set),
 must not lie below a file, must fit the file system's name and path limits, and the file system
 must be writable, not full, and — for a folder that is replaced as a whole — not a mount point.
+``--force`` replaces an earlier output, never anything a session folder (one holding
+session.json) holds.
 
 A folder output is claimed by :func:`claim_output` for the whole run: checked, its lock taken
 (:func:`glossscan_core.locks.exclusive_lock`, ``.NAME.lock`` beside it) and any leftovers of an
