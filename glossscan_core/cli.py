@@ -233,7 +233,8 @@ def build_parser():
     p.add_argument("--out", required=True, help="output folder (must not exist or be empty, unless --force)")
     p.add_argument("--method", default="auto", choices=METHODS)
     p.add_argument("--force", action="store_true", help="replace an existing output folder")
-    p.add_argument("--window", type=int, default=31, help="window of the per-pixel gloss fit: an odd number of pixels, 3–1001 (default 31)")
+    p.add_argument("--window", type=int, default=31,
+                   help="window of the per-pixel gloss fit: an odd number of pixels, 3–1001 (default 31)")
     p.add_argument("--max-regions", type=int, default=6, help="most colour regions for the per-region gloss fit")
     p.add_argument("--no-joint-refinement", action="store_true",
                    help="keep the photometric-stereo normals (skip refitting them with the specular lobe)")
