@@ -132,7 +132,8 @@ def test_unreadable_file_in_a_folder_import(tmp_path):
     prefix = []
     if os.geteuid() == 0:   # root reads any file: the child runs without the capabilities that let it
         if shutil.which("setpriv") is None:
-            pytest.skip("running as root without setpriv (util-linux) to drop CAP_DAC_OVERRIDE")
+            pytest.fail("running as root, this test drops CAP_DAC_OVERRIDE with setpriv (Debian's util-linux); "
+                        "install util-linux")
         prefix = ["setpriv", "--bounding-set", "-dac_override,-dac_read_search"]
     res = subprocess.run([*prefix, sys.executable, "-m", "glossscan_core.cli", "scan", "import", str(tmp_path / "scans"),
                           "--out", str(tmp_path / "s"), "--pattern", PATTERN], cwd=ROOT, capture_output=True,
@@ -145,12 +146,13 @@ def test_unreadable_file_in_a_folder_import(tmp_path):
 
 @pytest.fixture
 def small_disk(tmp_path):
-    """A 200 KiB tmpfs (needs root and mount rights; skipped elsewhere), unmounted afterwards."""
+    """A 200 KiB tmpfs (needs root with mount rights, as on the project's Debian machines), unmounted afterwards."""
     mount = tmp_path / "disk"
     mount.mkdir()
     res = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=200k", "tmpfs", str(mount)], capture_output=True)
     if res.returncode != 0:
-        pytest.skip(f"cannot mount a small tmpfs here: {res.stderr.decode().strip()}")
+        pytest.fail(f"this test mounts a small tmpfs, which needs root with CAP_SYS_ADMIN: "
+                    f"{res.stderr.decode().strip()}")
     try:
         yield mount
     finally:
