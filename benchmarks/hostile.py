@@ -39,7 +39,6 @@ from __future__ import annotations
 import argparse
 import concurrent.futures
 import dataclasses
-import hashlib
 import json
 import os
 import random
@@ -424,7 +423,7 @@ def family_session_json(rng, bases: Bases, folder: Path) -> Case:
 EXR_CHANNELS = {1: ["Y"], 2: ["Y", "A"], 3: ["R", "G", "B"], 4: ["R", "G", "B", "A"]}
 
 
-def _pixels_variant(rng, session: Path, base: str):
+def _pixels_variant(rng, session: Path):
     """Rewrite passes of ``session`` with hostile pixel values (valid files); returns what."""
     import numpy as np
     import tifffile
@@ -561,7 +560,7 @@ def family_images(rng, bases: Bases, folder: Path) -> Case:
     if rng.random() < 0.6:
         what = _bytes_variant(rng, _pass_file(rng, session))
     else:
-        what = _pixels_variant(rng, session, base)
+        what = _pixels_variant(rng, session)
     return Case("images", 0, f"{base}: {what}", _session_cmd(rng, 0.25), folder)
 
 
@@ -623,6 +622,13 @@ PATH_SCENARIOS = ("out is the session", "out is the truth folder", "out inside t
                   "characterise out below a file", "reconstruct out in /proc")
 
 
+def _use_chart(case: Case, bases: Bases, folder: Path, base: str) -> None:
+    """Give ``case`` the ColorChecker session instead of the ``base`` one it was built on."""
+    shutil.rmtree(folder / "session")
+    bases.session("chart", folder)
+    case.what = case.what.replace(base, "chart", 1)
+
+
 def family_paths(rng, bases: Bases, folder: Path) -> Case:
     scenario = PATH_SCENARIOS[rng.randrange(len(PATH_SCENARIOS))]
     force = ["--force"] if rng.random() < 0.7 else []
@@ -670,9 +676,7 @@ def family_paths(rng, bases: Bases, folder: Path) -> Case:
             case.argv, case.inputs = ["relight", "maps", "--out", "out/relit.png"], ["session", "maps"]
             (folder / "out").mkdir()
         else:
-            shutil.rmtree(session)
-            bases.session("chart", folder)
-            case.what = case.what.replace(base, "chart", 1)
+            _use_chart(case, bases, folder, base)
             case.argv = ["spectral", "session", "--out", "out"]
     elif scenario == "out replaces an earlier map set":
         bases.maps("two-lamp" if base == "two-lamp" else "three-light", folder, "out")
@@ -724,21 +728,15 @@ def family_paths(rng, bases: Bases, folder: Path) -> Case:
             (folder / "adir").mkdir()
         case.argv, case.outputs = ["relight", "maps", "--out", out, *force], []
     elif scenario == "spectral out is the session":
-        shutil.rmtree(session)
-        bases.session("chart", folder)
-        case.what = case.what.replace(base, "chart", 1)
+        _use_chart(case, bases, folder, base)
         case.argv, case.outputs = ["spectral", "session", "--out", "session", *force], ["session"]
     elif scenario == "spectral out is a map set":
-        shutil.rmtree(session)
-        bases.session("chart", folder)
-        case.what = case.what.replace(base, "chart", 1)
+        _use_chart(case, bases, folder, base)
         bases.maps("three-light", folder)
         case.argv, case.inputs, case.outputs = (["spectral", "session", "--out", "maps", *force],
                                                 ["session", "maps"], ["maps"])
     elif scenario.startswith("characterise"):
-        shutil.rmtree(session)
-        bases.session("chart", folder)
-        case.what = case.what.replace(base, "chart", 1)
+        _use_chart(case, bases, folder, base)
         if scenario == "characterise out is a scan":
             case.argv = ["characterise", "session", "--out", "session/chart_01.png", *force]
         elif scenario == "characterise attach a file":
@@ -882,6 +880,7 @@ def make_case(seed, family, index, bases: Bases, folder: Path) -> Case:
 # --------------------------------------------------------------------------- running and judging
 def _hash_tree(folder: Path, rel) -> dict:
     """{relative path: digest} of every file and link under ``folder/rel`` (links not followed)."""
+    from glossscan_core.acquisition.journal import sha256_file
     out = {}
     top = folder / os.fsdecode(rel)
     try:
@@ -899,11 +898,7 @@ def _hash_tree(folder: Path, rel) -> dict:
         if stat.S_ISLNK(mode):
             out[key] = "link:" + os.readlink(p)
         elif stat.S_ISREG(mode):
-            h = hashlib.sha256()
-            with open(p, "rb") as f:
-                for block in iter(lambda: f.read(1 << 20), b""):
-                    h.update(block)
-            out[key] = h.hexdigest()
+            out[key] = sha256_file(p)
         else:
             out[key] = "special"
     return out

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import GlossScanError, SessionError, one_line
+from .errors import GlossScanError, SessionError, one_line, printable
 
 DEMO_MARKER = ".glossscan-demo"
 
@@ -358,7 +358,7 @@ def os_error_message(exc: OSError) -> str:
     name = errno.errorcode.get(exc.errno, "")
     text = exc.strerror or (os.strerror(exc.errno) if exc.errno else str(exc) or type(exc).__name__)
     paths = [os.fsdecode(p) for p in (exc.filename, exc.filename2) if p is not None]
-    where = " → ".join(repr(p) if len(p) <= 200 else repr(p[:100] + "…" + p[-60:]) for p in paths)
+    where = " → ".join(f"'{printable(p, 200)}'" for p in paths)
     advice = _OS_ADVICE.get(name, "check the path and the disk, then try again")
     return f"{where + ': ' if where else ''}{text}{f' ({name})' if name else ''}; {advice}"
 

@@ -130,7 +130,7 @@ def max_pixels() -> int:
 def _reason(exc: BaseException) -> str:
     """A library's exception as one short line."""
     text = " ".join(str(exc).split())
-    text = printable(text if len(text) <= 200 else text[:200] + "...", 200)
+    text = printable(text, 200)
     return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
 
 
@@ -453,7 +453,7 @@ def _decode_exr(p: Path, part_index: int, part: _ExrPart):
             failure = exc
     if failure is not None or noise:
         said = _reason(failure) if failure is not None else \
-            printable(" ".join(noise[0].split(" - ", 1)[-1].split())[:200])
+            printable(" ".join(noise[0].split(" - ", 1)[-1].split()), 200)
         raise ImageError(f"{printable(p, 200)}: cannot read the EXR file ({said}); "
                          "the file is corrupt or truncated")
     if part_index >= len(exr.parts):
@@ -615,6 +615,11 @@ def probe_layout(path) -> tuple[int, int, int, bool]:
         raise
     except Exception as exc:
         raise _unexpected(p, exc, "the image header") from exc
+
+
+def is_image_header(head: bytes) -> bool:
+    """Whether the first bytes of a file are those of a PNG, TIFF (classic or BigTIFF) or EXR file."""
+    return head[:8] == _PNG_SIGNATURE or head[:4] in (b"II*\x00", b"MM\x00*", b"II+\x00", b"MM\x00+", _EXR_MAGIC)
 
 
 def probe_image(path) -> tuple[int, int, int]:

@@ -66,6 +66,11 @@ _CHANNELS = {None: (1, 3)}
 def _non_finite(array, half=False) -> int:
     """Values of ``array`` that are NaN or infinite (with ``half``: or beyond float16's ±65504)."""
     array = np.asarray(array)
+    if array.size == 0:
+        return 0
+    lo, hi = array.min(), array.max()   # two reductions; NaN fails both, the mask only when needed
+    if np.isfinite(lo) and np.isfinite(hi) and (not half or max(hi, -lo) <= np.finfo(np.float16).max):
+        return 0
     if half:
         return int(array.size - np.count_nonzero(np.abs(array) <= np.finfo(np.float16).max))
     return int(array.size - np.count_nonzero(np.isfinite(array)))

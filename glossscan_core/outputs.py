@@ -228,8 +228,7 @@ _ADVICE = {
 
 
 def _errno_of_text(text: str) -> int | None:
-    for code in (errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EROFS, errno.EACCES, errno.EPERM, errno.EIO,
-                 errno.ENAMETOOLONG):
+    for code in _ADVICE:
         if os.strerror(code) in text:
             return code
     return None

@@ -50,15 +50,16 @@ def segment_albedo(albedo, mask=None, max_regions=6, tolerance=DEFAULT_TOLERANCE
         raise GlossScanError(f"max_regions is {max_regions}; give a number of colour regions from 1 to {MAX_REGIONS}")
     h, w = albedo.shape[:2]
     flat = albedo.reshape(-1, albedo.shape[-1])
+    mask = None if mask is None else np.asarray(mask, bool).ravel()
     if not (np.isfinite(flat.min()) and np.isfinite(flat.max())):   # two reductions; NaN fails both
         finite = np.isfinite(flat).all(axis=1)
         if not finite.any():
             raise GlossScanError("no pixel of the albedo is finite, so it has no colour regions; the passes "
                                  "hold no usable value (check the session's light intensities and files)")
-        inside = finite if mask is None else finite & np.asarray(mask, bool).ravel()
+        inside = finite if mask is None else finite & mask
         mask = inside if inside.any() else finite
     rng = np.random.default_rng(seed)
-    pick = _sample_pixels(None if mask is None else np.asarray(mask, bool).ravel(), h * w, sample_size, rng)
+    pick = _sample_pixels(mask, h * w, sample_size, rng)
     sample = albedo_to_lab(flat[pick])
     centres = sample.mean(axis=0, keepdims=True)
     for k in range(1, max_regions + 1):

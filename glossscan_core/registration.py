@@ -426,18 +426,17 @@ class RegistrationPlan:
 
     reference: the pass every other one is put onto (:func:`reference_pass`); stored: passes warped by
     the map acquisition stored in session.json; computed: turned passes without one, registered on
-    reading; turned: every turned pass (turned back exactly first)."""
+    reading. Every turned pass (``rotation`` ≠ 0) is turned back exactly first."""
 
     reference: object
     stored: tuple = ()
     computed: tuple = ()
-    turned: tuple = ()
 
     def describe(self, session):
         """One line per turned or registered pass, for ``glossscan info`` (none when there is none)."""
         lines = []
         for p in session.passes:
-            steps = [f"turned back by {p.rotation}°"] if p in self.turned else []
+            steps = [f"turned back by {p.rotation}°"] if p.rotation else []
             steps += ["warped by the registration stored in session.json"] if p in self.stored else []
             steps += ["registered on reading (none stored)"] if p in self.computed else []
             if steps:
@@ -463,8 +462,7 @@ def plan_registration(session):
                 "session.json")
     others = [p for p in session.passes if p is not reference]
     return RegistrationPlan(reference, tuple(p for p in others if p.registration),
-                            tuple(p for p in others if p.rotation and not p.registration),
-                            tuple(p for p in session.passes if p.rotation))
+                            tuple(p for p in others if p.rotation and not p.registration))
 
 
 def _sheet_view(reader, p):
@@ -503,7 +501,7 @@ def register_session(session, readers):
     return entries, problems
 
 
-def register_passes(session, readers):
+def register_passes(session, readers, plan=None):
     """Turn back every rotated pass and put every registered pass onto the reference pass's grid.
 
     session: as loaded (lights in the scanner frame); readers: {pass index: PassReader}. A pass
@@ -512,9 +510,9 @@ def register_passes(session, readers):
     the pass is only turned back. A stored map that moves no pixel by :data:`MIN_WARP_PX` or more
     is not applied: resampling would only blur.
     Returns (readers with RegisteredPass objects where a pass was turned or warped, report dict
-    per pass file).
+    per pass file). plan: the session's :class:`RegistrationPlan`, if already made (it is, for reconstruct).
     """
-    plan = plan_registration(session)
+    plan = plan or plan_registration(session)
     reference = plan.reference
     todo = [p for p in session.passes if p in plan.stored or p in plan.computed]
     if not todo and not reference.rotation:

@@ -547,9 +547,9 @@ def _load(root, problems: _Problems) -> Session | None:
     if correction is not None:
         why = _correction_problem(correction)
         if why:
-            problems.add(SessionError(f"colour_correction: {show(doc['colour_correction'])} {why}; make one "
-                                      "with `glossscan characterise` on a scan of a ColorChecker, or remove "
-                                      "the entry"))
+            from .colorimetry.correction import MAKE_ONE
+            problems.add(SessionError(f"colour_correction: {show(doc['colour_correction'])} {why}; {MAKE_ONE}, "
+                                      "or remove the entry"))
     if problems.messages:
         return None
     return Session(root, float(doc["dpi"]), tuple(passes), float(doc.get("white_reflectance", 1.0)),
@@ -581,8 +581,9 @@ def load_session(root) -> Session:
     try:
         session = _load(root, _Problems(collect=False))
     except GlossScanError as exc:   # every message on one line, whatever a file name holds
-        if one_line(str(exc)) != str(exc):
-            raise type(exc)(one_line(str(exc))) from exc
+        message = one_line(str(exc))
+        if message != str(exc):
+            raise type(exc)(message) from exc
         raise
     assert session is not None
     return session

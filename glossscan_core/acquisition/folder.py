@@ -150,11 +150,6 @@ def import_folder(source, dest, sidecar=None, pattern: str | None = None, dpi: f
     else:
         desc = match_pattern(source, pattern, elevation, azimuth)
         base = source
-    try:
-        dest.absolute().parent.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise FolderImportError(f"cannot create the folder {printable(dest.absolute().parent)}: "
-                                f"{exc.strerror or exc}") from exc
     with session_lock(dest):
         if dest.exists() and any(dest.iterdir()):
             raise FolderImportError(f"{printable(dest)} exists and is not empty; choose a new session folder")

@@ -30,12 +30,17 @@ from pathlib import Path
 from ..errors import JournalError
 
 __all__ = ["Journal", "JOURNAL_FILE", "PLAN_FILE", "JOURNAL_VERSION", "sha256_file", "now_iso", "plan_digest",
-           "encode_record"]
+           "encode_record", "repair_hint"]
 
 JOURNAL_FILE = "journal.jsonl"
 PLAN_FILE = "scan-plan.json"
 JOURNAL_VERSION = 1
-_REPAIR = "run `glossscan scan resume {folder} --repair` to rebuild it from scan-plan.json and the scans' checksums"
+
+
+def repair_hint(folder) -> str:
+    """What to run when a session's journal (or its header) is damaged or missing."""
+    return (f"run `glossscan scan resume {folder} --repair` to rebuild the journal from {PLAN_FILE} and the "
+            "scans' checksums")
 
 
 def now_iso() -> str:
@@ -102,7 +107,7 @@ class Journal:
         folder = self.folder
         if damaged and damaged[0] == 1 or not out or out[0]["event"] != "begin":
             raise JournalError(f"{self.path}: its header (the first line, a 'begin' record) is damaged or missing; "
-                               + _REPAIR.format(folder=folder))
+                               + repair_hint(folder))
         if out[0].get("version") != JOURNAL_VERSION:
             raise JournalError(f"{self.path}: journal version {out[0].get('version')!r} is not supported "
                                f"(this glossscan_core writes version {JOURNAL_VERSION})")

@@ -21,7 +21,7 @@ from pathlib import Path
 
 from ..errors import JournalError, ScanPlanError
 from ..imageio import atomic_write_bytes
-from .journal import JOURNAL_VERSION, PLAN_FILE, Journal, encode_record, now_iso, plan_digest, sha256_file
+from .journal import JOURNAL_VERSION, PLAN_FILE, Journal, encode_record, now_iso, plan_digest, repair_hint, sha256_file
 from .plan import ScanPlan
 
 __all__ = ["RepairError", "Header", "header", "repair_journal", "write_plan_file"]
@@ -100,7 +100,7 @@ def _header_of(raw: dict, source: str) -> Header:
 def header(journal: Journal, records: list[dict]) -> Header:
     """The checked header of a journal read by :meth:`Journal.records`; JournalError (pointing to
     ``--repair``) where it is unreadable or does not agree with the recorded passes."""
-    hint = f"run `glossscan scan resume {journal.folder} --repair` to rebuild it from {PLAN_FILE} and the scans"
+    hint = repair_hint(journal.folder)
     try:
         head = _header_of(records[0], f"the header of {journal.path}")
     except JournalError as exc:

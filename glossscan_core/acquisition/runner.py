@@ -41,7 +41,7 @@ from ..locks import exclusive_lock, lock_path
 from ..registration import register, register_session
 from ..session import SESSION_FILE, load_session, open_pass, session_document, write_session
 from .base import Backend, Light, ScanResult, check_cancel
-from .journal import JOURNAL_FILE, PLAN_FILE, Journal, now_iso, sha256_file
+from .journal import JOURNAL_FILE, PLAN_FILE, Journal, now_iso, repair_hint, sha256_file
 from .plan import ScanPlan, Step, with_settings
 from .repair import Header, header, repair_journal, write_plan_file
 
@@ -78,7 +78,6 @@ class Lights:
 
     def during_scan(self):
         """Context manager held while the scanner reads (keep-alive, checks after the scan)."""
-        import contextlib
         return contextlib.nullcontext()
 
     def off(self) -> None:
@@ -125,8 +124,7 @@ def _read_journal(folder: Path):
     journal = Journal(folder)
     if not journal.exists():
         if (folder / PLAN_FILE).is_file():
-            raise JournalError(f"{folder} holds {PLAN_FILE} but no {JOURNAL_FILE}; run `glossscan scan resume "
-                               f"{folder} --repair` to rebuild the journal from it and the scans")
+            raise JournalError(f"{folder} holds {PLAN_FILE} but no {JOURNAL_FILE}; {repair_hint(folder)}")
         raise JournalError(f"{folder} holds no {JOURNAL_FILE}, so no session was started there; "
                            "start one with `glossscan scan run`")
     records = journal.records()
@@ -179,9 +177,14 @@ LOCK_GRACE_S = 0.5
 @contextlib.contextmanager
 def session_lock(folder: Path):
     """Hold the session's exclusive lock (:func:`glossscan_core.locks.exclusive_lock`, the file
-    ``.NAME.lock`` beside the folder); BusyError when another process holds it for LOCK_GRACE_S."""
+    ``.NAME.lock`` beside the folder, whose parent is made if need be); BusyError when another
+    process holds it for LOCK_GRACE_S."""
     deadline = time.monotonic() + LOCK_GRACE_S
     folder = Path(folder).resolve()   # one lock for every path to the folder (symbolic links, '..')
+    try:
+        folder.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise AcquisitionError(f"cannot create the folder {printable(folder.parent)}: {exc.strerror or exc}") from exc
     with contextlib.ExitStack() as stack:
         while True:
             try:
@@ -210,10 +213,6 @@ def run_session(folder, plan: ScanPlan, backend: Backend, lights: Lights | None 
     """
     folder = session_folder(folder, must_exist=False)
     _check_plan(plan, backend)
-    try:
-        folder.absolute().parent.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise AcquisitionError(f"cannot create the folder {folder.absolute().parent}: {exc.strerror or exc}") from exc
     with session_lock(folder):
         _check_new(folder)
         folder.mkdir(exist_ok=True)

@@ -23,8 +23,8 @@ with warnings.catch_warnings():   # colour-science warns that matplotlib (plotti
         apply_matrix_colour_correction,
         matrix_colour_correction,
     )
-from ..errors import ChartError, ColourCorrectionError, MapSetError
-from ..imageio import atomic_write_text
+from ..errors import ChartError, ColourCorrectionError, MapSetError, printable
+from ..imageio import atomic_write_text, is_image_header
 from ..maps import read_report
 from .chart import (
     COLORCHECKER_CLASSIC,
@@ -227,7 +227,8 @@ def write_correction(path, correction: ColourCorrection, force=False) -> Path:
 
 #: the largest colour-correction file read (one is about 5 kB)
 MAX_CORRECTION_BYTES = 1 << 20
-_MAKE_ONE = "make one with `glossscan characterise` on a scan of a ColorChecker"
+#: how to make a colour correction, for messages
+MAKE_ONE = "make one with `glossscan characterise` on a scan of a ColorChecker"
 
 
 def _parse_correction(path: Path) -> ColourCorrection:
@@ -245,7 +246,7 @@ def _parse_correction(path: Path) -> ColourCorrection:
         raise ColourCorrectionError(f"cannot be read ({getattr(exc, 'strerror', None) or type(exc).__name__})") from None
     if len(data) > MAX_CORRECTION_BYTES:
         raise ColourCorrectionError(f"larger than {MAX_CORRECTION_BYTES >> 20} MiB, not a colour-correction file")
-    if data[:8] == b"\x89PNG\r\n\x1a\n" or data[:4] in (b"II*\x00", b"MM\x00*", b"v/1\x01"):
+    if is_image_header(data):
         raise ColourCorrectionError("an image, not a colour-correction JSON file")
     try:
         doc = json.loads(data.decode("utf-8-sig"), parse_constant=lambda text: float("nan"))
@@ -289,7 +290,7 @@ def load_correction(path) -> ColourCorrection:
     try:
         return _parse_correction(path)
     except ColourCorrectionError as exc:
-        raise ColourCorrectionError(f"{ascii(str(path))[1:-1]}: {exc}; {_MAKE_ONE}") from None
+        raise ColourCorrectionError(f"{printable(path, 200)}: {exc}; {MAKE_ONE}") from None
 
 
 def session_correction(session) -> ColourCorrection | None:

@@ -13,8 +13,8 @@ from ..errors import SessionError
 from ..geometry import gradients_from_normals
 
 
-def integrate_gradients(p, q, pixel_pitch):
-    """Height (same unit as ``pixel_pitch``) from gradients p = ∂z/∂x, q = ∂z/∂y (H, W).
+def integrate_gradients(p, q):
+    """Height in pixel units from gradients p = ∂z/∂x, q = ∂z/∂y (H, W).
 
     Rows run down the image, so the row-wise derivative is −q. The result has median 0
     (the sheet's base plane), float32.
@@ -24,15 +24,15 @@ def integrate_gradients(p, q, pixel_pitch):
     h, w = p.shape
     # Divergence of the gradient field on the 5-point stencil with Neumann boundaries: the
     # gradients on the cell faces are averages of the two pixel-centre values, each face flux
-    # added to the pixel on one side and taken from the other. ∂z per column step is p·pitch,
-    # per row step −q·pitch (rows go down, y goes up).
+    # added to the pixel on one side and taken from the other. ∂z per column step is p,
+    # per row step −q (rows go down, y goes up).
     div = np.zeros((h, w), np.float32)
     face = p[:, 1:] + p[:, :-1]
-    face *= np.float32(0.5 * pixel_pitch)
+    face *= np.float32(0.5)
     div[:, :-1] += face
     div[:, 1:] -= face
     face = q[1:, :] + q[:-1, :]
-    face *= np.float32(-0.5 * pixel_pitch)
+    face *= np.float32(-0.5)
     div[:-1, :] += face
     div[1:, :] -= face
     del face
@@ -57,8 +57,8 @@ def height_from_normals(normal, pixel_pitch_mm, min_nz=0.05):
     """
     pitch = float(pixel_pitch_mm)
     p, q = gradients_from_normals(normal, min_nz)
-    z = integrate_gradients(p, q, 1.0)
-    peak = float(np.abs(z).max()) if z.size else 0.0
+    z = integrate_gradients(p, q)
+    peak = float(max(z.max(), -z.min())) if z.size else 0.0
     f32 = np.finfo(np.float32)
     if not (np.isfinite(pitch) and f32.tiny <= pitch <= f32.max / max(peak, 1.0)):
         raise SessionError(f"a pixel pitch of {pitch:g} mm ({25.4 / pitch if pitch else float('inf'):g} dpi) gives "

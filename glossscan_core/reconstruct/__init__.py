@@ -71,7 +71,7 @@ def _reconstruct(plan, requested, output, window, max_regions, progress, joint_r
     check_passes(session, readers)    # every pass used holds a usable, lit pixel
     readers = usable_values(readers)  # non-finite and overflowing values are skipped as clipped
     # turned passes turned back; passes registered at acquisition (or turned) warped onto the first
-    readers, registration = register_passes(scan, readers)
+    readers, registration = register_passes(scan, readers, plan.registration)
     for entry in registration.values():
         if "warning" in entry:
             progress(entry["warning"])

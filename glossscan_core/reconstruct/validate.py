@@ -27,6 +27,11 @@ MAX_PLAUSIBLE_ALBEDO = 1.5
 CHECK_PIXELS = 1 << 20
 
 
+def _unusable(values):
+    """(…) bool: pixels of ``values`` (…, C) with a channel non-finite or beyond ±MAX_PIXEL_VALUE."""
+    return ~(np.abs(values) <= MAX_PIXEL_VALUE).all(axis=-1)
+
+
 class UsableValues:
     """A pass reader (``read(rows)`` → values, clipped) whose clipped flags also mark pixels with a
     non-finite value or one beyond ±MAX_PIXEL_VALUE in any channel; their values read 0."""
@@ -38,7 +43,7 @@ class UsableValues:
         values, clipped = self.reader.read(rows)
         if values.size == 0 or (values.min() >= -MAX_PIXEL_VALUE and values.max() <= MAX_PIXEL_VALUE):
             return values, clipped          # the usual case: one min and max, no copy (NaN fails both)
-        bad = ~(np.abs(values) <= MAX_PIXEL_VALUE).all(axis=-1)
+        bad = _unusable(values)
         return np.where(bad[..., None], np.float32(0.0), values), clipped | bad
 
 
@@ -67,7 +72,7 @@ def _name(session, p):
 def _pass_problem(session, p, reader):
     """Why pass ``p`` can give no pixel (a phrase), or None when some pixel is usable and lit."""
     values, clipped = reader.read(slice(None, None, _row_step(session)))
-    unusable = ~(np.abs(values) <= MAX_PIXEL_VALUE).all(axis=-1)
+    unusable = _unusable(values)
     if (~clipped & ~unusable & (values.max(axis=-1) > 0)).any():
         return None
     if unusable.any():

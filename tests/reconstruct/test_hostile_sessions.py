@@ -85,19 +85,15 @@ def solved(folder, tmp_path, *options):
 
 # --------------------------------------------------------------------------- passes that give nothing
 @pytest.mark.parametrize("geometry", GEOMETRIES)
-def test_every_pass_black(sessions, tmp_path, geometry):
+@pytest.mark.parametrize("level, words", [
+    (0.0, ("every pass: black, no pixel above 0", "scan those passes again")),
+    (1.0, ("every pass: every pixel is clipped (the pass at the top code", "lower the exposure")),
+], ids=["black", "saturated"])
+def test_every_pass_black_or_saturated(sessions, tmp_path, geometry, level, words):
     folder = sessions(geometry)
     for path in pass_files(folder):
-        write_png16(path, np.zeros(read_image(path).array.shape, np.float32))
-    refused(folder, tmp_path, "every pass: black, no pixel above 0", "scan those passes again")
-
-
-@pytest.mark.parametrize("geometry", GEOMETRIES)
-def test_every_pass_saturated(sessions, tmp_path, geometry):
-    folder = sessions(geometry)
-    for path in pass_files(folder):
-        write_png16(path, np.ones(read_image(path).array.shape, np.float32))
-    refused(folder, tmp_path, "every pass: every pixel is clipped (the pass at the top code", "lower the exposure")
+        write_png16(path, np.full(read_image(path).array.shape, level, np.float32))
+    refused(folder, tmp_path, *words)
 
 
 @pytest.mark.parametrize("level", [0.0, 1.0])
