@@ -20,9 +20,12 @@ def _progress(quiet):
 
 def cmd_reconstruct(args):
     from .reconstruct import reconstruct
+    from .reconstruct.tiles import parse_memory
     report = reconstruct(args.session, args.out, method=args.method, force=args.force, window=args.window,
                          max_regions=args.max_regions, progress=_progress(args.quiet),
-                         joint_refinement=not args.no_joint_refinement)
+                         joint_refinement=not args.no_joint_refinement,
+                         max_memory=None if args.max_memory is None else parse_memory(args.max_memory),
+                         band_rows=args.band_rows)
     print(summarise_report(report))
     return 0
 
@@ -238,6 +241,10 @@ def build_parser():
     p.add_argument("--max-regions", type=int, default=6, help="most colour regions for the per-region gloss fit")
     p.add_argument("--no-joint-refinement", action="store_true",
                    help="keep the photometric-stereo normals (skip refitting them with the specular lobe)")
+    p.add_argument("--max-memory", metavar="SIZE",
+                   help="memory the run may use, e.g. 4G (default: what the machine has free); a sheet larger "
+                        "than 4 Mpx is reconstructed in bands of rows sized to fit it")
+    p.add_argument("--band-rows", type=int, metavar="N", help="rows per band of a large sheet (default: from --max-memory)")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_reconstruct)
 

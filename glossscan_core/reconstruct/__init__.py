@@ -9,7 +9,7 @@ result is refused before the expensive stages (:mod:`.validate`).
 """
 import time
 
-
+from ..errors import GlossScanError
 from ..normals import plan_reconstruction
 from ..normals.height import height_from_normals
 from ..registration import register_passes
@@ -19,6 +19,7 @@ from .gloss import GlossMaps, estimate_gloss, refine_and_segment, refinement_blo
 from .normals import NormalMaps, estimate_normals
 from .publish import claim_map_set, write_map_set
 from .report import build_report, region_peak_albedo
+from .tiles import BANDED_METHODS, GLOBAL_PIXELS, SheetResult, band_stage, plan_tiles, strided_session
 from .validate import check_passes, check_solved, usable_values
 
 __all__ = ["reconstruct", "check_options", "NormalMaps", "GlossMaps", "MAX_WINDOW"]
@@ -41,7 +42,8 @@ def check_options(window, max_regions):
 
 
 def reconstruct(session_dir, out_dir, method="auto", force=False, window=31, max_regions=6,
-                progress=None, joint_refinement=True):
+                progress=None, joint_refinement=True, max_memory=None, band_rows=None,
+                sheet_pixels=GLOBAL_PIXELS):
     """Reconstruct the map set of a session folder into ``out_dir``; returns the report (dict).
 
     ``out_dir`` is locked for the run (BusyError for a second run); everything is written into a
@@ -49,6 +51,9 @@ def reconstruct(session_dir, out_dir, method="auto", force=False, window=31, max
     no partial output (:mod:`glossscan_core.outputs`); an existing non-empty ``out_dir`` is replaced
     only with ``force``, and never when it is, holds or lies inside the session. A session whose passes
     cannot give a result (:mod:`.validate`) raises UnsolvableSessionError before the expensive stages.
+    A sheet of more than tiles.GLOBAL_PIXELS is reconstructed in bands of rows (:mod:`.tiles`) within
+    ``max_memory`` bytes (None: what the machine has free); ``band_rows`` forces the band height and
+    ``sheet_pixels`` sets the most pixels of the sheet stage's subsample (tests, benchmarks).
     """
     progress = progress or (lambda message: None)
     t_start = time.perf_counter()
@@ -57,14 +62,15 @@ def reconstruct(session_dir, out_dir, method="auto", force=False, window=31, max
     # passes as scanned; session: what the estimators see, lights in the sheet frame
     plan = plan_reconstruction(load_session(session_dir), method)
     with claim_map_set(plan.session, out_dir, force, progress) as output:
-        return _reconstruct(plan, method, output, window, max_regions, progress, joint_refinement, t_start)
+        return _reconstruct(plan, method, output, window, max_regions, progress, joint_refinement, t_start,
+                            {"max_memory": max_memory, "band_rows": band_rows,
+                                                               "global_pixels": sheet_pixels})
 
 
-def _reconstruct(plan, requested, output, window, max_regions, progress, joint_refinement, t_start):
+def _reconstruct(plan, requested, output, window, max_regions, progress, joint_refinement, t_start, tiling):
     timings = {}
     scan, session = plan.scan, plan.session
-    method, reason = plan.method, plan.reason
-    progress(f"method {method}: {reason}")
+    progress(f"method {plan.method}: {plan.reason}")
 
     clock = time.perf_counter()
     readers = {p.index: open_pass(scan, p) for p in scan.passes}
@@ -75,10 +81,47 @@ def _reconstruct(plan, requested, output, window, max_regions, progress, joint_r
     for entry in registration.values():
         if "warning" in entry:
             progress(entry["warning"])
+    timings["read"] = time.perf_counter() - clock
+    tiles = plan_tiles(session, window, **tiling)
+    if not tiles.banded:
+        sheet = _sheet_stage(session, readers, plan, requested, window, max_regions, progress, joint_refinement,
+                             registration, timings)
+        clock = time.perf_counter()
+        height = height_from_normals(sheet.maps.normal, session.pixel_pitch_mm)
+        timings["height"] = time.perf_counter() - clock
+        bands = None
+    else:
+        if plan.method not in BANDED_METHODS:
+            raise GlossScanError(f"{plan.method} is a global method and this {session.width} × {session.height} px "
+                                 f"sheet is larger than {GLOBAL_PIXELS / 1e6:.0f} Mpx; scan it at a lower dpi, or "
+                                 "with three lights or the sheet turned (photometric stereo), which run in bands")
+        sub, sub_readers = strided_session(session, readers, tiles.stride)
+        progress(f"sheet stage on every {tiles.stride}th row and column ({sub.width} × {sub.height} px)")
+        sheet = _sheet_stage(sub, sub_readers, plan, requested, window, max_regions, progress, joint_refinement,
+                             registration, timings)
+        clock = time.perf_counter()
+        bands = band_stage(session, readers, tiles, sheet, window, progress)
+        timings["bands"] = time.perf_counter() - clock
+        clock = time.perf_counter()
+        height = height_from_normals(bands.maps.normal, session.pixel_pitch_mm)
+        timings["height"] = time.perf_counter() - clock
+    del readers
+    maps, gloss, labels = (sheet.maps, sheet.gloss, sheet.labels) if bands is None else (
+        bands.maps, bands.gloss, bands.labels)
+    report = sheet.report if bands is None else bands.report(session, sheet, registration)
+    report["tiling"] = tiles.as_dict(session.height)
+    files = write_map_set(output, session, maps, height, gloss, labels, report, timings, t_start)
+    progress(f"wrote {len(files)} files to {output.path}")
+    return report
+
+
+def _sheet_stage(session, readers, plan, requested, window, max_regions, progress, joint_refinement,
+                 registration, timings):
+    """Every stage of the whole chain on ``session``: the whole sheet, or the band stage's subsample
+    (:mod:`.tiles`). Returns a :class:`SheetResult`."""
+    method, reason = plan.method, plan.reason
     # counted as the passes are read; only the first reflector pass is used
     clipped_counts = {p.file.name: 0 for p in (*session.diffuse_passes, *session.specular_passes[:1])}
-    timings["read"] = time.perf_counter() - clock
-
     clock = time.perf_counter()
     maps = estimate_normals(session, readers, clipped_counts, progress, method=method, fallback=requested == "auto")
     method, reason = maps.fallback or (method, reason)
@@ -104,16 +147,9 @@ def _reconstruct(plan, requested, output, window, max_regions, progress, joint_r
 
     clock = time.perf_counter()
     peak_albedo = region_peak_albedo(session, readers, maps.unsolved, labels, len(centres))
-    del readers
     report = build_report(session, method, reason, maps, gloss, labels, centres, peak_albedo, clipped_counts,
                           registration, refinement)
     report["segmentation"] = segmentation
     report["warnings"] = warnings
     timings["report"] = time.perf_counter() - clock
-
-    clock = time.perf_counter()
-    height = height_from_normals(maps.normal, session.pixel_pitch_mm)
-    timings["height"] = time.perf_counter() - clock
-    files = write_map_set(output, session, maps, height, gloss, labels, report, timings, t_start)
-    progress(f"wrote {len(files)} files to {output.path}")
-    return report
+    return SheetResult(method, maps, labels, centres, gloss, refinement, peak_albedo, clipped_counts, report)

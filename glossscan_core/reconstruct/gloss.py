@@ -30,10 +30,17 @@ class GlossMaps:
     k: np.ndarray
     confidence: np.ndarray
     report: dict
+    #: (H,) pixels of each row above the noise floor
+    above_per_row: np.ndarray | None = None
 
 
-def estimate_gloss(session, readers, normal, albedo, labels, n_regions, usable, window, clipped_counts):
-    """Specular separation and the σ, k fit of the reflector pass: :class:`GlossMaps`, None without one."""
+def estimate_gloss(session, readers, normal, albedo, labels, n_regions, usable, window, clipped_counts,
+                   given=None):
+    """Specular separation and the σ, k fit of the reflector pass: :class:`GlossMaps`, None without one.
+
+    ``given``: the GlossMaps of the whole sheet (a band of it is being processed): its region fits,
+    noise and floors are used instead of being fitted again on this part of the sheet.
+    """
     if not session.specular_passes:
         return None
     p = session.specular_passes[0]
@@ -52,23 +59,32 @@ def estimate_gloss(session, readers, normal, albedo, labels, n_regions, usable, 
         return int(clipped.sum())
 
     clipped_counts[p.file.name] += sum(map_chunks(band, h, BAND_ROWS // 4))
-    comp = specular_from_residual(residual, valid)
-    del residual
-    # noise and floor per region from pixel differences: the negative residuals behind comp's
-    # sheet-wide value also hold the normals' model error (gloss.separation.region_noise)
-    noise, floors = region_noise(comp.residual, valid, labels, n_regions, comp.noise_sigma)
-    fits = []
-    for r in range(n_regions):
-        m = (labels == r) & valid
-        fits.append(fit_region(comp.residual[m], alpha[m], cos_theta[m], noise[r], floors[r]))
+    if given is None:
+        comp = specular_from_residual(residual, valid)
+        del residual
+        # noise and floor per region from pixel differences: the negative residuals behind comp's
+        # sheet-wide value also hold the normals' model error (gloss.separation.region_noise)
+        noise, floors = region_noise(comp.residual, valid, labels, n_regions, comp.noise_sigma)
+        fits = []
+        for r in range(n_regions):
+            m = (labels == r) & valid
+            fits.append(fit_region(comp.residual[m], alpha[m], cos_theta[m], noise[r], floors[r]))
+        noise_sigma, noise_floor = comp.noise_sigma, comp.noise_floor
+    else:
+        noise_sigma, noise_floor = given.report["noise_sigma"], given.report["noise_floor"]
+        comp = specular_from_residual(residual, valid, noise_floor=noise_floor)
+        del residual
+        fits = given.fits
+        noise = np.array(given.report["region_noise_sigma"])
+        floors = np.array(given.report["region_noise_floor"])
     above = valid & (comp.specular > floors.astype(np.float32)[labels])
     sigma_map, k_map, conf = local_maps(comp.specular, above, alpha, cos_theta, labels, fits,
-                                        comp.noise_sigma, window)
-    report = {"pass": p.file.name, "noise_sigma": comp.noise_sigma, "noise_floor": comp.noise_floor,
+                                        noise_sigma, window)
+    report = {"pass": p.file.name, "noise_sigma": noise_sigma, "noise_floor": noise_floor,
               "region_noise_sigma": [round(float(v), 7) for v in noise],
               "region_noise_floor": [round(float(v), 7) for v in floors],
               "window_px": window, "pixels_above_floor": int(above.sum())}
-    return GlossMaps(fits, sigma_map, k_map, conf, report)
+    return GlossMaps(fits, sigma_map, k_map, conf, report, above.sum(axis=1))
 
 
 #: joint refinement: at most this many iterations of the joint σ, k, normals fit per region
@@ -277,13 +293,61 @@ def refine_jointly(session, readers, maps, fits, labels, n_regions, window, prog
     ``fits``: the first gloss fit per region. Updates ``maps`` in place; returns (gloss, report
     dict). :func:`refinement_blocker` says first whether it can run.
     """
+    region_gloss, search, history = region_models(session, readers, maps, fits, labels, n_regions)
+    totals = refine_normals(session, readers, maps, labels, region_gloss)
+    scratch = {p.file.name: 0 for p in session.passes}  # clipped pixels are already counted
+    gloss = estimate_gloss(session, readers, maps.normal, maps.albedo, labels, n_regions,
+                           ~maps.unsolved, window, scratch)
+    used = (*session.diffuse_passes, session.specular_passes[0])
+    converged = all(h is None or h[-1]["iterations"] < REFINE_ITERATIONS for h in history)
+    progress(f"joint refinement of {totals['pixels']} pixels, σ/k: "
+             + ", ".join(f"{g[0]:.3f}/{g[1]:.3f}" for g in region_gloss))
+    return gloss, {
+        "applied": True, "converged": converged, "passes": [p.file.name for p in used],
+        "gloss_search": search,
+        "regions": [{"region": r, "sigma": round(g[0], 5), "k": round(g[1], 5), "iterations": 0 if h is None else h[-1]["iterations"],
+                     "per_iteration": h} for r, (g, h) in enumerate(zip(region_gloss, history))],
+        "pixels": pixel_figures(totals)}
+
+
+def new_totals():
+    """Empty sums of the refinement's per-pixel figures (:func:`add_totals`, :func:`pixel_figures`)."""
+    return {"pixels": 0, "lm_iterations": 0, "change_sum": 0.0, "change_max": 0.0, "cost_start": 0.0,
+            "cost_end": 0.0, "samples": 0, "change_per_iteration": []}
+
+
+def add_totals(totals, part):
+    """Add the sums ``part`` of some pixels (a band's) to ``totals``, in place."""
+    for key in ("pixels", "change_sum", "cost_start", "cost_end", "samples"):
+        totals[key] += part[key]
+    totals["lm_iterations"] = max(totals["lm_iterations"], part["lm_iterations"])
+    totals["change_max"] = max(totals["change_max"], part["change_max"])
+    per = totals["change_per_iteration"]
+    per.extend([0.0] * (len(part["change_per_iteration"]) - len(per)))
+    for i, c in enumerate(part["change_per_iteration"]):
+        per[i] += c
+
+
+def pixel_figures(totals):
+    """report.json's joint_refinement → pixels from the sums of :func:`refine_normals`."""
+    pixels = max(totals["pixels"], 1)
+    return {"refined": totals["pixels"], "lm_iterations": totals["lm_iterations"],
+            "mean_change_deg": round(totals["change_sum"] / pixels, 4),
+            "max_change_deg": round(totals["change_max"], 3),
+            "mean_change_per_iteration_deg": [round(c / pixels, 5) for c in totals["change_per_iteration"]],
+            "rms_residual_before": round(float(np.sqrt(totals["cost_start"] / max(totals["samples"], 1))), 6),
+            "rms_residual_after": round(float(np.sqrt(totals["cost_end"] / max(totals["samples"], 1))), 6)}
+
+
+def refine_normals(session, readers, maps, labels, region_gloss, only=None):
+    """Step 3 of :func:`refine_jointly`: every solved pixel of a glossy region (and of ``only``,
+    (H, W) bool, where given) refined under the full model with its region's (σ, k)
+    (``region_gloss``, by label), in bands of rows; ``maps`` updated in place. Returns the sums of the report's pixel figures (:func:`pixel_figures`)."""
     used = (*session.diffuse_passes, session.specular_passes[0])
     lights = np.array([p.light.direction for p in used])
-    region_gloss, search, history = region_models(session, readers, maps, fits, labels, n_regions)
     region_sigma = np.array([g[0] for g in region_gloss], np.float32)   # looked up per band: no full-size maps
     region_k = np.array([g[1] for g in region_gloss], np.float32)
-    totals = {"pixels": 0, "lm_iterations": 0, "change_sum": 0.0, "change_max": 0.0, "cost_start": 0.0,
-              "cost_end": 0.0, "samples": 0, "change_per_iteration": []}
+    totals = new_totals()
 
     def refine_band(rows):
         band, clipped = zip(*(readers[p.index].read(rows) for p in used))
@@ -295,6 +359,8 @@ def refine_jointly(session, readers, maps, fits, labels, n_regions, window, prog
         # 0.06 at the true normal), so selecting by the predicted lobe left 21 % of a sheet's
         # pixels, its highlights, at 5.3° (0.67° mean over the sheet refined, 1.57° selected)
         select = ~maps.unsolved[rows] & (valid.sum(axis=0) >= 3) & (k > 0)
+        if only is not None:
+            select &= only[rows]
         if not select.any():
             return None
         res = refine_pixels(images[:, select], lights, valid[:, select], normal[select],
@@ -311,34 +377,9 @@ def refine_jointly(session, readers, maps, fits, labels, n_regions, window, prog
                 "change_per_iteration": [c * moved.size for c in res.change_deg]}
 
     for part in map_chunks(refine_band, session.height, BAND_ROWS // 4):
-        if part is None:
-            continue
-        for key in ("pixels", "change_sum", "cost_start", "cost_end", "samples"):
-            totals[key] += part[key]
-        totals["lm_iterations"] = max(totals["lm_iterations"], part["lm_iterations"])
-        totals["change_max"] = max(totals["change_max"], part["change_max"])
-        per = totals["change_per_iteration"]
-        per.extend([0.0] * (len(part["change_per_iteration"]) - len(per)))
-        for i, c in enumerate(part["change_per_iteration"]):
-            per[i] += c
-    pixels = max(totals["pixels"], 1)
-    scratch = {p.file.name: 0 for p in session.passes}  # clipped pixels are already counted
-    gloss = estimate_gloss(session, readers, maps.normal, maps.albedo, labels, n_regions,
-                           ~maps.unsolved, window, scratch)
-    converged = all(h is None or h[-1]["iterations"] < REFINE_ITERATIONS for h in history)
-    progress(f"joint refinement of {totals['pixels']} pixels, σ/k: "
-             + ", ".join(f"{g[0]:.3f}/{g[1]:.3f}" for g in region_gloss))
-    return gloss, {
-        "applied": True, "converged": converged, "passes": [p.file.name for p in used],
-        "gloss_search": search,
-        "regions": [{"region": r, "sigma": round(g[0], 5), "k": round(g[1], 5), "iterations": 0 if h is None else h[-1]["iterations"],
-                     "per_iteration": h} for r, (g, h) in enumerate(zip(region_gloss, history))],
-        "pixels": {"refined": totals["pixels"], "lm_iterations": totals["lm_iterations"],
-                   "mean_change_deg": round(totals["change_sum"] / pixels, 4),
-                   "max_change_deg": round(totals["change_max"], 3),
-                   "mean_change_per_iteration_deg": [round(c / pixels, 5) for c in totals["change_per_iteration"]],
-                   "rms_residual_before": round(float(np.sqrt(totals["cost_start"] / max(totals["samples"], 1))), 6),
-                   "rms_residual_after": round(float(np.sqrt(totals["cost_end"] / max(totals["samples"], 1))), 6)}}
+        if part is not None:
+            add_totals(totals, part)
+    return totals
 
 
 def _gather_region_samples(session, readers, used, maps, labels, n_regions, max_pixels=1500, seed=0):

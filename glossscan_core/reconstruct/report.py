@@ -1,5 +1,7 @@
 """report.json of a map set: what was done, why, and the measured diagnostics of every stage,
 with the §3.1 histogram-peak albedo per region that it reports."""
+from dataclasses import dataclass
+
 import numpy as np
 
 from .. import __version__
@@ -23,25 +25,28 @@ def region_peak_albedo(session, readers, unsolved, labels, regions):
 
 
 def build_report(session, method, reason, maps, gloss, labels, centres, peak_albedo, clipped_counts,
-                 registration, refinement):
+                 registration, refinement, sums=None):
     """The report dict (report.json without its timings and file list, which publishing adds).
 
     maps: NormalMaps; gloss: GlossMaps or None; centres: (R, 3) CIE L*a*b* of the regions;
     peak_albedo: :func:`region_peak_albedo` (None in the report where NaN); clipped_counts: clipped pixels per pass file.
+    ``sums``: :class:`MapSums` of the whole sheet where ``maps`` and ``labels`` are only a part of it
+    (the sheet stage of a banded run).
     """
+    sums = sums or MapSums.of(maps, labels, len(centres))
     report = {
         "glossscan": __version__, "session": str(session.root), "method": method, "method_reason": reason,
         "size_px": [session.width, session.height], "dpi": session.dpi,
         "size_mm": [round(session.width * session.pixel_pitch_mm, 3), round(session.height * session.pixel_pitch_mm, 3)],
         "clipped_pixels": clipped_counts,
         "passes_unused": [p.file.name for p in session.specular_passes[1:]],
-        "unsolved_pixels": int(maps.unsolved.sum()),
-        "normal_confidence_mean": float(maps.confidence.mean()),
+        "unsolved_pixels": sums.unsolved,
+        "normal_confidence_mean": sums.confidence_sum / max(sums.count, 1),
         "regions": [], "gloss": gloss.report if gloss else None,
         "normals": maps.method_report,
         "registration": registration or None, "joint_refinement": refinement,
     }
-    pixels, albedo_sums = region_sums(labels, maps.albedo, len(centres))
+    pixels, albedo_sums = sums.region_pixels, sums.region_albedo
     for r, lab in enumerate(centres):
         entry = {"label": r, "lab": [round(float(v), 2) for v in lab], "pixels": int(pixels[r]),
                  "albedo_histogram_peak": [round(float(v), 5) if np.isfinite(v) else None for v in peak_albedo[r]],
@@ -50,6 +55,30 @@ def build_report(session, method, reason, maps, gloss, labels, centres, peak_alb
             entry.update(gloss.fits[r].as_dict())
         report["regions"].append(entry)
     return report
+
+
+@dataclass
+class MapSums:
+    """What report.json says of the whole sheet's maps, as sums that bands add up: ``count`` pixels,
+    ``unsolved`` pixels, ``confidence_sum``, and per region its pixels (R,) and albedo sums (R, C)."""
+
+    count: int
+    unsolved: int
+    confidence_sum: float
+    region_pixels: np.ndarray
+    region_albedo: np.ndarray
+
+    @classmethod
+    def of(cls, maps, labels, regions):
+        """The sums of NormalMaps ``maps`` and their ``labels``."""
+        pixels, albedo = region_sums(labels, maps.albedo, regions)
+        return cls(int(labels.size), int(maps.unsolved.sum()), float(maps.confidence.sum(dtype=np.float64)),
+                   pixels, albedo)
+
+    def __add__(self, other):
+        return MapSums(self.count + other.count, self.unsolved + other.unsolved,
+                       self.confidence_sum + other.confidence_sum, self.region_pixels + other.region_pixels,
+                       self.region_albedo + other.region_albedo)
 
 
 def region_sums(labels, values, regions):

@@ -1,0 +1,110 @@
+"""Large sheets in bands of rows: the banded maps against one band, seams, memory plans (forward model)."""
+import numpy as np
+import pytest
+
+from glossscan_core.errors import GlossScanError
+from glossscan_core.geometry import angular_error_deg
+from glossscan_core.maps import MapSet
+from glossscan_core.reconstruct import reconstruct
+from glossscan_core.reconstruct.tiles import bands, parse_memory, plan_tiles
+from glossscan_core.session import load_session
+from glossscan_core.synthetic import synthetic_sheet, write_synthetic_session
+
+SIZE = 192
+#: the sheet stage reads every second row and column of these test sheets
+SHEET_PIXELS = SIZE * SIZE // 4
+BAND_ROWS = 48
+
+
+@pytest.fixture(scope="module")
+def print_sheets(tmp_path_factory):
+    """A two-ink glossy print (three lights + reflector) reconstructed in four bands and in one."""
+    folder = tmp_path_factory.mktemp("tiles")
+    sheet = synthetic_sheet("print", size=(SIZE, SIZE), seed=4)
+    write_synthetic_session(sheet, folder / "session", "three-light", seed=1)
+    reports = {}
+    for name, rows in (("bands", BAND_ROWS), ("one", None)):
+        reports[name] = reconstruct(folder / "session", folder / name, sheet_pixels=SHEET_PIXELS,
+                                    band_rows=rows or SIZE)
+    maps = {name: MapSet.read(folder / name) for name in reports}
+    return sheet, reports, maps
+
+
+def test_a_sheet_in_bands_matches_it_in_one_band(print_sheets):
+    sheet, reports, maps = print_sheets
+    assert reports["bands"]["tiling"]["bands"] == SIZE // BAND_ROWS
+    assert reports["one"]["tiling"]["bands"] == 1
+    assert reports["bands"]["tiling"]["sheet_stage_stride"] == 2
+    a, b = maps["one"], maps["bands"]
+    error = angular_error_deg(a.normal.reshape(-1, 3), b.normal.reshape(-1, 3))
+    # measured: 3.5e-5° mean; a few pixels up to 1.2° apart, where a refinement restart (chosen
+    # against the median cost of the pixels solved together) went another way
+    assert error.mean() < 0.005 and np.percentile(error, 99.9) < 0.05
+    for key in ("sigma", "k", "albedo"):
+        x, y = getattr(a, key), getattr(b, key)
+        rel = np.abs(x - y) / np.maximum(np.abs(x), 1e-3)
+        assert np.percentile(rel, 99) < 0.005, key
+    assert np.array_equal(a.labels, b.labels)
+    # and the banded maps are as good as the whole sheet's against the truth
+    truth = angular_error_deg(b.normal.reshape(-1, 3), sheet.normal.reshape(-1, 3)).mean()
+    assert truth < 1.0
+
+
+def test_the_seams_do_not_show(print_sheets):
+    """On the rows each side of a band boundary the banded maps are the one band's, and change from
+    row to row as much as it does there."""
+    _, _, maps = print_sheets
+    a, b = maps["one"], maps["bands"]
+    for key in ("normal", "sigma", "k", "albedo", "height"):
+        x, y = (getattr(m, key).reshape(SIZE, SIZE, -1) for m in (a, b))
+        scale = np.abs(x).mean() + 1e-6
+        for seam in range(BAND_ROWS, SIZE, BAND_ROWS):
+            rows = slice(seam - 2, seam + 2)
+            assert np.abs(x[rows] - y[rows]).mean() < 1e-3 * scale, (key, seam)
+            jump_banded = np.abs(y[seam] - y[seam - 1]).mean()
+            jump_one = np.abs(x[seam] - x[seam - 1]).mean()
+            assert jump_banded <= jump_one + 1e-3 * scale, (key, seam)
+
+
+def test_the_report_counts_the_whole_sheet_once(print_sheets):
+    _, reports, _ = print_sheets
+    a, b = reports["one"], reports["bands"]
+    assert a["clipped_pixels"] == b["clipped_pixels"]
+    assert a["unsolved_pixels"] == b["unsolved_pixels"]
+    assert [r["pixels"] for r in a["regions"]] == [r["pixels"] for r in b["regions"]]
+    assert sum(r["pixels"] for r in b["regions"]) == SIZE * SIZE
+    assert b["gloss"]["pixels_above_floor"] == a["gloss"]["pixels_above_floor"]
+    assert b["joint_refinement"]["pixels"]["refined"] == a["joint_refinement"]["pixels"]["refined"]
+    assert b["size_px"] == [SIZE, SIZE]
+
+
+def test_band_plans_follow_the_memory(tmp_path):
+    sheet = synthetic_sheet("bumps", size=(64, 64))
+    write_synthetic_session(sheet, tmp_path / "s", "three-light")
+    session = load_session(tmp_path / "s")
+    assert not plan_tiles(session, 31).banded                       # 4 Kpx: one stage
+    small = plan_tiles(session, 31, max_memory=2 << 30, global_pixels=1000)
+    assert small.banded and small.stride == 3 and small.band_rows == 64
+    cores = [core for core, _ in bands(64, plan_tiles(session, 31, global_pixels=1000, band_rows=12))]
+    assert cores[0] == slice(0, 12) and cores[-1].stop == 64
+    assert sum(c.stop - c.start for c in cores) == 64
+    with pytest.raises(GlossScanError, match="needs at least .* GiB of memory"):
+        plan_tiles(session, 31, max_memory=100 << 20, global_pixels=1000)
+
+
+def test_memory_sizes_parse_and_bad_ones_say_how():
+    assert parse_memory("4G") == 4 << 30
+    assert parse_memory("1536MiB") == 1536 << 20
+    assert parse_memory("2.5gb") == int(2.5 * (1 << 30))
+    assert parse_memory("1000") == 1000
+    for bad in ("lots", "-1G", "0", "nanG"):
+        with pytest.raises(GlossScanError, match="--max-memory"):
+            parse_memory(bad)
+
+
+def test_a_global_method_on_a_large_sheet_says_what_to_do(tmp_path):
+    sheet = synthetic_sheet("bumps", size=(64, 64))
+    write_synthetic_session(sheet, tmp_path / "s", "two-lamp")
+    with pytest.raises(GlossScanError, match="global method"):
+        reconstruct(tmp_path / "s", tmp_path / "m", method="ps2", sheet_pixels=1000)
+    assert not (tmp_path / "m").exists()
