@@ -1,9 +1,10 @@
 """Height integrated in bands of rows (height_bands) against the whole-sheet least squares.
 
 The figures asserted here were chosen on Gaussian bumps (corpus seeds 0 and 1, normals noisy by
-0–3°, blocks of 4 and 8 px: banded within 0.03 % of the relief's RMS of the float64 whole-sheet
-solution, seam excess below 0.002 of the relief's own row-to-row change) and are checked on the
-ridges and crumple families (`python benchmarks/height.py --accuracy` prints them all).
+0–3°, blocks of 4 and 8 px: banded within 0.024 % of the relief's RMS of the float64 whole-sheet
+solution, seam excess at most 0.0004 of the relief's own row-to-row change) with margin, and are
+checked on the ridges and crumple families, which reach 0.17 % (ridges of 0.18 px RMS on a sheet
+tilted by 100 px: float32 rounding) and 0.0009 (`python benchmarks/height.py --no-speed` prints them).
 """
 import tracemalloc
 
