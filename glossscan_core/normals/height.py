@@ -353,15 +353,21 @@ def integrate_gradient_bands(gradient_rows, height, width, band_rows, overlap=BA
     ``coarse_pixels`` blocks (⌈√(height·width/coarse_pixels)⌉ px, at most overlap/2 rows tall) and
     solves the coarse Poisson problem: the block means of the whole field's least-squares height. The
     second replaces each window's block means by those (bilinear between block centres) and blends
-    consecutive bands linearly over the ``overlap`` rows centred on their seam. Memory: a few
-    (band_rows + 2·overlap) × width arrays and a few float64 arrays of the coarse grid, whatever the
-    height. Raises ValueError on parameters it cannot work with, at the call.
+    consecutive bands linearly over the ``overlap`` rows centred on their seam. Memory, whatever the
+    height: about 50 bytes per pixel of a window ((band_rows + 2·overlap) × width) and 15 per coarse
+    cell (measured with tracemalloc, gradient_rows giving new arrays). Raises ValueError on parameters
+    it cannot work with at the call; the gradients are read from the first band asked for.
     """
     bands = _Bands(height, width, band_rows, overlap, coarse_pixels)
     if bands.count == 1:
-        return iter([(slice(0, bands.height),
-                      integrate_gradients(*_read_gradients(gradient_rows, slice(0, bands.height), bands.width)))])
+        return _one_band(bands, lambda: integrate_gradients(*_read_gradients(gradient_rows, slice(0, bands.height),
+                                                                               bands.width)))
     return _blended_bands(gradient_rows, bands, lambda: _coarse_heights(gradient_rows, bands))
+
+
+def _one_band(bands, heights):
+    """The one band of a field of at most band_rows rows, ``heights()`` computed when it is asked for."""
+    yield slice(0, bands.height), heights()
 
 
 def height_bands(normal_rows, height, width, pixel_pitch_mm, band_rows, overlap=BAND_OVERLAP_ROWS,
@@ -388,7 +394,7 @@ def height_bands(normal_rows, height, width, pixel_pitch_mm, band_rows, overlap=
         return normal
 
     if bands.count == 1:
-        return iter([(slice(0, bands.height), height_from_normals(read_normals(slice(0, bands.height)), pitch, min_nz))])
+        return _one_band(bands, lambda: height_from_normals(read_normals(slice(0, bands.height)), pitch, min_nz))
 
     def gradient_rows(rows):
         return gradients_from_normals(read_normals(rows), min_nz)
