@@ -27,6 +27,23 @@ def cmd_reconstruct(args):
     return 0
 
 
+def cmd_batch(args):
+    """Every session below SESSIONS_DIR reconstructed on Dask; exit status 0 when every sheet is done
+    or skipped, 1 when any failed (the batch report says which and why)."""
+    from .batch import REPORT_MD, ProgressDisplay, run_batch
+    display = None if args.quiet else ProgressDisplay()
+    report = run_batch(args.sessions, args.out, scheduler=args.scheduler, workers=args.workers,
+                       threads_per_worker=args.threads_per_worker, method=args.method,
+                       joint_refinement=not args.no_joint_refinement, retries=args.retries, display=display)
+    t = report["totals"]
+    for sheet in report["sheets"]:
+        if sheet["status"] == "failed":
+            print(f"glossscan: failed {sheet['sheet']}: {sheet['error']}", file=sys.stderr, flush=True)
+    print(f"{t['sheets']} sheets: {t['done']} done, {t['skipped']} skipped, {t['failed']} failed in "
+          f"{report['wall_s']:.1f} s; report: {Path(report['maps_dir']) / REPORT_MD}")
+    return 1 if t["failed"] or t["not run"] else 0
+
+
 def cmd_simulate(args):
     from .study import SETUPS, simulate
     results = simulate(args.out, seed=args.seed, quick=args.quick, force=args.force, progress=_progress(args.quiet))
@@ -240,6 +257,25 @@ def build_parser():
                    help="keep the photometric-stereo normals (skip refitting them with the specular lobe)")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_reconstruct)
+
+    p = sub.add_parser("batch", help="reconstruct every session below a folder on Dask (resumable)",
+                       description="Reconstruct every session folder below SESSIONS_DIR into MAPS_DIR/<its path "
+                       "relative to SESSIONS_DIR> on a Dask cluster; sheets already done with the same inputs and "
+                       "options are skipped. Exit status 0: every sheet done or skipped; 1: some failed "
+                       "(MAPS_DIR/batch-report.md says why); 2: the batch could not run.")
+    p.add_argument("sessions", metavar="SESSIONS_DIR", help="folder holding session folders, at any depth")
+    p.add_argument("--out", required=True, metavar="MAPS_DIR", help="folder for the map sets and the batch report")
+    p.add_argument("--scheduler", metavar="ADDRESS",
+                   help="an existing dask.distributed scheduler, e.g. tcp://host:8786 (default: a local cluster)")
+    p.add_argument("--workers", type=int, help="local cluster: worker processes (default: one per core)")
+    p.add_argument("--threads-per-worker", type=int, default=1, help="local cluster: sheets at once per worker")
+    p.add_argument("--method", default="auto", choices=METHODS)
+    p.add_argument("--no-joint-refinement", action="store_true",
+                   help="keep the photometric-stereo normals (skip refitting them with the specular lobe)")
+    p.add_argument("--retries", type=int, default=3,
+                   help="reruns of a sheet whose worker died or whose task failed unexpectedly (default 3)")
+    p.add_argument("--quiet", action="store_true", help="no progress, only the summary and failures")
+    p.set_defaults(func=cmd_batch)
 
     p = sub.add_parser("info", help="print what a session holds and anything wrong with it")
     p.add_argument("session")
