@@ -61,6 +61,11 @@ bench-peer: setup
 bench-speed: setup
 	$(BIN)/python benchmarks/speed.py
 
+# glossscan batch on a LocalCluster of this machine: sheets per hour (docs/batch.md#throughput)
+.PHONY: bench-batch
+bench-batch: setup
+	$(BIN)/python benchmarks/batch.py
+
 # The paper's §5 simulation study: out/simulation/report.md and its figures.
 simulate: setup
 	$(BIN)/glossscan simulate --out out/simulation --seed 0 --force
