@@ -348,7 +348,7 @@ def batch_client(scheduler: str | None = None, workers: int | None = None, threa
     from distributed import Client, LocalCluster
     if scheduler:
         try:
-            client = Client(scheduler, timeout="20s")
+            client = Client(scheduler, timeout="10s")
         except (OSError, TimeoutError, ValueError) as exc:
             raise GlossScanError(f"cannot reach the Dask scheduler at {printable(scheduler)} ({one_line(exc)}); "
                                  "check the address (tcp://HOST:8786) and that `dask scheduler` runs there") from None
@@ -540,6 +540,7 @@ def run_batch(sessions_dir, maps_dir, *, client=None, scheduler: str | None = No
     Raises GlossScanError when the batch cannot run at all (no sessions, unusable folders,
     a cluster without workers or glossscan); a sheet's own error is in its result.
     """
+    from .outputs import writing
     from .reconstruct import check_options
     _require_dask()
     from distributed import as_completed
@@ -551,7 +552,6 @@ def run_batch(sessions_dir, maps_dir, *, client=None, scheduler: str | None = No
     if not sheets:
         raise SessionError(f"no session folders (folders holding {_SESSION_FILE}) below {sessions}"
                            + (f" ({'; '.join(warnings)})" if warnings else "") + "; give the folder that holds them")
-    maps.mkdir(parents=True, exist_ok=True)
     options = {"method": method, "joint_refinement": bool(joint_refinement), "window": window,
                "max_regions": max_regions}
     reserved = {REPORT_MD, REPORT_JSON}
@@ -568,6 +568,8 @@ def run_batch(sessions_dir, maps_dir, *, client=None, scheduler: str | None = No
         if client is None:
             client = stack.enter_context(batch_client(scheduler, workers, threads_per_worker, retries,
                                                       dashboard_address))
+        with writing(maps):
+            maps.mkdir(parents=True, exist_ok=True)
         _check_cluster(client, sessions, maps)
         if display is not None:
             display.start(len(sheets), client.dashboard_link)

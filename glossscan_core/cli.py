@@ -267,12 +267,13 @@ def build_parser():
     p.add_argument("--out", required=True, metavar="MAPS_DIR", help="folder for the map sets and the batch report")
     p.add_argument("--scheduler", metavar="ADDRESS",
                    help="an existing dask.distributed scheduler, e.g. tcp://host:8786 (default: a local cluster)")
-    p.add_argument("--workers", type=int, help="local cluster: worker processes (default: one per core)")
-    p.add_argument("--threads-per-worker", type=int, default=1, help="local cluster: sheets at once per worker")
+    p.add_argument("--workers", type=int, metavar="N", help="local cluster: worker processes (default: one per core)")
+    p.add_argument("--threads-per-worker", type=int, default=1, metavar="T",
+                   help="local cluster: sheets at once per worker (default 1)")
     p.add_argument("--method", default="auto", choices=METHODS)
     p.add_argument("--no-joint-refinement", action="store_true",
                    help="keep the photometric-stereo normals (skip refitting them with the specular lobe)")
-    p.add_argument("--retries", type=int, default=3,
+    p.add_argument("--retries", type=int, default=3, metavar="R",
                    help="reruns of a sheet whose worker died or whose task failed unexpectedly (default 3)")
     p.add_argument("--quiet", action="store_true", help="no progress, only the summary and failures")
     p.set_defaults(func=cmd_batch)

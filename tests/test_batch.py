@@ -233,6 +233,34 @@ def test_a_folder_the_batch_did_not_make_is_left_alone(sessions, tmp_path):
     assert (maps / "box1" / "a" / "notes.txt").read_text() == "mine"
 
 
+def test_a_second_writer_is_refused_and_nothing_is_written_twice(sessions, tmp_path):
+    from glossscan_core.locks import exclusive_lock
+    maps = tmp_path / "maps"
+    job = _job(sessions, maps, "box2/c")
+    (maps / "box2").mkdir(parents=True)
+    with exclusive_lock(maps / "box2" / "c", "the output folder"):   # as a `glossscan reconstruct --out` holds it
+        result = process_sheet(job)
+    assert result["status"] == "failed" and "is in use by another GlossScan process" in result["error"]
+    assert not (maps / "box2" / "c").exists()
+    Path(job.ledger).parent.mkdir(parents=True, exist_ok=True)
+    with exclusive_lock(job.ledger, "the batch's ledger entry"):     # as another batch's task holds it
+        result = process_sheet(job)
+    assert result["status"] == "failed" and result["error"].startswith("the batch's ledger entry ")
+    assert "is in use by another GlossScan process" in result["error"]
+    result = process_sheet(job)
+    assert result["status"] == "done" and result["note"] == "tried again: it failed in an earlier run"
+
+
+def _threads_setting():
+    return os.environ.get("GLOSSSCAN_THREADS")
+
+
+def test_local_workers_share_the_cores(client):
+    from glossscan_core.batch import cores
+    assert set(client.run(_threads_setting).values()) == {str(max(1, cores() // 2))}
+    assert sorted(w["nthreads"] for w in client.scheduler_info(n_workers=-1)["workers"].values()) == [1, 1]
+
+
 KILLED_TASK = textwrap.dedent("""
     import json, sys
     from glossscan_core.batch import SheetJob, process_sheet
