@@ -56,11 +56,17 @@ def integrate_gradients(p, q):
     """Height in pixel units from gradients p = ∂z/∂x, q = ∂z/∂y (H, W).
 
     Rows run down the image, so the row-wise derivative is −q. The result has median 0
-    (the sheet's base plane), float32.
+    (the sheet's base plane), float32. The mean gradient's plane is taken out before the solve and
+    added back after it: the float32 DCT then carries no tilt, whose rounding otherwise swamps the
+    lowest frequencies (`benchmarks/height.py` prints the error against the true surface of a
+    tilted A4 sheet at 600 dpi).
     """
     p = np.asarray(p, np.float32)
     q = np.asarray(q, np.float32)
     h, w = p.shape
+    p_mean, q_mean = (float(g.mean(dtype=np.float64)) if g.size else 0.0 for g in (p, q))
+    p = p - np.float32(p_mean)
+    q = q - np.float32(q_mean)
     # Divergence of the gradient field on the 5-point stencil with Neumann boundaries: the
     # gradients on the cell faces are averages of the two pixel-centre values, each face flux
     # added to the pixel on one side and taken from the other. ∂z per column step is p,
@@ -76,6 +82,8 @@ def integrate_gradients(p, q):
     div[1:, :] -= face
     del face
     z = _solve_poisson(div).astype(np.float32, copy=False)
+    z += (p_mean * np.arange(w)).astype(np.float32)[None, :]
+    z -= (q_mean * np.arange(h)).astype(np.float32)[:, None]
     z -= np.float32(_subsample_median(z))
     return z
 
@@ -194,19 +202,10 @@ def _read_gradients(gradient_rows, rows, width):
 
 
 def _window_heights(gradient_rows, window, width):
-    """Least-squares height in pixels (float32, offset arbitrary) of the rows ``window``, Neumann at its edges.
-
-    :func:`integrate_gradients` of the gradients less their mean, plus the mean's plane: the DCT then
-    carries no tilt, whose float32 rounding would otherwise dominate the low frequencies (measured:
-    0.008 px → 0.0003 px RMS on a 192 × 400 window tilted 8°).
-    """
-    p, q = _read_gradients(gradient_rows, window, width)
-    p_mean, q_mean = float(p.mean(dtype=np.float64)), float(q.mean(dtype=np.float64))
-    z = integrate_gradients(p - np.float32(p_mean), q - np.float32(q_mean))
-    del p, q
-    z += (p_mean * np.arange(width)).astype(np.float32)[None, :]
-    z -= (q_mean * np.arange(window.stop - window.start)).astype(np.float32)[:, None]
-    return z
+    """Least-squares height in pixels (float32, offset arbitrary) of the rows ``window``, Neumann at
+    its edges (:func:`integrate_gradients`, which takes the tilt out of the solve: measured 0.008 →
+    0.0003 px RMS on a 192 × 400 window tilted 8°)."""
+    return integrate_gradients(*_read_gradients(gradient_rows, window, width))
 
 
 def _window_block_means(z, window, bands):
