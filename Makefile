@@ -24,9 +24,9 @@ $(GLTF_VALIDATOR_STAMP):
 	@touch $@
 
 # Debian packages: SANE's scanimage/libsane (+ headers for python-sane), libusb for
-# pyusb, QEMU, a static busybox and udev for the lamp controller's VM test (tests/acquisition/qemu/). Idempotent
-# and quiet: apt runs only when one is missing.
-SYSTEM_PKGS := sane-utils libsane1 libsane-dev libusb-1.0-0 python3-dev gcc qemu-system-x86 busybox-static udev
+# pyusb, QEMU, a static busybox and udev for the lamp controller's VM test (tests/acquisition/qemu/), OpenEXR's
+# exrheader and exrinfo for tests/test_exr_tiles.py. Idempotent and quiet: apt runs only when one is missing.
+SYSTEM_PKGS := sane-utils libsane1 libsane-dev libusb-1.0-0 python3-dev gcc qemu-system-x86 busybox-static udev openexr
 system-deps:
 	@dpkg -s $(SYSTEM_PKGS) >/dev/null 2>&1 || \
 	  { apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends \
