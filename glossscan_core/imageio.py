@@ -473,23 +473,36 @@ def _check_floats(p: Path, arr: np.ndarray) -> None:
     """Refuse NaN, infinity, values above :data:`FLOAT_CEILING` and negatives below the noise
     allowance (:data:`NEGATIVE_ALLOWANCE`): two vectorised reductions on the good path, counts
     only when a value is bad."""
-    lo, hi = float(arr.min()), float(arr.max())
-    if math.isfinite(lo) and math.isfinite(hi) and hi <= FLOAT_CEILING and \
-            lo >= -NEGATIVE_ALLOWANCE * max(1.0, hi):
+    _check_float_bands(p, lambda: (arr,), arr.shape[0] * arr.shape[1])
+
+
+def _check_float_bands(p: Path, bands, pixels: int) -> None:
+    """:func:`_check_floats` of an image given as bands of rows: ``bands()`` yields its (h, W, C)
+    float32 bands in turn (called once, and once more to count the bad pixels when one is bad);
+    ``pixels`` is the image's pixel count."""
+    lo, hi, finite = math.inf, -math.inf, True
+    for band in bands():
+        band_lo, band_hi = float(band.min()), float(band.max())   # NaN if the band holds one
+        finite = finite and math.isfinite(band_lo) and math.isfinite(band_hi)
+        lo, hi = min(lo, band_lo), max(hi, band_hi)
+    if finite and hi <= FLOAT_CEILING and lo >= -NEGATIVE_ALLOWANCE * max(1.0, hi):
         return
-    pixels = arr.shape[0] * arr.shape[1]
-    if not (math.isfinite(lo) and math.isfinite(hi)):
-        bad = np.count_nonzero(~np.isfinite(arr).all(axis=2))
-        raise ImageError(f"{printable(p, 200)}: {bad} of {pixels} pixels hold non-finite values "
+
+    def count(bad) -> int:
+        return sum(int(np.count_nonzero(bad(band))) for band in bands())
+
+    if not finite:
+        found = count(lambda a: ~np.isfinite(a).all(axis=2))
+        raise ImageError(f"{printable(p, 200)}: {found} of {pixels} pixels hold non-finite values "
                          "(NaN or infinity); re-export the image")
     if hi > FLOAT_CEILING:
-        bad = np.count_nonzero((arr > FLOAT_CEILING).any(axis=2))
-        raise ImageError(f"{printable(p, 200)}: {bad} of {pixels} pixels hold values above {FLOAT_CEILING:g} "
+        found = count(lambda a: (a > FLOAT_CEILING).any(axis=2))
+        raise ImageError(f"{printable(p, 200)}: {found} of {pixels} pixels hold values above {FLOAT_CEILING:g} "
                          f"(largest {hi:.3g}), not the scale of a scan (reflectance ≈ 0–1 or raw "
                          "levels up to 65535); re-export the scan linear and unscaled")
     floor = -NEGATIVE_ALLOWANCE * max(1.0, hi)
-    bad = np.count_nonzero((arr < floor).any(axis=2))
-    raise ImageError(f"{printable(p, 200)}: {bad} of {pixels} pixels hold negative values down to {lo:.3g}, "
+    found = count(lambda a: (a < floor).any(axis=2))
+    raise ImageError(f"{printable(p, 200)}: {found} of {pixels} pixels hold negative values down to {lo:.3g}, "
                      f"below the noise allowance of {floor:.3g} (1 % of full scale); light cannot be "
                      "negative: re-export without offsets and give the dark frame to the session")
 
@@ -508,7 +521,7 @@ def _to_hwc(p: Path, arr: np.ndarray, axes: str = "") -> np.ndarray:
     if arr.shape[2] in (2, 4):
         arr = arr[..., :-1]
     dtype = arr.dtype
-    if dtype in _FLOATS:
+    if dtype.newbyteorder("=") in _FLOATS:   # big-endian floats too
         arr = arr.astype(np.float32, copy=False)
         _check_floats(p, arr)
     elif dtype.newbyteorder("=") in _MAX_CODE:

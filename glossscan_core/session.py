@@ -35,7 +35,8 @@ import numpy as np
 
 from .errors import (CONTROL_CHARACTERS, GlossScanError, ImageError, ImageMismatchError, LightDirectionError,
                      SessionError, one_line)
-from .imageio import RawImage, probe_layout, atomic_write_text, read_image
+from .image_rows import ImageRows, open_rows
+from .imageio import probe_layout, atomic_write_text, read_image
 
 __all__ = ["Light", "Pass", "Session", "PassReader", "load_session", "open_pass",
            "check_session", "describe_session", "session_document", "write_session",
@@ -722,8 +723,12 @@ def _lut(max_code: int, transfer: str) -> np.ndarray:
 class PassReader:
     """Calibrated values of one pass, read in bands of rows.
 
-    The pass, white and dark files are decoded once at construction and kept in their native
-    dtype (a 16-bit pass costs 2 bytes per sample); :meth:`read` converts only the band asked for.
+    The pass, white and dark files are opened at construction (headers checked, float values
+    checked band by band) and each band is read from them when asked for
+    (:func:`glossscan_core.image_rows.open_rows`): an uncompressed TIFF's rows straight from the
+    file, a compressed TIFF or an EXR decoded once into an anonymous temporary file (``TMPDIR``)
+    and read from there. Reading a pass band by band holds one band, whatever the sheet's size;
+    :meth:`read` converts only the band asked for.
     """
 
     def __init__(self, session: Session, p: Pass):
@@ -737,7 +742,7 @@ class PassReader:
             if path is None:
                 continue
             try:
-                img = read_image(path)
+                img = open_rows(path, decode_once=True)
             except ImageError as exc:
                 raise ImageError(f"passes[{p.index}].{which}: {exc}") from exc
             if img.shape != self.shape:
@@ -759,18 +764,17 @@ class PassReader:
             return self.session.width, self.session.height, self.session.channels
         return self.session.height, self.session.width, self.session.channels
 
-    def _clip_level(self, img: RawImage):
+    def _clip_level(self, img: ImageRows):
         """Saturation level in the file's own units (a code for integer files), or None."""
         sat = self.pass_.saturation
         if img.max_code is not None:
             code = img.max_code if sat is None else math.ceil(min(sat, 1.0) * img.max_code - 1e-6)
-            return img.array.dtype.type(code)
+            return img.dtype.type(code)
         return None if sat is None else np.float32(sat)
 
-    def _linear(self, img: RawImage, rows: slice, scale: float = 1.0) -> np.ndarray:
-        """Linear values × ``scale`` of ``rows``, float32 (a linear integer file: one multiply,
-        3× faster than the table)."""
-        band = img.array[rows]
+    def _linear(self, img: ImageRows, band: np.ndarray, scale: float = 1.0) -> np.ndarray:
+        """Linear values × ``scale`` of ``band`` (rows of ``img`` as stored), float32 (a linear
+        integer file: one multiply, 3× faster than the table)."""
         if img.max_code is None:
             return band * np.float32(scale) if scale != 1.0 else band
         if self.session.transfer == "linear":
@@ -783,10 +787,9 @@ class PassReader:
         return out
 
     @staticmethod
-    def _clipped(img: RawImage, level, rows: slice) -> np.ndarray | None:
+    def _clipped(band: np.ndarray, level) -> np.ndarray | None:
         if level is None:
             return None
-        band = img.array[rows]
         out = band[..., 0] >= level
         for c in range(1, band.shape[2]):   # channel by channel: 2.5× faster than any(axis=2)
             out |= band[..., c] >= level
@@ -818,35 +821,37 @@ class PassReader:
         return values, clipped
 
     def _read(self, rows: slice) -> tuple[np.ndarray, np.ndarray]:
-        clipped = self._clipped(self._raw, self._raw_level, rows)
+        raw_band = self._raw[rows]
+        clipped = self._clipped(raw_band, self._raw_level)
         if self._white is None and self._dark is None:   # v = raw / intensity in one pass
             scale = 1.0 / self.pass_.light.intensity
-            if self._raw.max_code is None:   # a float file: always a new array, never a view of the file's
-                values = np.multiply(self._raw.array[rows], np.float32(scale), dtype=np.float32)
+            if self._raw.max_code is None:   # a float file: always a new array, never the reader's own
+                values = np.multiply(raw_band, np.float32(scale), dtype=np.float32)
             else:
-                values = self._linear(self._raw, rows, scale)
+                values = self._linear(self._raw, raw_band, scale)
             return values, np.zeros(values.shape[:2], dtype=bool) if clipped is None else clipped
-        raw = self._linear(self._raw, rows)
+        raw = self._linear(self._raw, raw_band)
         if clipped is None:
             clipped = np.zeros(raw.shape[:2], dtype=bool)
-        dark = None if self._dark is None else self._linear(self._dark, rows)
+        dark = None if self._dark is None else self._linear(self._dark, self._dark[rows])
         signal = raw if dark is None else raw - dark
         if self._white is None:
             return (signal / np.float32(self.pass_.light.intensity)).astype(np.float32, copy=False), clipped
-        white = self._linear(self._white, rows)
+        white_band = self._white[rows]
+        white = self._linear(self._white, white_band)
         span = white if dark is None else white - dark
         good = span > 0
         values = np.divide(signal, span, out=np.zeros(signal.shape, np.float32), where=good)
         values *= self._scale
         clipped |= ~good.all(axis=2)
-        white_clipped = self._clipped(self._white, self._white_level, rows)
+        white_clipped = self._clipped(white_band, self._white_level)
         if white_clipped is not None:
             clipped |= white_clipped
         return values, clipped
 
 
 def open_pass(session: Session, p: Pass) -> PassReader:
-    """Decode the files of pass ``p`` once and return a reader of calibrated row bands.
+    """Open the files of pass ``p`` and return a reader of calibrated row bands.
 
     Raises ImageError (unreadable file, non-finite values) or ImageMismatchError (a file no
     longer matches the session's size).

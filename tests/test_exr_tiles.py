@@ -296,19 +296,23 @@ def test_long_attribute_names_set_the_long_names_flag(tmp_path):
 
 
 # --------------------------------------------------------------------------- bounded memory
+# peak resident memory of the probe's own address space: VmHWM (ru_maxrss would start from the
+# pytest process's peak, which a child inherits on Linux)
 MEMORY_PROBE = """
-import resource, sys
+import sys
 import numpy as np
 from glossscan_core.exr_tiles import TiledExrWriter
 height, width = int(sys.argv[2]), 2048
 band = np.random.default_rng(0).random((128, width, 3)).astype(np.float32)
 with TiledExrWriter(sys.argv[1] + "/warm.exr", 256, width, ("R", "G", "B")) as out:   # imports, pools
     out.write_rows(band); out.write_rows(band)
-before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+def peak_kib():
+    return int(open("/proc/self/status").read().split("VmHWM:")[1].split()[0])
+before = peak_kib()
 with TiledExrWriter(sys.argv[1] + "/tall.exr", height, width, ("R", "G", "B"), compression="zip") as out:
     for row in range(0, height, 128):
         out.write_rows(band)
-print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before)
+print(peak_kib() - before)
 """
 
 
