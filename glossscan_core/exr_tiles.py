@@ -74,18 +74,19 @@ def _name_bytes(name: str, what: str) -> bytes:
     return data
 
 
-def _zip(raw: bytes) -> bytes:
-    """OpenEXR's ZIP_COMPRESSION of one tile: bytes reordered (even-indexed bytes, then odd), each
-    byte replaced by its difference to the one before + 128, deflated (zlib stream); ``raw`` itself
-    when that is not smaller (the reader tells the two apart by the size)."""
-    data = np.frombuffer(raw, np.uint8)
+def _zip(raw: np.ndarray) -> memoryview:
+    """OpenEXR's ZIP_COMPRESSION of one tile's bytes (a contiguous array): bytes reordered
+    (even-indexed bytes, then odd), each byte replaced by its difference to the one before + 128,
+    deflated (zlib stream); ``raw``'s bytes themselves when that is not smaller (the reader tells
+    the two apart by the size)."""
+    data = raw.reshape(-1).view(np.uint8)
     split = np.concatenate((data[0::2], data[1::2]))
     delta = np.empty_like(split)
     delta[:1] = split[:1]
     np.subtract(split[1:], split[:-1], out=delta[1:])
     delta[1:] += np.uint8(128)
     packed = imagecodecs.deflate_encode(delta, level=_ZIP_LEVEL)
-    return packed if len(packed) < len(raw) else raw
+    return memoryview(packed) if len(packed) < data.size else memoryview(data)
 
 
 class _Level:
@@ -286,15 +287,15 @@ class TiledExrWriter:
         spans = [(x0, min(x0 + self.tile, level.width)) for x0 in range(0, level.width, self.tile)]
 
         def encode(span):
-            data = np.ascontiguousarray(planar[:, :, span[0]:span[1]]).tobytes()
-            return _zip(data) if self.compression == "zip" else data
+            data = np.ascontiguousarray(planar[:, :, span[0]:span[1]])
+            return _zip(data) if self.compression == "zip" else memoryview(data).cast("B")
 
         payloads = self._pool.map(encode, spans) if self._pool is not None else map(encode, spans)
         ty = level.tile_row
         lx = ly = level.index
         for tx, data in enumerate(payloads):
             self._offsets[level.index][ty, tx] = self._file.tell()
-            self._file.write(struct.pack("<5i", tx, ty, lx, ly, len(data)))
+            self._file.write(struct.pack("<5i", tx, ty, lx, ly, data.nbytes))
             self._file.write(data)
 
     # ------------------------------------------------------------------ end
