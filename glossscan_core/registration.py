@@ -31,13 +31,23 @@ register reliably are all features used ("whole"), and both correlations are rep
 
 Coordinates are array (row, col) pixels. The map from a reference pixel p to the moving image is
 ``p' = c + A·(p − c) + t`` with c the image centre and A = R(θ)·diag(s_row, s_col).
+
+Memory stays bounded whatever the sheet's size: a sheet of more than :data:`REGISTRATION_PIXELS`
+is registered on every n-th row and column and its map scaled back to full resolution
+(:func:`full_resolution`), and every turned or warped pass is computed band by band into an
+anonymous temporary file (``TMPDIR``) that :class:`RegisteredPass` reads rows from.
 """
+import math
+import os
+import tempfile
 from dataclasses import dataclass, replace
+from pathlib import Path
 
 import numpy as np
 from scipy import fft, ndimage, optimize
 
 from .errors import RegistrationError
+from .image_rows import _FileRows
 from .normals.photometric_stereo import grey
 from .session import Light
 
@@ -71,6 +81,13 @@ MIN_INTERIOR_CORRELATION = 0.95
 MIN_LID_CONTRAST = 3.0
 #: … and the lid around it covers at least this fraction of the scan
 MIN_LID_FRACTION = 0.02
+#: a sheet of more than this many pixels is registered on every n-th row and column, n the smallest
+#: that leaves at most this many (the fit's features, correlations and samples are whole-image arrays)
+REGISTRATION_PIXELS = 4_000_000
+#: output pixels warped at a time onto a registered pass (bounds the coordinates and source rows held)
+WARP_BAND_PIXELS = 1 << 20
+#: pixels of a pass turned back at a time (a band of the file's rows is a band of the turned pass's columns)
+TURN_BAND_PIXELS = 4 << 20
 
 
 @dataclass(frozen=True)
@@ -236,6 +253,8 @@ class Registration:
     method: str = "whole"
     #: the correlation of the interior fit that was tried first and rejected (None: not tried)
     interior_correlation: float | None = None
+    #: fitted on every ``subsample``-th row and column (:func:`full_resolution`); the figures in px are full-resolution px
+    subsample: int = 1
 
     @property
     def reliable(self):
@@ -266,6 +285,8 @@ class Registration:
              "method": self.method}
         if self.interior_correlation is not None:
             d["interior_feature_correlation"] = round(self.interior_correlation, 4)
+        if self.subsample > 1:
+            d["subsample"] = self.subsample
         return {k: v for k, v in d.items() if not isinstance(v, float) or np.isfinite(v)}
 
 
@@ -391,14 +412,195 @@ def warp_valid(valid, affine, shape):
     return v > 1 - 1e-4
 
 
+def subsample_step(shape):
+    """Every how many rows and columns an (H, W) sheet is registered on: 1 up to
+    :data:`REGISTRATION_PIXELS`, else the smallest n that leaves at most that many."""
+    pixels = shape[0] * shape[1]
+    return 1 if pixels <= REGISTRATION_PIXELS else math.ceil(math.sqrt(pixels / REGISTRATION_PIXELS))
+
+
+def full_resolution(result, step, sub_shape, shape):
+    """:class:`Registration` ``result``, fitted on ``image[::step, ::step]`` (``sub_shape``), as the
+    map of the full-resolution (H, W) ``shape``: with P = step·p, t = step·t′ + (I − A)(step·c′ − c)
+    for the centres c′, c of the two grids; A unchanged; the standard error and remaining shift in full px."""
+    if step == 1:
+        return result
+    a = result.affine
+    sub_centre = (np.array(sub_shape[:2], np.float64) - 1) / 2.0
+    centre = (np.array(shape[:2], np.float64) - 1) / 2.0
+    t = step * np.array([a.shift_row, a.shift_col]) + (np.eye(2) - a.matrix()) @ (step * sub_centre - centre)
+    return replace(result, affine=Affine(float(t[0]), float(t[1]), a.angle_deg, a.scale_row, a.scale_col),
+                   displacement_se_px=result.displacement_se_px * step,
+                   residual_shift_px=result.residual_shift_px * step, subsample=step)
+
+
+class _ScratchRows(_FileRows):
+    """An (H, W, C) image in an anonymous temporary file (``TMPDIR``, gone when closed or when the
+    process ends), written once by blocks and read by rows (``rows[a:b]``, steps included) with
+    positional reads, so nothing of it stays resident. ``origin``: the pass file it is made from
+    (named in messages). It stays in the process that made it: a pickled copy cannot read."""
+
+    def __init__(self, origin, shape, dtype):
+        super().__init__(Path(origin), tuple(shape), dtype, None)
+        self._bytes = int(np.prod(shape)) * self.dtype.itemsize
+        try:
+            spill = tempfile.TemporaryFile(prefix="glossscan-registered-")   # noqa: SIM115 (kept until close)
+        except OSError as exc:
+            raise self._no_room(exc) from None
+        self._decoded = (spill, self.dtype, shape[2])
+
+    def _no_room(self, exc):
+        return RegistrationError(
+            f"cannot write the turned or registered copy of {self.path.name} ({self._bytes / 1e6:.0f} MB) in "
+            f"{tempfile.gettempdir()} ({exc.strerror or exc}); set TMPDIR to a folder on a disk with room")
+
+    def write(self, row, col, block):
+        """Write ``block`` (h, w, C) with its corner at (``row``, ``col``): one write when it spans
+        whole rows, else one per row."""
+        _, w, c = self.shape
+        block = np.ascontiguousarray(block, self.dtype).reshape(block.shape[0], block.shape[1], c)
+        pixel = c * self.dtype.itemsize
+        fd = self._decoded[0].fileno()
+        try:
+            if block.shape[1] == w:
+                _write_all(fd, memoryview(block.reshape(-1).view(np.uint8)), row * w * pixel)
+            else:
+                for i in range(block.shape[0]):
+                    _write_all(fd, memoryview(block[i].reshape(-1).view(np.uint8)), ((row + i) * w + col) * pixel)
+        except OSError as exc:
+            raise self._no_room(exc) from None
+
+    def _read(self, a, b):
+        rows = self._read_decoded(a, b)
+        if rows is None:
+            raise RegistrationError(f"the registered copy of {self.path.name} was made in another process; "
+                                    "register the passes again in this one (register_passes)")
+        return rows
+
+
+def _write_all(fd, data, offset):
+    done = 0
+    while done < len(data):
+        done += os.pwrite(fd, data[done:], offset + done)
+
+
 class RegisteredPass:
-    """A pass turned back and warped onto the first pass's grid; ``read(rows)`` like a PassReader."""
+    """A pass turned back and warped onto the first pass's grid; ``read(rows)`` like a PassReader.
+
+    values: (H, W, C) float32 and clipped: (H, W, 1) bool, either arrays or the scratch files that
+    :func:`register_passes` writes (read back by rows: a band read holds that band)."""
 
     def __init__(self, values, clipped):
         self._values, self._clipped = values, clipped
 
+    @property
+    def shape(self):
+        return self._values.shape
+
     def read(self, rows=slice(None)):
-        return self._values[rows], self._clipped[rows]
+        clipped = self._clipped[rows]
+        return self._values[rows], clipped.reshape(clipped.shape[:2])
+
+    def close(self):
+        """Release the scratch files (their disk space)."""
+        for part in (self._values, self._clipped):
+            if isinstance(part, _ScratchRows):
+                part.close()
+
+
+def file_shape(session, p):
+    """(rows, columns) of pass ``p``'s files: the session's, swapped for a pass turned by 90° or 270°."""
+    return (session.width, session.height) if p.rotation in (90, 270) else (session.height, session.width)
+
+
+def _turns(rotation):
+    """np.rot90's k that turns a pass scanned at ``rotation`` back (:func:`unrotate`)."""
+    return -(rotation // 90) % 4
+
+
+def turned_pass(reader, p, shape, channels):
+    """Pass ``p`` (read through ``reader``, its files (rows, columns) = ``shape``) turned back
+    (:func:`unrotate`) into a :class:`RegisteredPass` on scratch files, :data:`TURN_BAND_PIXELS` at a
+    time: a band of the file's rows is a band of rows (180°) or of columns (90°, 270°) of the turned pass."""
+    hs, ws = shape
+    k = _turns(p.rotation)
+    turned = (ws, hs) if k % 2 else (hs, ws)
+    values = _ScratchRows(p.file, (*turned, channels), np.float32)
+    clipped = _ScratchRows(p.file, (*turned, 1), bool)
+    band = max(1, TURN_BAND_PIXELS // ws)
+    for a in range(0, hs, band):
+        b = min(a + band, hs)
+        v, c = _read_checked(reader, p, slice(a, b), ws)
+        # where file rows a … b − 1 land: rot90 k=1 puts file row j in column j, k=3 in column hs − 1 − j
+        at = {0: (a, 0), 1: (0, a), 2: (hs - b, 0), 3: (0, hs - b)}[k]
+        values.write(*at, unrotate(v, p.rotation))
+        clipped.write(*at, unrotate(c, p.rotation)[..., None])
+    return RegisteredPass(values, clipped)
+
+
+def _read_checked(reader, p, rows, width):
+    v, c = reader.read(rows)
+    if v.shape[1] != width:
+        raise RegistrationError(f"{p.file.name} reads {v.shape[1]} px wide where the session asks for {width}; "
+                                "the file changed since the session was loaded")
+    return v, c
+
+
+def warped_pass(source, p, source_shape, channels, affine, shape, order=1, cval=0.0):
+    """``source`` (a reader of (rows, columns) = ``source_shape``, in the sheet's orientation) warped
+    by ``affine`` onto the (H, W) ``shape`` as :func:`warp` and :func:`warp_valid` do, equal to them,
+    into a :class:`RegisteredPass` on scratch files: :data:`WARP_BAND_PIXELS` output pixels at a
+    time, each band reading only the source rows its coordinates fall between (and one either side)."""
+    h, w = shape[:2]
+    hs, ws = source_shape
+    centre = (np.array([h, w]) - 1) / 2.0
+    values = _ScratchRows(p.file, (h, w, channels), np.float32)
+    clipped = _ScratchRows(p.file, (h, w, 1), bool)
+    band = max(1, WARP_BAND_PIXELS // w)
+    cc = np.arange(w, dtype=np.float64)
+    for a in range(0, h, band):
+        b = min(a + band, h)
+        rr = np.arange(a, b, dtype=np.float64)
+        q = affine.apply(np.stack(np.broadcast_arrays(rr[:, None], cc[None, :]), axis=-1), centre)
+        r0 = min(max(int(np.floor(q[..., 0].min())) - 1, 0), hs)
+        r1 = max(min(int(np.floor(q[..., 0].max())) + 3, hs), r0)
+        if r1 == r0:      # the band maps wholly outside the source: cval, invalid, as warp gives
+            values.write(a, 0, np.full((b - a, w, channels), cval, np.float32))
+            clipped.write(a, 0, np.ones((b - a, w, 1), bool))
+            continue
+        v, c = _read_checked(source, p, slice(r0, r1), ws)
+        # the source's rows from r0: q − r0 is exact (an integer below q), so the weights are warp's own
+        coords = [q[..., 0] - r0 if r0 else q[..., 0], q[..., 1]]
+        out = np.empty((b - a, w, channels), np.float32)
+        for ch in range(channels):
+            out[..., ch] = ndimage.map_coordinates(v[..., ch], coords, order=order, mode="constant", cval=cval)
+        values.write(a, 0, out)
+        inside = ndimage.map_coordinates((~c).astype(np.float32), coords, order=1, mode="constant", cval=0.0)
+        clipped.write(a, 0, ~(inside > 1 - 1e-4)[..., None])
+    return RegisteredPass(values, clipped)
+
+
+def sheet_sample(reader, p, shape, step, rows_a_read=None):
+    """(values, clipped) of pass ``p`` turned back, every ``step``-th row and column:
+    ``unrotate(whole)[::step, ::step]`` exactly, read through ``reader`` (files (rows, columns) =
+    ``shape``) a few strided rows at a time, so it holds little more than its result."""
+    hs, ws = shape
+    k = _turns(p.rotation)
+    # the turn reverses the file's columns (k = 1), rows (k = 3) or both (k = 2): start those where
+    # the turned grid's row and column 0 lie
+    r0 = (hs - 1) % step if k in (2, 3) else 0
+    c0 = (ws - 1) % step if k in (1, 2) else 0
+    picked = range(r0, hs, step)
+    chunk = rows_a_read or max(1, TURN_BAND_PIXELS // ws)
+    values = clipped = None
+    for i in range(0, len(picked), chunk):
+        part = picked[i:i + chunk]
+        v, c = _read_checked(reader, p, slice(part.start, part.stop, part.step), ws)
+        if values is None:
+            values = np.empty((len(picked), len(range(c0, ws, step)), v.shape[2]), np.float32)
+            clipped = np.empty(values.shape[:2], bool)
+        values[i:i + len(part)], clipped[i:i + len(part)] = v[:, c0::step], c[:, c0::step]
+    return unrotate(values, p.rotation), unrotate(clipped, p.rotation)
 
 
 def sheet_frame_session(session):
@@ -466,13 +668,24 @@ def plan_registration(session):
 
 
 def _sheet_view(reader, p):
-    """(values, clipped) of pass ``p`` in the sheet's orientation (turned back)."""
+    """(values, clipped) of pass ``p`` in the sheet's orientation (turned back), read whole."""
     values, clipped = reader.read(slice(None))
     return unrotate(values, p.rotation), unrotate(clipped, p.rotation)
 
 
+def _fit_view(session, reader, p, step):
+    """What the fit registers of pass ``p``: the whole pass turned back (``step`` 1), or every
+    ``step``-th row and column of it (:func:`sheet_sample`)."""
+    return _sheet_view(reader, p) if step == 1 else sheet_sample(reader, p, file_shape(session, p), step)
+
+
 def _relative(session, path):
     return path.relative_to(session.root).as_posix()
+
+
+def _sheet_shape(session, reference):
+    """(H, W) of the sheet's grid, the reference pass's turned back."""
+    return (session.width, session.height) if reference.rotation in (90, 270) else (session.height, session.width)
 
 
 def register_session(session, readers):
@@ -481,19 +694,24 @@ def register_session(session, readers):
     session: as loaded (scanner frame); readers: {pass index: PassReader}. Returns
     {pass file (relative): session.json ``registration`` entry} — the reference's file, the pass's
     rotation, the affine (:meth:`Affine.as_dict`) and its residuals. Raises RegistrationError when a
-    pass has no features to register on.
+    pass has no features to register on. A sheet above :data:`REGISTRATION_PIXELS` is fitted on a
+    subsample (:func:`subsample_step`, :func:`full_resolution`).
     """
     reference = reference_pass(session)
-    ref_values, ref_clipped = _sheet_view(readers[reference.index], reference)
+    shape = _sheet_shape(session, reference)
+    step = subsample_step(shape)
+    ref_values, ref_clipped = _fit_view(session, readers[reference.index], reference, step)
     ref_features = features(ref_values, ~ref_clipped)
     ref_interior = sheet_interior(ref_values, ~ref_clipped)
     entries, problems = {}, {}
     for p in session.passes:
         if p is reference:
             continue
-        values, clipped = _sheet_view(readers[p.index], p)
+        values, clipped = _fit_view(session, readers[p.index], p, step)
         reg = register(ref_values, values, ~ref_clipped, ~clipped, reference_features=ref_features,
                        reference_interior=ref_interior)
+        del values, clipped
+        reg = full_resolution(reg, step, ref_values.shape, shape)
         if reg.reliable:
             entries[p.index] = {"reference": _relative(session, reference.file), **reg.as_dict()}
         else:
@@ -506,23 +724,28 @@ def register_passes(session, readers, plan=None):
 
     session: as loaded (lights in the scanner frame); readers: {pass index: PassReader}. A pass
     whose session entry carries a ``registration`` (written at acquisition) is warped by it; a
-    rotated pass without one is registered now (:func:`register`); where that fit is not reliable
-    the pass is only turned back. A stored map that moves no pixel by :data:`MIN_WARP_PX` or more
-    is not applied: resampling would only blur.
-    Returns (readers with RegisteredPass objects where a pass was turned or warped, report dict
-    per pass file). plan: the session's :class:`RegistrationPlan`, if already made (it is, for reconstruct).
+    rotated pass without one is registered now (:func:`register`, on a subsample above
+    :data:`REGISTRATION_PIXELS`); where that fit is not reliable the pass is only turned back. A
+    stored map that moves no pixel by :data:`MIN_WARP_PX` or more is not applied: resampling would
+    only blur. Turned and warped passes are computed band by band into scratch files in ``TMPDIR``
+    (:func:`turned_pass`, :func:`warped_pass`: about one float32 copy of the pass each on disk, a
+    band in memory). Returns (readers with :class:`RegisteredPass` objects where a pass was turned or
+    warped, report dict per pass file). plan: the session's :class:`RegistrationPlan`, if already
+    made (it is, for reconstruct).
     """
     plan = plan or plan_registration(session)
     reference = plan.reference
     todo = [p for p in session.passes if p in plan.stored or p in plan.computed]
     if not todo and not reference.rotation:
         return readers, {}
-    shape = (session.width, session.height) if reference.rotation in (90, 270) else (session.height, session.width)
+    shape = _sheet_shape(session, reference)
+    step = subsample_step(shape)
+    channels = session.channels
     ref_view = None  # read only when a pass must be registered here
     out = dict(readers)
     if reference.rotation:
-        ref_view = _sheet_view(readers[reference.index], reference)
-        out[reference.index] = RegisteredPass(*map(np.ascontiguousarray, ref_view))
+        out[reference.index] = turned_pass(readers[reference.index], reference, file_shape(session, reference),
+                                           channels)
     report = {}
     for p in todo:
         name = _relative(session, p.file)
@@ -532,12 +755,12 @@ def register_passes(session, readers, plan=None):
             if not p.rotation and affine.max_displacement_px(shape) < MIN_WARP_PX:
                 report[name] = {**entry, "applied": False}
                 continue
-            values, clipped = _sheet_view(readers[p.index], p)
         else:
             if ref_view is None:
-                ref_view = _sheet_view(readers[reference.index], reference)
-            values, clipped = _sheet_view(readers[p.index], p)
-            reg = register(ref_view[0], values, ~ref_view[1], ~clipped)
+                ref_view = _fit_view(session, readers[reference.index], reference, step)
+            values, clipped = _fit_view(session, readers[p.index], p, step)
+            reg = full_resolution(register(ref_view[0], values, ~ref_view[1], ~clipped), step, ref_view[0].shape, shape)
+            del values, clipped
             affine = reg.affine
             entry = {"source": "computed", "rotation_deg": p.rotation, "reference": _relative(session, reference.file),
                      **reg.as_dict()}
@@ -545,9 +768,15 @@ def register_passes(session, readers, plan=None):
                 # as at acquisition, a fit that followed shading is not applied: the pass is only turned back
                 # (Cycles crumple: fits 1.5–2.5 px off, the sheet within 0.19 px; normals 1.88° applied, 1.27° not)
                 entry["warning"] = f"{name} is not registered, only turned back: {reg.problem()}"
-                out[p.index] = RegisteredPass(np.ascontiguousarray(values), np.ascontiguousarray(clipped))
+                out[p.index] = turned_pass(readers[p.index], p, file_shape(session, p), channels)
                 report[name] = {**entry, "applied": False}
                 continue
-        out[p.index] = RegisteredPass(warp(values, affine, shape), ~warp_valid(~clipped, affine, shape))
+        source, source_shape = readers[p.index], file_shape(session, p)
+        if p.rotation:
+            source = turned_pass(source, p, source_shape, channels)
+            source_shape = source.shape[:2]
+        out[p.index] = warped_pass(source, p, source_shape, channels, affine, shape)
+        if source is not readers[p.index]:
+            source.close()
         report[name] = {**entry, "applied": True}
     return out, report
