@@ -61,6 +61,11 @@ bench-peer: setup
 bench-speed: setup
 	$(BIN)/python benchmarks/speed.py
 
+# Peak memory of reconstruct on an A4 sheet at 600 dpi and an A3 sheet at 1200 dpi (6 GB of passes in out/bench-a4)
+.PHONY: bench-memory
+bench-memory: setup
+	$(BIN)/python benchmarks/memory.py
+
 # glossscan batch on a LocalCluster of this machine: sheets per hour (docs/batch.md#throughput)
 .PHONY: bench-batch
 bench-batch: setup

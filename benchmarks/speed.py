@@ -71,13 +71,14 @@ def main():
     for joint, (report, wall, peak_gb) in zip((False, True), reports):
         runs.append({"joint_refinement": joint, "timings_s": report["timings_s"], "wall_s": round(wall, 3),
                      "peak_rss_gb": round(peak_gb, 3), "passes": len(report["clipped_pixels"]),
-                     "method": report["method"]})
+                     "method": report["method"], "tiling": report.get("tiling")})
         title = ("the stages before joint refinement: albedo, normals, gloss fit, height, EXR writing (--no-joint-refinement)"
                  if not joint else "the default, with joint refinement")
         print(f"\nreconstruct of {args.width}×{args.height} px ({mpx:.1f} Mpx), "
               f"{len(report['clipped_pixels'])} passes, on {os.cpu_count()} cores — {title}\n")
         stage_floors = {stage: floor for stage, floor in floors_of_stages(floors, args.width * args.height,
-                                                                          report["files"]).items()
+                                                                          report["files"],
+                                                                          tiling=report.get("tiling")).items()
                         if report["timings_s"].get(stage, 0) > 0}
         runs[-1]["floors_s"] = {k: round(v, 3) for k, v in stage_floors.items()}
         print("| stage | seconds | Mpx/s | floor (s) | × floor |\n|---|---:|---:|---:|---:|")
@@ -132,7 +133,7 @@ def measure_floors(session, cache, width, height):
     return {"copy_gb_s": 2 * 2**30 / copy / 1e9, "decode_s": decode, "exr_gb_s": rgb.nbytes / exr / 1e9}
 
 
-def floors_of_stages(floors, pixels, files, channels=3):
+def floors_of_stages(floors, pixels, files, channels=3, tiling=None):
     """Seconds per stage at the floors of :func:`measure_floors`: what the stage must read and write once.
 
     normals: decode the passes, write normal and albedo; regions: read the albedo, write labels;
@@ -140,20 +141,29 @@ def floors_of_stages(floors, pixels, files, channels=3):
     passes, read and write normal and albedo; report: read the albedo and labels; height: read the
     normal, write the height; write_exr:
     the bytes of the EXR files written (``files``, stored as :data:`glossscan_core.maps.MAP_FILES`
-    says) at OpenEXR's uncompressed rate; write_previews: read the maps once.
+    says) at OpenEXR's uncompressed rate; write_previews: read the maps once. A sheet made in bands
+    (report.json → ``tiling``): the stages before the bands ran on the sheet stage's subsample
+    (1 / stride² of the pixels), and the bands decode the passes, write every map but the height and
+    write the EXR files (whose closing is then all that ``write_exr`` times).
     """
     from glossscan_core.maps import MAP_FILES
     move = 4 * pixels / (floors["copy_gb_s"] * 1e9)           # seconds per float32 value per pixel moved
     written = {m.file: m for m in MAP_FILES.values()}
     exr_bytes = sum(pixels * (m.channels or channels) * (2 if m.half else 4) for f, m in written.items() if f in files)
-    return {"normals": floors["decode_s"] + move * (3 + channels),
-            "regions": move * (channels + 0.25),
-            "gloss": floors["decode_s"] + move * (3 + channels + 2),
-            "joint_refinement": floors["decode_s"] + move * 2 * (3 + channels),
-            "report": move * (channels + 0.25),
-            "height": move * (3 + 1),
-            "write_exr": exr_bytes / (floors["exr_gb_s"] * 1e9),
-            "write_previews": move * (3 + channels + 3)}
+    out = {"normals": floors["decode_s"] + move * (3 + channels),
+           "regions": move * (channels + 0.25),
+           "gloss": floors["decode_s"] + move * (3 + channels + 2),
+           "joint_refinement": floors["decode_s"] + move * 2 * (3 + channels),
+           "report": move * (channels + 0.25),
+           "height": move * (3 + 1),
+           "write_exr": exr_bytes / (floors["exr_gb_s"] * 1e9),
+           "write_previews": move * (3 + channels + 3)}
+    if tiling and tiling.get("banded"):
+        share = 1.0 / tiling["sheet_stage_stride"] ** 2
+        for stage in ("normals", "regions", "gloss", "joint_refinement", "report"):
+            out[stage] *= share
+        out["bands"] = floors["decode_s"] + move * (3 + channels + 3) + out.pop("write_exr")
+    return out
 
 
 def _timed(function):

@@ -282,6 +282,26 @@ def process_sheet(job: SheetJob) -> dict:
     return result
 
 
+@contextlib.contextmanager
+def _band_map(job: SheetJob, session):
+    """Where a sheet is reconstructed in bands (larger than the sheet stage's subsample) and this runs
+    as a task of a cluster: a band map that runs its bands as tasks of that cluster
+    (:func:`glossscan_core.reconstruct.tiles.dask_band_map`), the sheet's own task waiting outside
+    the worker's threads meanwhile; else None (the bands run in this process)."""
+    from .reconstruct.tiles import GLOBAL_PIXELS, dask_band_map
+    if session.width * session.height <= job.options.get("sheet_pixels", GLOBAL_PIXELS):
+        yield None
+        return
+    try:
+        from distributed import get_worker, worker_client
+        get_worker()
+    except (ImportError, ValueError):
+        yield None
+        return
+    with worker_client() as client:
+        yield dask_band_map(client, job.session)
+
+
 def _process(job: SheetJob, result: dict) -> None:
     from .maps import REPORT_FILE
     from .reconstruct import reconstruct
@@ -304,8 +324,9 @@ def _process(job: SheetJob, result: dict) -> None:
     _check_replaceable(job, maps, listed=entry is not None)
     _write_entry(job, "started", inputs)
     try:
-        report = reconstruct(job.session, maps, force=entry is not None, progress=_worker_progress(job.sheet),
-                             **job.options)
+        with _band_map(job, session) as band_map:
+            report = reconstruct(job.session, maps, force=entry is not None, progress=_worker_progress(job.sheet),
+                                 band_map=band_map, **job.options)
     except (GlossScanError, OSError) as exc:
         with contextlib.suppress(OSError):
             _write_entry(job, "failed", inputs, error=one_line(exc))
@@ -530,13 +551,16 @@ def _check_folders(sessions_dir, maps_dir) -> tuple[Path, Path]:
 def run_batch(sessions_dir, maps_dir, *, client=None, scheduler: str | None = None, workers: int | None = None,
               threads_per_worker: int = 1, method: str = "auto", joint_refinement: bool = True, window: int = 31,
               max_regions: int = 6, retries: int = 3, display: ProgressDisplay | None = None,
-              dashboard_address: str = ":8787") -> dict:
+              dashboard_address: str = ":8787", max_memory: int | None = None, band_rows: int | None = None,
+              sheet_pixels: int | None = None) -> dict:
     """Reconstruct every session below ``sessions_dir`` into ``maps_dir`` on Dask; returns the
     batch report (as written to batch-report.json) once every sheet has a result.
 
     client: a ``distributed.Client`` to use (else :func:`batch_client` makes one from
     ``scheduler``, ``workers``, ``threads_per_worker``, ``retries``). method, joint_refinement,
-    window, max_regions: reconstruct's options. display: progress, or None for none.
+    window, max_regions, max_memory, band_rows, sheet_pixels: reconstruct's options (a sheet larger
+    than the sheet stage's subsample runs its bands as tasks of the cluster too). display: progress,
+    or None for none.
     Raises GlossScanError when the batch cannot run at all (no sessions, unusable folders,
     a cluster without workers or glossscan); a sheet's own error is in its result.
     """
@@ -554,6 +578,8 @@ def run_batch(sessions_dir, maps_dir, *, client=None, scheduler: str | None = No
                            + (f" ({'; '.join(warnings)})" if warnings else "") + "; give the folder that holds them")
     options = {"method": method, "joint_refinement": bool(joint_refinement), "window": window,
                "max_regions": max_regions}
+    options.update({key: value for key, value in (("max_memory", max_memory), ("band_rows", band_rows),
+                                                  ("sheet_pixels", sheet_pixels)) if value is not None})
     reserved = {REPORT_MD, REPORT_JSON}
     jobs, results = [], {}
     for sheet in sheets:

@@ -34,10 +34,13 @@ def cmd_batch(args):
     """Every session below SESSIONS_DIR reconstructed on Dask; exit status 0 when every sheet is done
     or skipped, 1 when any failed (the batch report says which and why)."""
     from .batch import REPORT_MD, ProgressDisplay, run_batch
+    from .reconstruct.tiles import parse_memory
     display = None if args.quiet else ProgressDisplay()
     report = run_batch(args.sessions, args.out, scheduler=args.scheduler, workers=args.workers,
                        threads_per_worker=args.threads_per_worker, method=args.method,
-                       joint_refinement=not args.no_joint_refinement, retries=args.retries, display=display)
+                       joint_refinement=not args.no_joint_refinement, retries=args.retries, display=display,
+                       max_memory=None if args.max_memory is None else parse_memory(args.max_memory),
+                       band_rows=args.band_rows)
     t = report["totals"]
     for sheet in report["sheets"]:
         if sheet["status"] == "failed":
@@ -282,6 +285,9 @@ def build_parser():
                    help="keep the photometric-stereo normals (skip refitting them with the specular lobe)")
     p.add_argument("--retries", type=int, default=3, metavar="R",
                    help="reruns of a sheet whose worker died or whose task failed unexpectedly (default 3)")
+    p.add_argument("--max-memory", metavar="SIZE",
+                   help="memory each sheet's reconstruct may use, e.g. 4G (default: what its machine has free)")
+    p.add_argument("--band-rows", type=int, metavar="N", help="rows per band of a sheet above 4 Mpx")
     p.add_argument("--quiet", action="store_true", help="no progress, only the summary and failures")
     p.set_defaults(func=cmd_batch)
 

@@ -57,6 +57,18 @@ CHECK_ROWS = 256
 _CACHE_BYTES = 64 << 20   # decoded blocks kept per file, at most (and at least one block)
 
 
+
+def _read_at(fd: int, out: memoryview, offset: int, lock: threading.Lock) -> int:
+    """Read into ``out`` from byte ``offset`` of ``fd``; the bytes read. ``os.preadv`` where the
+    system has it (Linux, BSD, macOS); elsewhere (Windows) a seek and a read, under ``lock``."""
+    if hasattr(os, "preadv"):
+        return os.preadv(fd, [out], offset)
+    with lock:
+        os.lseek(fd, offset, os.SEEK_SET)
+        data = os.read(fd, len(out))
+    out[:len(data)] = data
+    return len(data)
+
 class ImageRows:
     """Rows of one image file, read from it when asked: ``rows[a:b]``.
 
@@ -256,11 +268,13 @@ class _FileRows(ImageRows):
                     self._pid = os.getpid()
         return self._fd
 
+    _seek_lock = threading.Lock()
+
     def _pread(self, out: memoryview, offset: int, fd: int | None = None) -> None:
         """Fill ``out`` with the file's (or ``fd``'s) bytes from ``offset``; a short file is an ImageError."""
         fd, done = self._descriptor() if fd is None else fd, 0
         while done < len(out):
-            n = os.preadv(fd, [out[done:]], offset + done)
+            n = _read_at(fd, out[done:], offset + done, self._seek_lock)
             if n == 0:
                 raise ImageError(f"{printable(self.path, 200)}: the file ends inside its pixel data; "
                                  "it is truncated or was cut while being written")

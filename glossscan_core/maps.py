@@ -7,8 +7,9 @@ word that Blender's Node Wrangler (Principled Texture Setup) takes for a Princip
 wires none of these data maps; map sets written under the earlier names (:attr:`MapFile.legacy`)
 still read, and are never written. Every map is H × W pixels, row 0 at the sheet's +y end, in the
 sheet frame and pixel units of docs/conventions.md. :meth:`MapSet.read` is the one reader and
-:meth:`MapSet.write` writes the maps (:func:`glossscan_core.reconstruct.publish.write_map_set`
-publishes a whole folder with it). No bpy here: the Blender add-on reads map sets with this module.
+:meth:`MapSet.write` writes the maps and :func:`open_map_writer` streams one band by band (tiled,
+mip-mapped OpenEXR; :class:`glossscan_core.reconstruct.publish.MapSetSink` publishes a whole folder
+with it). No bpy here: the Blender add-on reads map sets with this module.
 """
 from __future__ import annotations
 
@@ -19,7 +20,8 @@ from pathlib import Path
 import numpy as np
 
 from .errors import ImageError, MapSetError
-from .imageio import read_exr, write_exr
+from .exr_tiles import TiledExrWriter
+from .imageio import read_exr
 
 __all__ = ["MapFile", "MapSet", "MAP_FILES", "REQUIRED", "REPORT_FILE", "PREVIEW_DIR", "map_path", "read_map",
            "read_report"]
@@ -32,7 +34,7 @@ PREVIEW_DIR = "preview"
 class MapFile:
     """How one map is stored: ``file`` in the folder, ``meaning`` (its ``glossscan:meaning`` EXR
     attribute), ``channels`` (None: as many as the map has; 1: stored as one channel, read back
-    as (H, W)), ``compression`` ("none" or "zip", :func:`glossscan_core.imageio.write_exr`),
+    as (H, W)), ``compression`` ("none" or "zip", :class:`glossscan_core.exr_tiles.TiledExrWriter`),
     ``half`` (16-bit floats) and ``legacy`` (names earlier map sets gave the file: read, never written)."""
 
     file: str
@@ -247,24 +249,50 @@ class MapSet:
 
     def write(self, folder, attributes=None, durable: bool = True) -> list[str]:
         """Write every map present into ``folder`` (which must exist) as :data:`MAP_FILES` says,
-        each file atomically; returns the file names written. The EXR headers get
-        ``glossscan:dpi`` (when ``dpi`` is set), ``attributes`` (str → str) and ``glossscan:meaning``.
-        ``durable`` False leaves the fsync to the caller (:func:`glossscan_core.imageio.sync_tree`).
-        report.json is the caller's. Raises MapSetError, before writing any file, when a map holds
-        a non-finite value (no map set holds one: it is a bug in what computed the map)."""
+        each file atomically (:func:`open_map_writer`); returns the file names written. The EXR
+        headers get ``glossscan:dpi`` (when ``dpi`` is set), ``attributes`` (str → str) and
+        ``glossscan:meaning``. ``durable`` False leaves the fsync to the caller
+        (:func:`glossscan_core.imageio.sync_tree`). report.json is the caller's. Raises
+        MapSetError, before writing any file, when a map holds a non-finite value."""
         folder = Path(folder)
         for key, array in self.maps.items():
-            bad = _non_finite(array, MAP_FILES[key].half)
-            if bad:
-                raise MapSetError(f"the {key} map ({MAP_FILES[key].file}) holds {bad} non-finite value(s) "
-                                  f"(NaN, infinite or beyond its float range) of {np.asarray(array).size}; nothing "
-                                  "was written — this is a bug in GlossScan, please report it with the session")
-        head = {} if self.dpi is None else {"glossscan:dpi": str(self.dpi)}
+            check_finite(key, array)
         written = []
         for key, array in self.maps.items():
-            spec = MAP_FILES[key]
-            write_exr(folder / spec.file, array, attributes={**head, **(attributes or {}), "glossscan:meaning": spec.meaning},
-                      compression=spec.compression, half=spec.half, durable=durable)
-            written.append(spec.file)
+            h, w = array.shape[:2]
+            with open_map_writer(folder, key, h, w, array, self.dpi, attributes, durable) as out:
+                out.write_rows(array)
+            written.append(MAP_FILES[key].file)
         return written
 
+
+#: tile edge of the map files, pixels
+MAP_TILE = 256
+
+
+def check_finite(key, array) -> None:
+    """MapSetError when map ``key`` holds a non-finite value (or one beyond its half-float range):
+    no map set holds one, it is a bug in what computed the map."""
+    bad = _non_finite(array, MAP_FILES[key].half)
+    if bad:
+        raise MapSetError(f"the {key} map ({MAP_FILES[key].file}) holds {bad} non-finite value(s) "
+                          f"(NaN, infinite or beyond its float range) of {np.asarray(array).size}; nothing "
+                          "was written — this is a bug in GlossScan, please report it with the session")
+
+
+def open_map_writer(folder, key, height, width, like, dpi=None, attributes=None, durable=True) -> TiledExrWriter:
+    """The writer of map ``key``'s file in ``folder``: a tiled, mip-mapped OpenEXR of ``height`` ×
+    ``width`` px streamed in bands of rows (:class:`glossscan_core.exr_tiles.TiledExrWriter`), with
+    the channels of ``like`` (a band of the map: Y, or R, G, B), the compression and precision of
+    :data:`MAP_FILES`, and ``glossscan:dpi``, ``attributes`` and ``glossscan:meaning`` in its header."""
+    spec = MAP_FILES[key]
+    like = np.asarray(like)
+    count = 1 if like.ndim == 2 else like.shape[2]
+    channels = {1: ("Y",), 3: ("R", "G", "B")}.get(count)
+    if channels is None:
+        raise ValueError(f"the {key} map has {count} channels; a map has 1 or 3")
+    head = {} if dpi is None else {"glossscan:dpi": str(dpi)}
+    return TiledExrWriter(Path(folder) / spec.file, int(height), int(width), channels, half=spec.half,
+                          compression=spec.compression, tile=MAP_TILE, mipmap=True,
+                          attributes={**head, **(attributes or {}), "glossscan:meaning": spec.meaning},
+                          durable=durable)

@@ -331,6 +331,28 @@ def test_a_task_on_a_killed_worker_is_retried_and_its_map_set_is_whole(client, t
     assert load_session(sessions / "big").width == 512
 
 
+# --------------------------------------------------------------------------- a sheet in bands on the cluster
+def test_a_sheet_in_bands_runs_its_bands_as_tasks_and_matches_the_bands_made_in_one_process(client, tmp_path,
+                                                                                           monkeypatch):
+    sessions, maps, reference = tmp_path / "sessions", tmp_path / "maps", tmp_path / "reference"
+    _session(sessions / "giant", "print", 160, seed=5)
+    tiling = {"sheet_pixels": 64 * 64, "band_rows": 48, "max_memory": 2 << 30}   # a sheet stage of every 3rd pixel, 4 bands
+    from distributed import get_task_stream
+    with get_task_stream(client=client) as stream:
+        report = run_batch(sessions, maps, client=client, **tiling)
+    assert report["totals"]["done"] == 1
+    band_tasks = [t for t in stream.data if str(t["key"]).startswith("band_task")]
+    assert len(band_tasks) == 4
+    made = json.loads((maps / "giant" / REPORT_FILE).read_text())
+    assert made["tiling"]["banded"] and made["tiling"]["bands"] == 4
+    # the same bands made in this process, one thread each as the workers: the same map set
+    monkeypatch.setenv("GLOSSSCAN_THREADS", "1")
+    reconstruct(sessions / "giant", reference / "giant", **tiling)
+    ours, theirs = _content(maps / "giant"), _content(reference / "giant")
+    assert ours[0].keys() == theirs[0].keys()
+    assert ours == theirs
+
+
 # --------------------------------------------------------------------------- progress on a terminal
 def test_progress_on_a_terminal_is_one_bar_redrawn_in_place():
     import fcntl

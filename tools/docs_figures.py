@@ -73,6 +73,10 @@ MEASUREMENTS = {m.name: m for m in (
                 note="needs GLOSSSCAN_DILIGENT=DIR and GLOSSSCAN_PEER_RPS=DIR, the RobustPhotometricStereo folder"),
     Measurement("speed", ["benchmarks/speed.py", "--no-peer", "--json", "out/speed.json"],
                 "out/speed.json", "speed.json", "a few minutes, ≈ 4 GB of memory"),
+    Measurement("memory", ["benchmarks/memory.py", "--json", "out/memory.json"],
+                "out/memory.json", "memory.json", "≈ 20–30 min on 2 cores, 6 GB of disk for the A3 passes"),
+    Measurement("batch", ["benchmarks/batch.py", "--sessions", "2", "--joint", "with", "--json", "out/batch.json"],
+                "out/batch.json", "batch.json", "≈ 3–5 min on 2 cores"),
     Measurement("colour", ["benchmarks/colour.py", "--json", "out/colour.json"],
                 "out/colour.json", "colour.json", "≈ 1–2 min"),
     Measurement("hostile", ["benchmarks/hostile.py", "--json", "out/hostile.json"],
@@ -510,7 +514,12 @@ def render_hostile(data, ctx):
 
 
 SPEED_STAGE = {"sync": "sync (every map fsynced before the folder is published)", "write_exr": "write EXR",
-               "write_previews": "write previews", "joint_refinement": "joint refinement"}
+               "write_previews": "write previews", "joint_refinement": "joint refinement",
+               "bands": "bands: normals, refinement, σ and k, maps written"}
+#: a sheet made in bands: the stages the sheet stage ran on its subsample, and the EXR files' closing
+SPEED_STAGE_BANDED = {"normals": "sheet stage: normals", "regions": "sheet stage: regions",
+                      "gloss": "sheet stage: gloss", "joint_refinement": "sheet stage: regions, σ, k, refinement",
+                      "report": "sheet stage: report", "write_exr": "close the EXR files"}
 
 
 def render_speed(data, ctx):
@@ -523,6 +532,12 @@ def render_speed(data, ctx):
     if floors:
         lines[0] += (f" Floors of this machine: copy {floors['copy_gb_s']:.1f} GB/s, the passes decoded in "
                      f"{floors['decode_s']:.2f} s, OpenEXR writing {floors['exr_gb_s']:.2f} GB/s uncompressed.")
+    tiling = full.get("tiling") or {}
+    names = {**SPEED_STAGE, **(SPEED_STAGE_BANDED if tiling.get("banded") else {})}
+    if tiling.get("banded"):
+        lines[0] += (f" Both runs make the maps in {tiling['bands']} bands after a sheet "
+                     f"stage on one row and column in {tiling['sheet_stage_stride']} "
+                     "([methods.md](methods.md#large-sheets-the-sheet-stage-and-bands-of-rows)).")
     lines += ["", "| stage | seconds, `--no-joint-refinement` | × floor | seconds, default | × floor |",
               "|---|---:|---:|---:|---:|"]
 
@@ -532,7 +547,7 @@ def render_speed(data, ctx):
 
     for s in (s for s in full["timings_s"] if s != "total"):
         a = "–" if s == "joint_refinement" else _f(plain["timings_s"].get(s))
-        lines.append(f"| {SPEED_STAGE.get(s, s)} | {a} | {ratio(plain, s)} | {_f(full['timings_s'].get(s))} | "
+        lines.append(f"| {names.get(s, s)} | {a} | {ratio(plain, s)} | {_f(full['timings_s'].get(s))} | "
                      f"{ratio(full, s)} |")
     pt, ft = plain["timings_s"]["total"], full["timings_s"]["total"]
 
@@ -544,6 +559,44 @@ def render_speed(data, ctx):
               f"**{ft:.2f}** ({data['megapixels'] / ft:.1f} Mpx/s) | {total_ratio(full, ft)} |",
               f"| wall, with Python's start-up | {plain['wall_s']:.2f} | | {full['wall_s']:.2f} | |",
               f"| peak resident memory | {plain['peak_rss_gb']:.2f} GB | | {full['peak_rss_gb']:.2f} GB | |"]
+    return "\n".join(lines)
+
+
+def render_memory(data, ctx):
+    joint = "with joint refinement (the default)" if data["joint_refinement"] else "`--no-joint-refinement`"
+    lines = [f"`reconstruct --max-memory {data['max_memory']}`, {joint}, {data['cpu_count']} cores, 4 passes; "
+             "a fresh process each.", "",
+             "| sheet | px | Mpx | bands (rows of the first) | peak resident memory | wall |", "|---|---|---:|---|---:|---:|"]
+    for r in data["runs"]:
+        t = r["tiling"]
+        lines.append(f"| {r['sheet']} | {r['size_px'][0]} × {r['size_px'][1]} | {r['megapixels']} | "
+                     f"{t['bands']} ({t['first_band_rows']}) | {r['peak_rss_gib']:.2f} GiB | {r['wall_s']:.0f} s |")
+    growth = data["growth"]
+    lines += ["", f"Peak memory growth from the A4 sheet to the A3 sheet at twice the dpi ({_f(data['runs'][1]['megapixels'] / data['runs'][0]['megapixels'], 1)}× the pixels): "
+              f"{100 * growth:+.1f} % — target ≤ +10 %: {'met' if growth <= 0.10 else 'NOT met'}."]
+    agree, whole = data.get("agreement"), data.get("whole")
+    if agree:
+        lines += ["", f"The A4 maps in bands against the A4 sheet held whole (one stage: {whole['peak_rss_gib']:.2f} GiB, "
+                  f"{whole['wall_s']:.0f} s), 8 rows each side of a band seam counted as at it:", "",
+                  "| rows | normal mean ° | normal p99 ° | σ rel. median / mean | k rel. median / mean |",
+                  "|---|---:|---:|---:|---:|"]
+        for where, a in agree.items():
+            lines.append(f"| {where} | {a['normal_mean_deg']:.4f} | {a['normal_p99_deg']:.3f} | "
+                         f"{100 * a['sigma_rel_median']:.2f} / {100 * a['sigma_rel_mean']:.2f} % | "
+                         f"{100 * a['k_rel_median']:.2f} / {100 * a['k_rel_mean']:.2f} % |")
+    return "\n".join(lines)
+
+
+def render_batch(data, ctx):
+    w, h = data["size_px"]
+    runs = data["runs"]
+    lines = [f"`glossscan batch` of {runs[0]['sessions']} sessions of {w} × {h} px ({data['megapixels']:.1f} Mpx, "
+             f"{data['dpi']:g} dpi, 4 passes) on a LocalCluster of {runs[0]['workers']} workers, "
+             f"{data['cpu_count']} cores.", "",
+             "| joint refinement | wall | sheets per hour | reconstruct per sheet |", "|---|---:|---:|---:|"]
+    for r in runs:
+        lines.append(f"| {'with (the default)' if r['joint_refinement'] else 'without'} | {r['wall_s']:.0f} s | "
+                     f"{r['sheets_per_hour']:.1f} | {r['reconstruct_s_mean']:.0f} s |")
     return "\n".join(lines)
 
 
@@ -620,6 +673,8 @@ RENDERERS = {
     "diligent": render_diligent,
     "peer": render_peer,
     "speed": render_speed,
+    "memory": render_memory,
+    "batch": render_batch,
     "hostile": render_hostile,
 }
 

@@ -9,18 +9,20 @@ result is refused before the expensive stages (:mod:`.validate`).
 """
 import time
 
+import numpy as np
+
 from ..errors import GlossScanError
 from ..normals import plan_reconstruction
-from ..normals.height import height_from_normals
-from ..registration import register_passes
-from ..session import load_session, open_pass
+from ..normals.height import height_bands, height_from_normals
+from ..session import load_session
 from ..regions import segment_albedo
 from .gloss import GlossMaps, estimate_gloss, refine_and_segment, refinement_blocker
 from .normals import NormalMaps, estimate_normals
-from .publish import claim_map_set, write_map_set
+from .publish import MapSetSink, claim_map_set
 from .report import build_report, region_peak_albedo
 from .tiles import BANDED_METHODS, GLOBAL_PIXELS, SheetResult, band_stage, plan_tiles, strided_session
-from .validate import check_passes, check_solved, usable_values
+from .passes import open_readers
+from .validate import check_solved
 
 __all__ = ["reconstruct", "check_options", "NormalMaps", "GlossMaps", "MAX_WINDOW"]
 
@@ -43,7 +45,7 @@ def check_options(window, max_regions):
 
 def reconstruct(session_dir, out_dir, method="auto", force=False, window=31, max_regions=6,
                 progress=None, joint_refinement=True, max_memory=None, band_rows=None,
-                sheet_pixels=GLOBAL_PIXELS):
+                sheet_pixels=GLOBAL_PIXELS, band_map=None):
     """Reconstruct the map set of a session folder into ``out_dir``; returns the report (dict).
 
     ``out_dir`` is locked for the run (BusyError for a second run); everything is written into a
@@ -53,7 +55,8 @@ def reconstruct(session_dir, out_dir, method="auto", force=False, window=31, max
     cannot give a result (:mod:`.validate`) raises UnsolvableSessionError before the expensive stages.
     A sheet of more than tiles.GLOBAL_PIXELS is reconstructed in bands of rows (:mod:`.tiles`) within
     ``max_memory`` bytes (None: what the machine has free); ``band_rows`` forces the band height and
-    ``sheet_pixels`` sets the most pixels of the sheet stage's subsample (tests, benchmarks).
+    ``sheet_pixels`` sets the most pixels of the sheet stage's subsample (tests, benchmarks);
+    ``band_map`` computes the bands elsewhere (:func:`.tiles.band_stage`: on a Dask cluster).
     """
     progress = progress or (lambda message: None)
     t_start = time.perf_counter()
@@ -62,55 +65,62 @@ def reconstruct(session_dir, out_dir, method="auto", force=False, window=31, max
     # passes as scanned; session: what the estimators see, lights in the sheet frame
     plan = plan_reconstruction(load_session(session_dir), method)
     with claim_map_set(plan.session, out_dir, force, progress) as output:
-        return _reconstruct(plan, method, output, window, max_regions, progress, joint_refinement, t_start,
-                            {"max_memory": max_memory, "band_rows": band_rows,
-                                                               "global_pixels": sheet_pixels})
+        tiles = plan_tiles(plan.session, window, max_memory, sheet_pixels, band_rows)
+        if tiles.banded and plan.method not in BANDED_METHODS:
+            raise GlossScanError(f"{plan.method} is a global method and this {plan.session.width} × "
+                                 f"{plan.session.height} px sheet is larger than {sheet_pixels / 1e6:g} Mpx; scan it "
+                                 "at a lower dpi, or with three lights or the sheet turned (photometric stereo), "
+                                 "which run in bands")
+        return _reconstruct(plan, method, output, window, max_regions, progress, joint_refinement, t_start, tiles,
+                            band_map)
 
 
-def _reconstruct(plan, requested, output, window, max_regions, progress, joint_refinement, t_start, tiling):
+def _reconstruct(plan, requested, output, window, max_regions, progress, joint_refinement, t_start, tiles,
+                 band_map):
     timings = {}
-    scan, session = plan.scan, plan.session
+    session = plan.session
     progress(f"method {plan.method}: {plan.reason}")
 
     clock = time.perf_counter()
-    readers = {p.index: open_pass(scan, p) for p in scan.passes}
-    check_passes(session, readers)    # every pass used holds a usable, lit pixel
-    readers = usable_values(readers)  # non-finite and overflowing values are skipped as clipped
-    # turned passes turned back; passes registered at acquisition (or turned) warped onto the first
-    readers, registration = register_passes(scan, readers, plan.registration)
+    readers, registration = open_readers(plan)
     for entry in registration.values():
         if "warning" in entry:
             progress(entry["warning"])
     timings["read"] = time.perf_counter() - clock
-    tiles = plan_tiles(session, window, **tiling)
-    if not tiles.banded:
-        sheet = _sheet_stage(session, readers, plan, requested, window, max_regions, progress, joint_refinement,
-                             registration, timings)
-        clock = time.perf_counter()
-        height = height_from_normals(sheet.maps.normal, session.pixel_pitch_mm)
-        timings["height"] = time.perf_counter() - clock
-        bands = None
-    else:
-        if plan.method not in BANDED_METHODS:
-            raise GlossScanError(f"{plan.method} is a global method and this {session.width} × {session.height} px "
-                                 f"sheet is larger than {GLOBAL_PIXELS / 1e6:.0f} Mpx; scan it at a lower dpi, or "
-                                 "with three lights or the sheet turned (photometric stereo), which run in bands")
-        sub, sub_readers = strided_session(session, readers, tiles.stride)
-        progress(f"sheet stage on every {tiles.stride}th row and column ({sub.width} × {sub.height} px)")
-        sheet = _sheet_stage(sub, sub_readers, plan, requested, window, max_regions, progress, joint_refinement,
-                             registration, timings)
-        clock = time.perf_counter()
-        bands = band_stage(session, readers, tiles, sheet, window, progress)
-        timings["bands"] = time.perf_counter() - clock
-        clock = time.perf_counter()
-        height = height_from_normals(bands.maps.normal, session.pixel_pitch_mm)
-        timings["height"] = time.perf_counter() - clock
-    del readers
-    maps, gloss, labels = (sheet.maps, sheet.gloss, sheet.labels) if bands is None else (
-        bands.maps, bands.gloss, bands.labels)
-    report = sheet.report if bands is None else bands.report(session, sheet, registration)
-    report["tiling"] = tiles.as_dict(session.height)
-    files = write_map_set(output, session, maps, height, gloss, labels, report, timings, t_start)
+    with MapSetSink(output, session) as sink:
+        if not tiles.banded:
+            sheet = _sheet_stage(session, readers, plan, requested, window, max_regions, progress, joint_refinement,
+                                 registration, timings)
+            del readers
+            clock = time.perf_counter()
+            height = height_from_normals(sheet.maps.normal, session.pixel_pitch_mm)
+            timings["height"] = time.perf_counter() - clock
+            clock = time.perf_counter()
+            maps, gloss = sheet.maps, sheet.gloss
+            sink.write(slice(0, session.height), albedo=maps.albedo, normal=maps.normal, height=height,
+                       normal_confidence=maps.confidence, labels=sheet.labels.astype(np.float32),
+                       **({} if gloss is None else {"sigma": gloss.sigma, "k": gloss.k,
+                                                    "gloss_confidence": gloss.confidence}))
+            timings["write_exr"] = time.perf_counter() - clock
+            report, bands = sheet.report, None
+        else:
+            sub, sub_readers = strided_session(session, readers, tiles.stride)
+            progress(f"sheet stage on one row and column in {tiles.stride} ({sub.width} × {sub.height} px)")
+            sheet = _sheet_stage(sub, sub_readers, plan, requested, window, max_regions, progress, joint_refinement,
+                                 registration, timings).without_maps()
+            clock = time.perf_counter()
+            bands = band_stage(session, readers, tiles, sheet, window, progress, sink, band_map)
+            del readers
+            timings["bands"] = time.perf_counter() - clock
+            clock = time.perf_counter()
+            for rows, z in height_bands(bands.normals.rows, session.height, session.width, session.pixel_pitch_mm,
+                                        tiles.band_rows):
+                sink.write(rows, height=z)
+            bands.normals.remove()
+            timings["height"] = time.perf_counter() - clock
+            report = bands.report(session, sheet, registration)
+        report["tiling"] = tiles.as_dict() if bands is None else tiles.as_dict(bands.starts)
+        files = sink.publish(report, timings, t_start)
     progress(f"wrote {len(files)} files to {output.path}")
     return report
 

@@ -13,7 +13,7 @@ from ..normals.photometric_stereo import COPLANAR_TOLERANCE, light_conditioning
 from ..parallel import map_chunks
 from ..reflectance import NEGLIGIBLE_LOBE, lobe_angles, torrance_sparrow
 from ..regions import albedo_to_lab, compact_regions, label_pixels, segment_albedo
-from .passes import BAND_ROWS
+from .passes import chunk_rows
 
 
 @dataclass
@@ -58,7 +58,7 @@ def estimate_gloss(session, readers, normal, albedo, labels, n_regions, usable, 
         alpha[rows], cos_theta[rows] = lobe_angles(normal[rows], light)
         return int(clipped.sum())
 
-    clipped_counts[p.file.name] += sum(map_chunks(band, h, BAND_ROWS // 4))
+    clipped_counts[p.file.name] += sum(map_chunks(band, h, chunk_rows(w)))
     if given is None:
         comp = specular_from_residual(residual, valid)
         del residual
@@ -79,7 +79,7 @@ def estimate_gloss(session, readers, normal, albedo, labels, n_regions, usable, 
         floors = np.array(given.report["region_noise_floor"])
     above = valid & (comp.specular > floors.astype(np.float32)[labels])
     sigma_map, k_map, conf = local_maps(comp.specular, above, alpha, cos_theta, labels, fits,
-                                        noise_sigma, window)
+                                        noise_sigma, window, band_rows=chunk_rows(w, 256))
     report = {"pass": p.file.name, "noise_sigma": noise_sigma, "noise_floor": noise_floor,
               "region_noise_sigma": [round(float(v), 7) for v in noise],
               "region_noise_floor": [round(float(v), 7) for v in floors],
@@ -184,7 +184,7 @@ def lobe_free(session, maps, labels, region_gloss):
             weight += shading * shading
         free[rows] = lit & (lobe_sum <= NEGLIGIBLE_LOBE * np.maximum(weight, 1e-8))
 
-    map_chunks(band, labels.shape[0], BAND_ROWS // 4)
+    map_chunks(band, labels.shape[0], chunk_rows(labels.shape[1]))
     return free
 
 
@@ -376,7 +376,7 @@ def refine_normals(session, readers, maps, labels, region_gloss, only=None):
                 "cost_end": res.cost_end * samples, "samples": samples,
                 "change_per_iteration": [c * moved.size for c in res.change_deg]}
 
-    for part in map_chunks(refine_band, session.height, BAND_ROWS // 4):
+    for part in map_chunks(refine_band, session.height, chunk_rows(session.width)):
         if part is not None:
             add_totals(totals, part)
     return totals

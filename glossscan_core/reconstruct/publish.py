@@ -1,8 +1,8 @@
 """Publishing a map set: every file written into a staging folder, then moved into place.
 
 The output is claimed, staged and published by :mod:`glossscan_core.outputs` (checks, lock,
-journal, recovery); the maps themselves are written by :meth:`glossscan_core.maps.MapSet.write`;
-this adds the previews and report.json.
+journal, recovery); the maps are streamed band by band into their files
+(:func:`glossscan_core.maps.open_map_writer`); this adds the previews and report.json.
 """
 import json
 import time
@@ -10,7 +10,7 @@ import time
 import numpy as np
 
 from ..imageio import atomic_write_text, sync_tree, write_png16
-from ..maps import MAP_FILES, PREVIEW_DIR, REPORT_FILE, MapSet
+from ..maps import MAP_FILES, PREVIEW_DIR, REPORT_FILE, check_finite, open_map_writer
 from ..outputs import claim_output, writing
 from ..relight import to_display
 
@@ -40,49 +40,89 @@ def json_ready(value):
     return value
 
 
-def _preview(image, edge=PREVIEW_EDGE):
-    step = max(1, int(np.ceil(max(image.shape[:2]) / edge)))
-    return image[::step, ::step]
-
-
 def _normalised(x):
     lo, hi = np.nanpercentile(x, [0.5, 99.5])
     return np.clip((x - lo) / max(hi - lo, 1e-12), 0, 1)
 
 
-def write_map_set(output, session, maps, height, gloss, labels, report, timings, t_start):
-    """Write every file into a staging folder, then publish it at the claimed ``output``.
+class MapSetSink:
+    """A map set written band by band into a staging folder of ``output``, then published.
 
-    output: :func:`claim_map_set`'s FolderOutput; maps: the normals stage's NormalMaps; gloss:
-    the gloss stage's GlossMaps or None. A failed write raises OutputError and leaves nothing.
+    :meth:`write` takes the rows ``rows`` of any maps (keys of :data:`MAP_FILES`), each map's rows
+    in order from row 0; each file is a tiled, mip-mapped EXR streamed as its rows come
+    (:func:`glossscan_core.maps.open_map_writer`), and every PREVIEW_EDGE-th row is kept for the
+    previews. :meth:`publish` writes the previews and report.json, syncs and publishes the folder.
+    A failed write raises OutputError and leaves nothing. Used as a context manager: leaving it by
+    an exception removes the partial files.
     """
-    sigma_map, k_map, gloss_conf = (gloss.sigma, gloss.k, gloss.confidence) if gloss else (None, None, None)
-    tmp = output.staging()
-    with writing(output.path):
+
+    def __init__(self, output, session):
+        self.output, self.session = output, session
+        self.folder = output.staging()
+        self.step = max(1, int(np.ceil(max(session.height, session.width) / PREVIEW_EDGE)))
+        self.attributes = {"glossscan:session": str(session.root)}
+        self.writers, self.previews = {}, {}
+
+    def write(self, rows, **maps):
+        for key, array in maps.items():
+            check_finite(key, array)
+            writer = self.writers.get(key)
+            if writer is None:
+                with writing(self.output.path):
+                    writer = self.writers[key] = open_map_writer(
+                        self.folder, key, self.session.height, self.session.width, array, self.session.dpi,
+                        self.attributes, durable=False)
+            with writing(self.output.path):
+                writer.write_rows(array)
+            first = -rows.start % self.step
+            self.previews.setdefault(key, []).append(np.array(array[first::self.step, ::self.step]))
+
+    def close(self):
+        with writing(self.output.path):
+            for writer in self.writers.values():
+                writer.close()
+
+    def abort(self):
+        for writer in self.writers.values():
+            writer.abort()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, kind, exc, tb):
+        if exc is not None:
+            self.abort()
+
+    def preview(self, key):
+        """The rows kept of map ``key`` (every ``step``-th row and column), or None."""
+        parts = self.previews.get(key)
+        return None if not parts else np.concatenate(parts)
+
+    def publish(self, report, timings, t_start):
+        """Close the maps, write previews and report.json, sync and publish; returns the file list."""
         clock = time.perf_counter()
-        map_set = MapSet(albedo=maps.albedo, normal=maps.normal, height=height, sigma=sigma_map, k=k_map,
-                         normal_confidence=maps.confidence, gloss_confidence=gloss_conf, labels=labels,
-                         dpi=session.dpi)
-        # file names, meanings, compression and half floats: maps.MAP_FILES; synced all at once below
-        map_set.write(tmp, {"glossscan:session": str(session.root)}, durable=False)
-        timings["write_exr"] = time.perf_counter() - clock
-        clock = time.perf_counter()
-        preview = tmp / PREVIEW_DIR
-        preview.mkdir()
-        write_png16(preview / MAP_FILES["albedo"].preview, to_display(_preview(maps.albedo)))
-        write_png16(preview / MAP_FILES["normal"].preview, 0.5 * _preview(maps.normal) + 0.5)
-        write_png16(preview / MAP_FILES["height"].preview, _normalised(_preview(height)))
-        if sigma_map is not None:
-            write_png16(preview / MAP_FILES["sigma"].preview, np.clip(_preview(sigma_map), 0, 1))
-            write_png16(preview / MAP_FILES["k"].preview, _normalised(_preview(k_map)))
-        timings["write_previews"] = time.perf_counter() - clock
-        clock = time.perf_counter()
-        sync_tree(tmp)   # every map durable before the folder is published (publish's own sync then finds them clean)
-        timings["sync"] = time.perf_counter() - clock
-        timings["total"] = time.perf_counter() - t_start
-        report["timings_s"] = {key: round(v, 3) for key, v in timings.items()}
-        report["files"] = sorted(str(p.relative_to(tmp)) for p in tmp.rglob("*") if p.is_file()) + [REPORT_FILE]
-        report.update(json_ready(report))   # the caller's report is the file's
-        atomic_write_text(tmp / REPORT_FILE, json.dumps(report, indent=2, allow_nan=False) + "\n")
-    output.publish(tmp)   # moved into place with a journal (glossscan_core.outputs)
-    return report["files"]
+        self.close()
+        timings["write_exr"] = timings.get("write_exr", 0.0) + time.perf_counter() - clock
+        tmp = self.folder
+        with writing(self.output.path):
+            clock = time.perf_counter()
+            preview = tmp / PREVIEW_DIR
+            preview.mkdir()
+            albedo, normal, height = (self.preview(k) for k in ("albedo", "normal", "height"))
+            write_png16(preview / MAP_FILES["albedo"].preview, to_display(albedo))
+            write_png16(preview / MAP_FILES["normal"].preview, 0.5 * normal + 0.5)
+            write_png16(preview / MAP_FILES["height"].preview, _normalised(height))
+            if self.preview("sigma") is not None:
+                write_png16(preview / MAP_FILES["sigma"].preview, np.clip(self.preview("sigma"), 0, 1))
+                write_png16(preview / MAP_FILES["k"].preview, _normalised(self.preview("k")))
+            timings["write_previews"] = time.perf_counter() - clock
+            clock = time.perf_counter()
+            sync_tree(tmp)   # every map durable before the folder is published (publish's own sync then finds them clean)
+            timings["sync"] = time.perf_counter() - clock
+            timings["total"] = time.perf_counter() - t_start
+            report["timings_s"] = {key: round(v, 3) for key, v in timings.items()}
+            report["files"] = sorted(str(p.relative_to(tmp)) for p in tmp.rglob("*") if p.is_file()) + [REPORT_FILE]
+            report.update(json_ready(report))   # the caller's report is the file's
+            atomic_write_text(tmp / REPORT_FILE, json.dumps(report, indent=2, allow_nan=False) + "\n")
+        self.output.publish(tmp)   # moved into place with a journal (glossscan_core.outputs)
+        return report["files"]

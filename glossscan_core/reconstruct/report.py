@@ -7,7 +7,7 @@ import numpy as np
 from .. import __version__
 from ..albedo import histogram_peak_albedo
 from ..parallel import map_chunks
-from .passes import BAND_ROWS
+from .passes import BAND_ROWS, chunk_rows
 
 
 def region_peak_albedo(session, readers, unsolved, labels, regions):
@@ -90,5 +90,5 @@ def region_sums(labels, values, regions):
         return np.stack([np.bincount(lab, minlength=regions)]
                         + [np.bincount(lab, flat[:, c], minlength=regions) for c in range(flat.shape[1])], axis=1)
 
-    total = sum(map_chunks(band, labels.shape[0], BAND_ROWS))
+    total = sum(map_chunks(band, labels.shape[0], chunk_rows(labels.shape[1], BAND_ROWS)))
     return total[:, 0], total[:, 1:]

@@ -9,7 +9,8 @@ full-width rows, each read with ``overlap`` rows above and below for the stages 
 neighbours (the per-pixel gloss windows), with those parameters fixed: photometric stereo, the
 joint refinement with the region's σ, k, the per-pixel σ, k. Only the band and the sheet stage's
 subsample are held; the maps go to their files band by band. The band height follows from the
-memory the run may use (``--max-memory``, default the memory the machine has free).
+memory the run may use (``--max-memory``, default the memory the machine has free) and from the
+memory the bands before it were measured to take (:class:`AdaptiveBands`).
 """
 import math
 import os
@@ -21,15 +22,21 @@ from ..errors import GlossScanError
 
 #: the sheet stage reads at most about this many pixels (every stride-th row and column)
 GLOBAL_PIXELS = 4_000_000
-#: working memory of the band stage per pixel of a band, bytes (passes, maps, the refinement's
-#: samples; measured peak RSS growth over band heights on an A4 print at 600 dpi, 4 passes)
-BAND_BYTES_PER_PIXEL = 400
-#: working memory of the sheet stage per pixel of its subsample, bytes (the whole chain, four passes)
-SHEET_BYTES_PER_PIXEL = 700
+#: working memory of the band stage per pixel of a band, bytes (the passes' band, its maps, the
+#: refinement's samples: measured 108 from the peak resident memory at 512 and 2048 rows a band on
+#: an A4 print at 600 dpi, 4 passes, with the joint refinement; with a margin)
+BAND_BYTES_PER_PIXEL = 120
+#: working memory of the sheet stage per pixel of its subsample, bytes (the whole chain on four
+#: passes: measured 137 on the A4 print's 3.9 Mpx subsample and on an A3 print's at 1200 dpi)
+SHEET_BYTES_PER_PIXEL = 150
+#: the map files' writers hold a tile row of every level of every channel (12 channels, 256 rows,
+#: float32, levels summing to twice level 0): bytes per column of the sheet
+WRITER_BYTES_PER_COLUMN = 2 * 256 * 12 * 4
 #: fewest rows of a band (besides its overlap)
 MIN_BAND_ROWS = 32
-#: memory the process takes besides the stages: the interpreter, numpy, scipy, the compiled kernels
-BASE_BYTES = 400 << 20
+#: memory the process takes besides the stages: the interpreter, numpy, scipy, the compiled kernels,
+#: the pass readers (measured 180 MB once a session's passes are open)
+BASE_BYTES = 256 << 20
 
 
 def available_memory():
@@ -72,15 +79,24 @@ class TilePlan:
     band_rows: int
     overlap: int
     budget: int
+    #: rows of the gloss windows' cells: every band starts on a whole cell
+    cell: int = 1
+    #: the band height follows the memory the bands are measured to take (not given by --band-rows)
+    adaptive: bool = False
 
     @property
     def banded(self):
         """True when the maps are computed in the band stage (the sheet is larger than GLOBAL_PIXELS)."""
         return self.stride > 1
 
-    def as_dict(self, height):
-        return {"banded": self.banded, "sheet_stage_stride": self.stride, "band_rows": self.band_rows,
-                "bands": -(-height // self.band_rows) if self.banded else 1, "overlap_rows": self.overlap,
+    def as_dict(self, starts=(0,)):
+        """report.json → tiling, with the first rows of the bands made (a sheet held whole: only
+        that, so its report does not depend on the memory the machine had free)."""
+        if not self.banded:
+            return {"banded": False, "bands": 1}
+        return {"banded": True, "sheet_stage_stride": self.stride, "bands": len(starts),
+                "band_starts": list(starts), "first_band_rows": self.band_rows,
+                "band_rows_from_measured_memory": self.adaptive, "overlap_rows": self.overlap,
                 "max_memory_bytes": self.budget}
 
 
@@ -91,6 +107,8 @@ def plan_tiles(session, window, max_memory=None, global_pixels=GLOBAL_PIXELS, ba
     Raises GlossScanError when the budget cannot hold the sheet stage and one band of MIN_BAND_ROWS.
     """
     h, w = session.height, session.width
+    if band_rows is not None and (isinstance(band_rows, bool) or not isinstance(band_rows, int) or band_rows < 1):
+        raise GlossScanError(f"--band-rows {band_rows!r}: give a whole number of rows from 1")
     budget = int(max_memory) if max_memory is not None else available_memory()
     stride = max(1, math.ceil(math.sqrt(h * w / global_pixels)))
     # the gloss windows' cells (window / 5 px) stay aligned from band to band when the overlap and
@@ -98,28 +116,82 @@ def plan_tiles(session, window, max_memory=None, global_pixels=GLOBAL_PIXELS, ba
     # and the bilinear interpolation of the cells
     cell = max(1, window // 5)
     overlap = cell * math.ceil((window + 2 * cell) / cell)
-    sheet = SHEET_BYTES_PER_PIXEL * math.ceil(h / stride) * math.ceil(w / stride)
     if stride == 1:
         return TilePlan(1, h, 0, budget)
     if band_rows is None:
-        free = budget - BASE_BYTES - sheet
-        rows = free // (BAND_BYTES_PER_PIXEL * w) - 2 * overlap
-        if rows < MIN_BAND_ROWS:
-            need = BASE_BYTES + sheet + BAND_BYTES_PER_PIXEL * w * (MIN_BAND_ROWS + 2 * overlap)
-            raise GlossScanError(f"a {w} × {h} px sheet needs at least {need / 2**30:.1f} GiB of memory "
-                                 f"(--max-memory is {budget / 2**30:.1f} GiB); give more, or close other programs")
-        band_rows = int(rows)
+        # the sheet stage's maps are let go before the bands start: the larger of the two stages counts
+        sheet = BASE_BYTES + SHEET_BYTES_PER_PIXEL * math.ceil(h / stride) * math.ceil(w / stride)
+        rows = (budget - BASE_BYTES - WRITER_BYTES_PER_COLUMN * w) // (BAND_BYTES_PER_PIXEL * w) - 2 * overlap
+        if rows < MIN_BAND_ROWS or sheet > budget:
+            need = max(sheet, BASE_BYTES + w * (WRITER_BYTES_PER_COLUMN
+                                                + BAND_BYTES_PER_PIXEL * (MIN_BAND_ROWS + 2 * overlap)))
+            given = "--max-memory" if max_memory is not None else "free memory"
+            raise GlossScanError(f"a {w} × {h} px sheet needs at least {need / 2**30:.1f} GiB of memory, and the "
+                                 f"run may use {budget / 2**30:.1f} GiB ({given}); give a larger --max-memory, or "
+                                 "close other programs")
+        # the first band at half the model's height: the bands that follow take the measured cost
+        band_rows, adaptive = int(rows) // 2, resident_memory() is not None
+    else:
+        adaptive = False
     band_rows = h if band_rows >= h else max(cell, int(band_rows) // cell * cell)
-    return TilePlan(stride, band_rows, overlap, budget)
+    return TilePlan(stride, band_rows, overlap, budget, cell, adaptive)
 
 
 def bands(height, plan):
     """(core rows, read rows) slices of every band of ``plan``: the cores cover 0 … height in order."""
-    out = []
-    for start in range(0, height, plan.band_rows):
-        core = slice(start, min(start + plan.band_rows, height))
-        out.append((core, slice(max(0, core.start - plan.overlap), min(height, core.stop + plan.overlap))))
-    return out
+    return [band_at(start, plan.band_rows, height, plan.overlap) for start in range(0, height, plan.band_rows)]
+
+
+def band_at(start, rows, height, overlap):
+    """(core rows, read rows) of the band of ``rows`` rows from row ``start``."""
+    core = slice(start, min(start + rows, height))
+    return core, slice(max(0, core.start - overlap), min(height, core.stop + overlap))
+
+
+def resident_memory():
+    """(resident, peak resident) bytes of this process from /proc/self/status (Linux), or None."""
+    try:
+        with open("/proc/self/status") as f:
+            fields = dict(line.split(":", 1) for line in f if line.startswith(("VmRSS", "VmHWM")))
+        return int(fields["VmRSS"].split()[0]) * 1024, int(fields["VmHWM"].split()[0]) * 1024
+    except (OSError, KeyError, ValueError):
+        return None
+
+
+def _reset_peak():
+    """Start this process's peak resident memory (VmHWM) again from its resident memory (Linux)."""
+    try:
+        with open("/proc/self/clear_refs", "w") as f:
+            f.write("5")
+        return True
+    except OSError:
+        return False
+
+
+class AdaptiveBands:
+    """The (core, read) rows of the bands of a sheet. With ``plan.adaptive`` each band is as high as
+    the memory left allows at the cost per pixel the bands before it were measured to take (their
+    peak resident memory above what the process held before them; the first band is the plan's);
+    otherwise the plan's bands (:func:`bands`). Iterate once, and make each band before asking for
+    the next: the next height depends on it."""
+
+    def __init__(self, height, width, plan):
+        self.height, self.width, self.plan = height, width, plan
+        self.rows, self.cost, self.made = plan.band_rows, 0.0, 0
+
+    def __iter__(self):
+        start = 0
+        while start < self.height:
+            core, read = band_at(start, self.rows, self.height, self.plan.overlap)
+            before = resident_memory() if self.plan.adaptive and _reset_peak() else None
+            yield core, read
+            self.made += 1
+            after = resident_memory() if before else None
+            if after:
+                self.cost = max(self.cost, max(after[1] - before[0], 1) / ((read.stop - read.start) * self.width))
+                rows = int((0.95 * self.plan.budget - after[0]) / (self.cost * self.width)) - 2 * self.plan.overlap
+                self.rows = max(MIN_BAND_ROWS, rows) // self.plan.cell * self.plan.cell
+            start = core.stop
 
 
 class RowWindow:
@@ -193,6 +265,14 @@ class SheetResult:
     clipped_counts: dict
     report: dict
 
+    def without_maps(self):
+        """This result without its maps (the band stage needs only the parameters and reports)."""
+        from .normals import NormalMaps
+        gloss = None if self.gloss is None else replace(self.gloss, sigma=None, k=None, confidence=None,
+                                                        above_per_row=None)
+        return replace(self, maps=NormalMaps(None, None, None, None, method_report=self.maps.method_report),
+                       labels=None, gloss=gloss)
+
     @property
     def region_gloss(self):
         """(σ, k) per region under the full model, or None without the joint refinement."""
@@ -203,15 +283,15 @@ class SheetResult:
 
 @dataclass
 class BandResult:
-    """The band stage's maps of the whole sheet and the sums its report needs."""
+    """What the band stage wrote, as the sums its report needs, and its normals' scratch file."""
 
-    maps: object
-    labels: np.ndarray
-    gloss: object
     sums: object
     clipped_counts: dict
     totals: dict | None
     pixels_above_floor: int
+    normals: "NormalScratch"
+    #: the first row of every band
+    starts: list
 
     def report(self, session, sheet, registration):
         """report.json of the whole sheet: the sheet stage's, with the band stage's counts."""
@@ -220,81 +300,193 @@ class BandResult:
         refinement = dict(sheet.refinement)
         if self.totals is not None:
             refinement["pixels"] = pixel_figures(self.totals)
-        gloss_report = None
+        gloss = None
         if sheet.gloss is not None:
-            gloss_report = dict(sheet.gloss.report, pixels_above_floor=self.pixels_above_floor)
-        report = build_report(session, sheet.method, sheet.report["method_reason"], self.maps,
-                              self.gloss if self.gloss is None else _with_report(sheet.gloss, gloss_report),
-                              self.labels, sheet.centres, sheet.peak_albedo, self.clipped_counts, registration,
-                              refinement, sums=self.sums)
+            gloss = replace(sheet.gloss, report=dict(sheet.gloss.report, pixels_above_floor=self.pixels_above_floor))
+        report = build_report(session, sheet.method, sheet.report["method_reason"], sheet.maps, gloss, None,
+                              sheet.centres, sheet.peak_albedo, self.clipped_counts, registration, refinement,
+                              sums=self.sums)
         for key in ("segmentation", "warnings"):
             report[key] = sheet.report[key]
         return report
 
 
-def _with_report(gloss, report):
-    return replace(gloss, report=report)
+class NormalScratch:
+    """The band stage's normals (H, W, 3) float32 in a file, for the height's second look at them:
+    written band by band, read back by rows, never mapped (so never resident as a whole)."""
+
+    def __init__(self, path, width):
+        self.path, self.row_bytes = path, width * 3 * 4
+        self.width = width
+        self._file = open(path, "xb")
+
+    def append(self, normal):
+        self._file.write(np.ascontiguousarray(normal, np.float32).tobytes())
+
+    def rows(self, rows):
+        self._file.flush()
+        n = rows.stop - rows.start
+        with open(self.path, "rb") as f:
+            f.seek(rows.start * self.row_bytes)
+            data = np.frombuffer(f.read(n * self.row_bytes), np.float32)
+        return data.reshape(n, self.width, 3)
+
+    def remove(self):
+        self._file.close()
+        self.path.unlink(missing_ok=True)
 
 
-def band_stage(session, readers, tiles, sheet, window, progress):
-    """The maps of the whole sheet, band by band, with the sheet stage's parameters (:class:`SheetResult`)."""
+@dataclass(frozen=True)
+class BandParameters:
+    """What a band needs of the sheet stage (small, so that it travels to another process): the
+    method, the regions' L*a*b* ``centres``, their (σ, k) under the full model (None without the
+    joint refinement), the gloss fits and noise of the reflector pass (GlossMaps without its maps,
+    or None) and the gloss ``window`` (px)."""
+
+    method: str
+    centres: np.ndarray
+    region_gloss: list | None
+    gloss: object
+    window: int
+
+    @classmethod
+    def of(cls, sheet, window):
+        """The parameters of a :class:`SheetResult`."""
+        return cls(sheet.method, sheet.centres, sheet.region_gloss, sheet.without_maps().gloss, window)
+
+
+@dataclass
+class BandOutput:
+    """One band's maps of its core rows (keys of maps.MAP_FILES but the height), its normals, the
+    sums of its report figures, its clipped pixels counted over the rows it read and its
+    refinement sums (or None)."""
+
+    core: slice
+    read: slice
+    maps: dict
+    sums: object
+    counts: dict
+    totals: dict | None
+    above: int
+
+
+def compute_band(session, readers, params, core, read):
+    """The maps of the rows ``core`` of the sheet, read with the rows ``read`` around them, with the
+    sheet stage's :class:`BandParameters`: a :class:`BandOutput`."""
     from ..regions import label_pixels
-    from .gloss import GlossMaps, add_totals, estimate_gloss, new_totals, refine_normals
+    from .gloss import estimate_gloss, refine_normals
     from .normals import NormalMaps, estimate_normals
     from .report import MapSums
-    h, w, c = session.height, session.width, session.channels
-    n_regions = len(sheet.centres)
-    region_gloss = sheet.region_gloss
+    w, n_regions = session.width, len(params.centres)
+    sub, sub_readers = band_session(session, readers, read)
+    counts = {p.file.name: 0 for p in session.passes}
+    band = estimate_normals(sub, sub_readers, counts, method=params.method)
+    lab = label_pixels(band.albedo, params.centres) if n_regions > 1 else np.zeros((sub.height, w), np.uint8)
+    inner = slice(core.start - read.start, core.stop - read.start)
+    totals = None
+    if params.region_gloss is not None:
+        in_core = np.zeros(lab.shape, bool)
+        in_core[inner] = True
+        # the overlap is refined too (the gloss windows of the core see it), counted in its own band
+        totals = refine_normals(sub, sub_readers, band, lab, params.region_gloss, only=in_core)
+        refine_normals(sub, sub_readers, band, lab, params.region_gloss, only=~in_core)
+        if n_regions > 1:   # a pixel whose refined albedo is another material's: refined with that one's σ, k
+            new = label_pixels(band.albedo, params.centres)
+            moved = new != lab
+            if moved.any():
+                lab = new
+                refine_normals(sub, sub_readers, band, lab, params.region_gloss, only=moved)
+    maps = {"albedo": band.albedo[inner], "normal": band.normal[inner],
+            "normal_confidence": band.confidence[inner], "labels": lab[inner].astype(np.float32)}
+    above = 0
+    if params.gloss is not None:
+        g = estimate_gloss(sub, sub_readers, band.normal, band.albedo, lab, n_regions, ~band.unsolved,
+                           params.window, counts, given=params.gloss)
+        maps.update(sigma=g.sigma[inner], k=g.k[inner], gloss_confidence=g.confidence[inner])
+        above = int(g.above_per_row[inner].sum())
+    sums = MapSums.of(NormalMaps(band.normal[inner], band.albedo[inner], band.confidence[inner],
+                                 band.unsolved[inner]), lab[inner], n_regions)
+    return BandOutput(core, read, {key: np.ascontiguousarray(v) for key, v in maps.items()}, sums, counts,
+                      totals, above)
+
+
+_opened = {}
+
+
+def band_task(session_dir, params, core, read):
+    """:func:`compute_band` of the session folder ``session_dir`` in this process (a Dask worker's):
+    the session and its readers are opened once per process and kept while session.json is unchanged."""
+    from pathlib import Path
+
+    from ..normals import plan_reconstruction
+    from ..session import load_session
+    from .passes import open_readers
+    stamp = (str(session_dir), params.method, (Path(session_dir) / "session.json").stat().st_mtime_ns)
+    if stamp not in _opened:
+        _opened.clear()
+        plan = plan_reconstruction(load_session(session_dir), params.method)
+        _opened[stamp] = (plan.session, open_readers(plan)[0])
+    session, readers = _opened[stamp]
+    return compute_band(session, readers, params, core, read)
+
+
+def dask_band_map(client, session_dir, ahead=None):
+    """A ``band_map`` for :func:`band_stage` that runs each band as a task (:func:`band_task`) on the
+    Dask cluster of ``client``, at most ``ahead`` (default twice the cluster's threads) at a time,
+    and yields their outputs in order, so that the bands held stay bounded."""
+    from collections import deque
+
+    def band_map(params, items):
+        limit = ahead or max(2, 2 * sum(client.nthreads().values()))
+        shared = client.scatter(params, broadcast=True)
+        pending, items = deque(), iter(items)
+        for core, read in items:
+            pending.append(client.submit(band_task, session_dir, shared, core, read, pure=False, retries=3))
+            if len(pending) >= limit:
+                yield pending.popleft().result()
+        while pending:
+            yield pending.popleft().result()
+
+    return band_map
+
+
+def local_band_map(function, items):
+    """The bands computed one after the other in this process, as they are asked for."""
+    return (function(*item) for item in items)
+
+
+def band_stage(session, readers, tiles, sheet, window, progress, sink, band_map=None):
+    """Every map but the height of the whole sheet into ``sink`` (a MapSetSink), band by band, with the
+    sheet stage's parameters (:class:`SheetResult`); returns a :class:`BandResult`.
+
+    ``band_map(function, items)``: an iterator of ``function(core, read)`` for each (core, read) of
+    ``items``, in their order (default :func:`local_band_map`); :func:`glossscan_core.batch` gives
+    one that runs the bands as tasks of a Dask cluster (:func:`band_task`).
+    """
+    from .gloss import add_totals, new_totals
+    params = BandParameters.of(sheet, window)
     counted = (*session.diffuse_passes, *session.specular_passes[:1])
     clipped_counts = {p.file.name: 0 for p in counted}
-    maps = NormalMaps(np.empty((h, w, 3), np.float32), np.empty((h, w, c), np.float32),
-                      np.empty((h, w), np.float32), np.empty((h, w), bool), method_report=sheet.maps.method_report)
-    labels = np.zeros((h, w), np.uint8)
-    gloss = None if sheet.gloss is None else GlossMaps(sheet.gloss.fits, np.empty((h, w), np.float32),
-                                                       np.empty((h, w), np.float32), np.empty((h, w), np.float32),
-                                                       sheet.gloss.report)
-    sums, totals, above = None, None if region_gloss is None else new_totals(), 0
-    all_bands = bands(h, tiles)
-    for number, (core, read) in enumerate(all_bands, 1):
-        sub, sub_readers = band_session(session, readers, read)
-        counts = {p.file.name: 0 for p in session.passes}
-        band = estimate_normals(sub, sub_readers, counts, method=sheet.method)
-        lab = label_pixels(band.albedo, sheet.centres) if n_regions > 1 else np.zeros((sub.height, w), np.uint8)
-        inner = slice(core.start - read.start, core.stop - read.start)
-        if region_gloss is not None:
-            in_core = np.zeros(lab.shape, bool)
-            in_core[inner] = True
-            # the overlap is refined too (the gloss windows of the core see it), counted in its own band
-            add_totals(totals, refine_normals(sub, sub_readers, band, lab, region_gloss, only=in_core))
-            refine_normals(sub, sub_readers, band, lab, region_gloss, only=~in_core)
-            if n_regions > 1:   # a pixel whose refined albedo is another material's: refined with that one's σ, k
-                new = label_pixels(band.albedo, sheet.centres)
-                moved = new != lab
-                if moved.any():
-                    lab = new
-                    refine_normals(sub, sub_readers, band, lab, region_gloss, only=moved)
-        band_gloss = None
-        if gloss is not None:
-            band_gloss = estimate_gloss(sub, sub_readers, band.normal, band.albedo, lab, n_regions, ~band.unsolved,
-                                        window, counts, given=sheet.gloss)
-        for key in ("normal", "albedo", "confidence", "unsolved"):
-            getattr(maps, key)[core] = getattr(band, key)[inner]
-        labels[core] = lab[inner]
-        if band_gloss is not None:
-            for key in ("sigma", "k", "confidence"):
-                getattr(gloss, key)[core] = getattr(band_gloss, key)[inner]
-            above += _count_above(band_gloss, inner)
-        part = MapSums.of(NormalMaps(band.normal[inner], band.albedo[inner], band.confidence[inner],
-                                     band.unsolved[inner]), lab[inner], n_regions)
-        sums = part if sums is None else sums + part
-        _count_clipped(readers, counted, counts, core, read, clipped_counts)
-        progress(f"band {number} of {len(all_bands)}: rows {core.start}–{core.stop - 1}")
-    return BandResult(maps, labels, gloss, sums, clipped_counts, totals, above)
-
-
-def _count_above(band_gloss, inner):
-    """Pixels of the band's core above the specular noise floor (the report's pixels_above_floor)."""
-    return int(band_gloss.above_per_row[inner].sum())
+    normals = NormalScratch(sink.folder / ".normals.scratch", session.width)
+    sums, totals, above, starts = None, None if params.region_gloss is None else new_totals(), 0, []
+    if band_map is None:    # here: each band's height from the memory the ones before it took
+        all_bands = AdaptiveBands(session.height, session.width, tiles)
+        results = local_band_map(lambda core, read: compute_band(session, readers, params, core, read), all_bands)
+    else:                   # on a cluster: the plan's bands, several at a time
+        all_bands = bands(session.height, tiles)
+        results = band_map(params, all_bands)
+    for number, out in enumerate(results, 1):
+        starts.append(out.core.start)
+        sink.write(out.core, **out.maps)
+        normals.append(out.maps["normal"])
+        sums = out.sums if sums is None else sums + out.sums
+        if totals is not None:
+            add_totals(totals, out.totals)
+        above += out.above
+        _count_clipped(readers, counted, out.counts, out.core, out.read, clipped_counts)
+        progress(f"band {number}: rows {out.core.start}–{out.core.stop - 1} of {session.height}")
+        del out     # written: not held while the next band is made
+    return BandResult(sums, clipped_counts, totals, above, normals, starts)
 
 
 def _count_clipped(readers, passes, counts, core, read, clipped_counts):

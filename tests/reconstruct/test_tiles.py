@@ -26,6 +26,7 @@ def print_sheets(tmp_path_factory):
     for name, rows in (("bands", BAND_ROWS), ("one", None)):
         reports[name] = reconstruct(folder / "session", folder / name, sheet_pixels=SHEET_PIXELS,
                                     band_rows=rows or SIZE)
+    reports["whole"] = reconstruct(folder / "session", folder / "whole")   # one stage, every pixel
     maps = {name: MapSet.read(folder / name) for name in reports}
     return sheet, reports, maps
 
@@ -48,6 +49,19 @@ def test_a_sheet_in_bands_matches_it_in_one_band(print_sheets):
     # and the banded maps are as good as the whole sheet's against the truth
     truth = angular_error_deg(b.normal.reshape(-1, 3), sheet.normal.reshape(-1, 3)).mean()
     assert truth < 1.0
+
+
+def test_a_sheet_in_bands_matches_it_held_whole(print_sheets):
+    """The sheet stage reads every second row and column only, yet its σ, k and regions give the maps
+    of the sheet held whole, in one stage."""
+    _, reports, maps = print_sheets
+    assert reports["whole"]["tiling"] == {"banded": False, "bands": 1}
+    a, b = maps["whole"], maps["bands"]
+    error = angular_error_deg(a.normal.reshape(-1, 3), b.normal.reshape(-1, 3))
+    assert error.mean() < 0.05          # measured 0.0064° (0.024° at the 99th percentile)
+    for key in ("sigma", "k"):          # measured 0.13 % and 0.30 % median
+        rel = np.abs(getattr(a, key) - getattr(b, key)) / np.maximum(np.abs(getattr(a, key)), 1e-3)
+        assert np.median(rel) < 0.01, key
 
 
 def test_the_seams_do_not_show(print_sheets):
@@ -84,12 +98,15 @@ def test_band_plans_follow_the_memory(tmp_path):
     session = load_session(tmp_path / "s")
     assert not plan_tiles(session, 31).banded                       # 4 Kpx: one stage
     small = plan_tiles(session, 31, max_memory=2 << 30, global_pixels=1000)
-    assert small.banded and small.stride == 3 and small.band_rows == 64
+    assert small.banded and small.stride == 3 and small.band_rows == 64 and small.adaptive
     cores = [core for core, _ in bands(64, plan_tiles(session, 31, global_pixels=1000, band_rows=12))]
     assert cores[0] == slice(0, 12) and cores[-1].stop == 64
     assert sum(c.stop - c.start for c in cores) == 64
-    with pytest.raises(GlossScanError, match="needs at least .* GiB of memory"):
+    with pytest.raises(GlossScanError, match="needs at least .* GiB of memory.*--max-memory"):
         plan_tiles(session, 31, max_memory=100 << 20, global_pixels=1000)
+    for bad in (0, -3, 2.5, True):
+        with pytest.raises(GlossScanError, match="--band-rows"):
+            plan_tiles(session, 31, global_pixels=1000, band_rows=bad)
 
 
 def test_memory_sizes_parse_and_bad_ones_say_how():
