@@ -535,7 +535,7 @@ def render_speed(data, ctx):
     tiling = full.get("tiling") or {}
     names = {**SPEED_STAGE, **(SPEED_STAGE_BANDED if tiling.get("banded") else {})}
     if tiling.get("banded"):
-        lines[0] += (f" Both runs make the maps in {tiling['bands']} bands after a sheet "
+        lines[0] += (f" Both runs make the maps in {tiling['bands']} band{'s' if tiling['bands'] != 1 else ''} after a sheet "
                      f"stage on one row and column in {tiling['sheet_stage_stride']} "
                      "([methods.md](methods.md#large-sheets-the-sheet-stage-and-bands-of-rows)).")
     lines += ["", "| stage | seconds, `--no-joint-refinement` | × floor | seconds, default | × floor |",
