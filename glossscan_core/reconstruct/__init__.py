@@ -14,14 +14,21 @@ import numpy as np
 from ..errors import GlossScanError
 from ..normals import plan_reconstruction
 from ..normals.height import height_bands, height_from_normals
-from ..session import load_session
 from ..regions import segment_albedo
+from ..session import load_session
 from .gloss import GlossMaps, estimate_gloss, refine_and_segment, refinement_blocker
 from .normals import NormalMaps, estimate_normals
+from .passes import open_readers
 from .publish import MapSetSink, claim_map_set
 from .report import build_report, region_peak_albedo
-from .tiles import BANDED_METHODS, GLOBAL_PIXELS, SheetResult, band_stage, plan_tiles, strided_session
-from .passes import open_readers
+from .tiles import (
+    BANDED_METHODS,
+    GLOBAL_PIXELS,
+    SheetResult,
+    band_stage,
+    plan_tiles,
+    strided_session,
+)
 from .validate import check_solved
 
 __all__ = ["reconstruct", "check_options", "NormalMaps", "GlossMaps", "MAX_WINDOW"]
