@@ -3,9 +3,10 @@
 Stages: calibrated passes → normals and albedo (:mod:`.normals`: photometric stereo §4.2, two
 lamps §4.1 or shape from shading §3.2) → regions by albedo colour → specular separation and σ, k
 per region and per pixel (:mod:`.gloss`, §3.3 eqs. 1–5), with the joint refinement → histogram-peak
-albedo per region (§3.1) → height → files (:mod:`.publish`). Passes are read in bands of rows
-(:mod:`.passes`) so that memory stays bounded on large scans. A session whose passes cannot give a
-result is refused before the expensive stages (:mod:`.validate`).
+albedo per region (§3.1) → height → files (:mod:`.publish`, streamed band by band). A sheet above
+4 Mpx runs these stages on a subsample, then makes its maps in bands of rows (:mod:`.tiles`), so
+that memory stays bounded whatever its size. A session whose passes cannot give a result is
+refused before the expensive stages (:mod:`.validate`).
 """
 import time
 
