@@ -10,7 +10,7 @@ the paper (§3.3, eq. 1), in the pixel units of docs/conventions.md::
 the dichromatic model of the paper's §3.3.
 
 The lobe is evaluated here only (:func:`lobe`, :func:`lobe_from_cos`, :func:`lobe_gradient`),
-and every fit bounds σ and k by the constants below.
+and every fit bounds σ and k, and the albedo from below, by the constants below.
 """
 import numpy as np
 
@@ -27,6 +27,14 @@ SIGMA_MAX = 1.0
 K_MIN = 1e-6
 #: brightest k a fit returns: 10× white, far above a scan's full scale (≈ 2× white at exposure 0.5)
 K_MAX = 10.0
+#: least albedo (diffuse reflectance) any fit returns: a surface reflects no negative light. Where the
+#: albedo is eliminated in closed form (the region's joint fit and the end of the per-pixel fits,
+#: :mod:`glossscan_core.gloss.refine`) the least squares of ρ alone under this bound is the unbounded
+#: one clamped to it. Without it a broad,
+#: strong lobe less a negative Lambert term can mimic a lobe that eq. (1) does not describe exactly
+#: (measured on a Cycles bump sheet, true σ 0.38, k 1.16, ρ 0.29: σ 0.45, k 5.5, ρ −4.1 at every
+#: pixel and normals 3.2° off; with the bound σ 0.37, k 1.38, ρ ≥ 0 and 0.39°)
+ALBEDO_MIN = 0.0
 #: a lobe below this (pixel units, 1 = the white reference) leaves a pixel's albedo as evidence of its
 #: material: a third of the colour segmentation's tolerance (4 ΔE*ab ≈ 0.033 in ρ at L* 50).
 #: Absolute, not relative to ρ, so that a dark material's flat parts, where no lobe shows, count

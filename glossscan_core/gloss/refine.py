@@ -11,7 +11,8 @@ glossy region is fitted directly to the full model of
 
 over all its passes i and channels c, with σ, k held. The unknowns are the normal (two degrees of
 freedom: the height gradients p, q with n ∝ (−p, −q, 1)) and the albedo ρ_c, which for a given
-normal is linear and is eliminated in closed form (variable projection). The two remaining
+normal is linear and is eliminated in closed form (variable projection); the answer is bounded
+below by 0 (:data:`glossscan_core.reflectance.ALBEDO_MIN`), the per-pixel search is not. The two remaining
 parameters are found per pixel by Levenberg–Marquardt with the exact Jacobian, compiled
 (:mod:`glossscan_core.gloss.pixel_lm`). Samples that are clipped are left out. The coplanar form
 (every light in one plane, two-lamp scanner) fits the in-plane normal part instead, vectorised
@@ -23,7 +24,7 @@ import numpy as np
 
 from ..geometry import gradients_from_normals, half_vector, normals_from_gradients, unit
 from ..optim import block_arrow_levenberg_marquardt, damped_step_2x2, normal_blocks, update_damping
-from ..reflectance import K_MAX, K_MIN, SIGMA_MAX, SIGMA_MIN, lobe_from_cos, torrance_sparrow
+from ..reflectance import ALBEDO_MIN, K_MAX, K_MIN, SIGMA_MAX, SIGMA_MIN, lobe_from_cos, torrance_sparrow
 from . import pixel_lm
 
 
@@ -49,6 +50,7 @@ def model_residual(p, q, images, lights, valid, sigma, k):
     w = valid.astype(np.float32)
     wd = w * shading
     albedo = np.einsum("np,npc->pc", wd, y) / np.maximum((wd * shading).sum(axis=0), 1e-8)[:, None]
+    albedo = np.maximum(albedo, ALBEDO_MIN)     # least squares under ρ ≥ 0: the bound where it binds
     r = w[..., None] * (y - shading[..., None] * albedo[None])
     return np.transpose(r, (1, 0, 2)).reshape(r.shape[1], -1), albedo, normal
 
@@ -102,6 +104,16 @@ def refine_pixels(images, lights, valid, normal, sigma, k, max_iterations=30, to
             start = grid_start(images[:, redo], lights, valid[:, redo], sigma[redo], k[redo])
             keep_better(redo, fit_pixels(images[:, redo], lights, valid[:, redo], start, sigma[redo], k[redo],
                                          max(max_iterations, GRID_ITERATIONS), tolerance_deg))
+    # the search above runs on the unbounded albedo: under ρ ≥ 0 a normal a few degrees off a narrow
+    # lobe over a dark channel cannot take its misplaced lobe back, so the cost walls in the true normal
+    # and the starts and the grid preferred normals that take the highlight into the albedo (measured on
+    # a forward-model gold sticker: 613 pixels > 5° off against 479). Where the unbounded albedo of the
+    # result is negative, the fit goes on from it under the bound.
+    negative = np.flatnonzero((albedo_out < ALBEDO_MIN).any(axis=1))
+    if negative.size:
+        res = fit_pixels(images[:, negative], lights, valid[:, negative], normal_out[negative], sigma[negative],
+                         k[negative], max_iterations, tolerance_deg, albedo_min=ALBEDO_MIN)
+        normal_out[negative], albedo_out[negative], cost[negative] = res.normal, res.albedo, res.pixel_cost
     total = max(int(valid.sum()) * images.shape[2], 1)
     return Refinement(normal_out, albedo_out, first.iterations, first.change_deg, first.cost_start,
                       float(cost.sum() / total), cost)
@@ -142,9 +154,10 @@ def grid_start(images, lights, valid, sigma, k):
     return grid[best]
 
 
-def fit_pixels(images, lights, valid, normal, sigma, k, max_iterations=30, tolerance_deg=1e-3):
+def fit_pixels(images, lights, valid, normal, sigma, k, max_iterations=30, tolerance_deg=1e-3, albedo_min=-np.inf):
     """Levenberg–Marquardt per pixel of the gradients (p, q) from the start ``normal``
-    (:func:`glossscan_core.gloss.pixel_lm.fit_pixels_kernel`: compiled, exact Jacobians).
+    (:func:`glossscan_core.gloss.pixel_lm.fit_pixels_kernel`: compiled, exact Jacobians), the
+    eliminated albedo bounded below by ``albedo_min`` (−inf: unbounded).
 
     Each pixel stops once a step moves its normal less than ``tolerance_deg`` or its damping runs
     away. ``iterations``: the most any pixel took; ``change_deg``: per step, the mean change of the
@@ -158,7 +171,7 @@ def fit_pixels(images, lights, valid, normal, sigma, k, max_iterations=30, toler
     iterations = np.zeros(n_pixels, np.int32)
     moved = np.zeros((n_pixels, max_iterations))
     pixel_lm.fit_pixels_kernel(images, valid, lights, halves, p, q, np.asarray(sigma, np.float64),
-                               np.asarray(k, np.float64), max_iterations, tolerance_deg,
+                               np.asarray(k, np.float64), float(albedo_min), max_iterations, tolerance_deg,
                                albedo, cost_start, cost, iterations, moved)
     steps = int(iterations.max()) if n_pixels else 0
     samples = max(int(valid.sum()) * channels, 1)

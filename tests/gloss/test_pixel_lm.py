@@ -5,22 +5,23 @@ from scipy.optimize import least_squares as scipy_least_squares
 
 from glossscan_core.geometry import angular_error_deg, gradients_from_normals, half_vector, normals_from_gradients
 from glossscan_core.gloss import pixel_lm
-from glossscan_core.gloss.refine import fit_pixels, grid_normals, grid_start
+from glossscan_core.gloss.refine import fit_pixels, grid_normals, grid_start, model_residual, refine_pixels
 from glossscan_core.normals.photometric_stereo import least_squares
-from glossscan_core.reflectance import MIN_COS_THETA, SIGMA_MIN
+from glossscan_core.reflectance import ALBEDO_MIN, MIN_COS_THETA, SIGMA_MIN, torrance_sparrow
 from glossscan_core.scanner import geometry_lights
 from glossscan_core.synthetic import synthetic_sheet
 from support import calibrated_passes
 
 
-def reference_residual(p, q, samples, lights, valid, sigma, k):
-    """Residual (N·C,) of one pixel in float64, written out from eq. (1) with the albedo eliminated."""
+def reference_residual(p, q, samples, lights, valid, sigma, k, albedo_min=-np.inf):
+    """Residual (N·C,) of one pixel in float64, written out from eq. (1) with the albedo eliminated
+    (least squares under ρ ≥ ``albedo_min``: the unbounded value, clamped)."""
     n = np.array([-p, -q, 1.0]) / np.sqrt(1.0 + p * p + q * q)
     shading = np.maximum(lights @ n, 0.0) * valid
     alpha = np.arccos(np.clip(half_vector(lights) @ n, -1.0, 1.0))
     lobe = np.where(shading > 0, k * np.exp(-alpha ** 2 / (2 * max(sigma, SIGMA_MIN) ** 2)) / max(n[2], MIN_COS_THETA), 0)
     y = samples - lobe[:, None]
-    albedo = shading @ y / max(shading @ shading, 1e-8)
+    albedo = np.maximum(shading @ y / max(shading @ shading, 1e-8), albedo_min)
     return (valid[:, None] * (y - shading[:, None] * albedo)).ravel(), albedo
 
 
@@ -50,7 +51,7 @@ def test_normal_equations_are_exact(gold_bumps):
     h = 1e-6
     for j in [*np.random.default_rng(0).choice(images.shape[1], 12, replace=False), *clipped[:4]]:
         albedo, scratch, eq = np.empty(3), np.empty((4, 7)), np.empty(5)
-        cost = pixel_lm._evaluate(p[j], q[j], im, va, j, li, ha, sigma, k, albedo, scratch, eq)
+        cost = pixel_lm._evaluate(p[j], q[j], im, va, j, li, ha, sigma, k, -np.inf, albedo, scratch, eq)
         args = (images[:, j].astype(np.float64), lights, valid[:, j].astype(float), sigma, k)
         r, rho = reference_residual(p[j], q[j], *args)
         jp = (reference_residual(p[j] + h, q[j], *args)[0] - reference_residual(p[j] - h, q[j], *args)[0]) / (2 * h)
@@ -97,3 +98,55 @@ def test_grid_start_picks_the_least_cost_normal(gold_bumps):
         costs = [np.sum(reference_residual(-n[0] / n[2], -n[1] / n[2], *args)[0] ** 2) for n in grid]
         np.testing.assert_allclose(np.sum(reference_residual(-best[i, 0] / best[i, 2], -best[i, 1] / best[i, 2],
                                                              *args)[0] ** 2), min(costs), rtol=1e-6)
+
+
+def test_albedo_is_bounded_below_where_the_lobe_exceeds_the_data():
+    """Samples darker than the lobe (a lobe less a Lambert term: the unbounded albedo is −0.2): under
+    the bound the kernel and the numpy residual take ρ = 0, the least squares under ρ ≥ 0, and the
+    kernel's cost and normal equations are those of the bounded reference."""
+    lights = np.array([d for _, d, _ in geometry_lights("three-light")])
+    normal = np.array([[0.1, -0.05, 1.0]]) / np.linalg.norm([0.1, -0.05, 1.0])
+    shading = np.maximum(lights @ normal[0], 0.0)
+    lobe = np.array([torrance_sparrow(normal, s, 0.4, 1.2)[0] for s in lights])
+    images = (lobe - 0.2 * shading)[:, None, None] * np.ones((1, 1, 3))
+    valid = np.ones((4, 1), bool)
+    im, va, li, ha = pixel_lm.as_kernel_inputs(images, valid, lights)
+    p, q = gradients_from_normals(normal, min_nz=0.2)
+    albedo, scratch, eq = np.empty(3), np.empty((4, 7)), np.empty(5)
+    cost = pixel_lm._evaluate(p[0], q[0], im, va, 0, li, ha, 0.4, 1.2, ALBEDO_MIN, albedo, scratch, eq)
+    args = (images[:, 0].astype(np.float64), lights, valid[:, 0].astype(float), 0.4, 1.2, ALBEDO_MIN)
+    r, rho = reference_residual(p[0], q[0], *args)
+    np.testing.assert_array_equal(albedo, ALBEDO_MIN)
+    np.testing.assert_array_equal(rho, ALBEDO_MIN)
+    np.testing.assert_allclose(cost, r @ r, rtol=1e-6)
+    np.testing.assert_allclose(cost, 3 * np.sum((0.2 * shading) ** 2), rtol=1e-4)
+    h = 1e-6
+    jp = (reference_residual(p[0] + h, q[0], *args)[0] - reference_residual(p[0] - h, q[0], *args)[0]) / (2 * h)
+    jq = (reference_residual(p[0], q[0] + h, *args)[0] - reference_residual(p[0], q[0] - h, *args)[0]) / (2 * h)
+    scale = max(jp @ jp, jq @ jq)
+    np.testing.assert_allclose(eq[:3], [jp @ jp, jp @ jq, jq @ jq], rtol=1e-4, atol=1e-6 * scale)
+    np.testing.assert_allclose(eq[3:], [jp @ r, jq @ r], rtol=1e-4, atol=1e-6 * np.sqrt(scale * (r @ r)))
+    r_np, albedo_np, _ = model_residual(p, q, images.astype(np.float32), lights, valid, np.float32([0.4]),
+                                        np.float32([1.2]))
+    np.testing.assert_array_equal(albedo_np, ALBEDO_MIN)
+    np.testing.assert_allclose(np.sum(r_np ** 2), cost, rtol=1e-4)
+    # unbounded, the same samples give the negative albedo and cost nothing at the pixel's own normal
+    cost_free = pixel_lm._evaluate(p[0], q[0], im, va, 0, li, ha, 0.4, 1.2, -np.inf, albedo, scratch, eq)
+    np.testing.assert_allclose(albedo, -0.2, rtol=1e-6)
+    assert cost_free < 1e-12
+
+
+def test_refined_albedo_is_never_negative(gold_bumps):
+    """The per-pixel search runs on the unbounded albedo; where its result is negative the fit goes on
+    under the bound, so what refine_pixels returns is never below ALBEDO_MIN."""
+    sheet, lights, images, valid, start = gold_bumps
+    pick = np.arange(0, images.shape[1], 7)
+    body = sheet.albedo.reshape(-1, 3)[pick]
+    shading = np.maximum(np.einsum("ni,pi->np", lights, sheet.normal.reshape(-1, 3)[pick]), 0.0)
+    dark = images[:, pick] - 1.5 * shading[..., None] * body * np.float32([0.0, 0.0, 1.0])   # ρ_b: −0.5 × its own
+    res = refine_pixels(dark.astype(np.float32), lights, valid[:, pick], start[pick], np.full(pick.size, SIGMA),
+                        np.full(pick.size, K))
+    free = fit_pixels(dark.astype(np.float32), lights, valid[:, pick], start[pick], np.full(pick.size, SIGMA),
+                      np.full(pick.size, K))
+    assert (free.albedo < 0).any(axis=1).sum() > pick.size // 2
+    assert res.albedo.min() >= ALBEDO_MIN
