@@ -15,9 +15,8 @@ import numpy as np
 from ..errors import GlossScanError
 from ..normals import plan_reconstruction
 from ..normals.height import height_bands, height_from_normals
-from ..regions import segment_albedo
 from ..session import load_session
-from .gloss import GlossMaps, estimate_gloss, refine_and_segment, refinement_blocker
+from .gloss import GlossMaps, estimate_gloss, refine_and_segment, refinement_blocker, segment_without_refinement
 from .normals import NormalMaps, estimate_normals
 from .passes import open_readers
 from .publish import MapSetSink, claim_map_set
@@ -79,11 +78,11 @@ def reconstruct(session_dir, out_dir, method="auto", force=False, window=31, max
                                  f"{plan.session.height} px sheet is larger than {sheet_pixels / 1e6:g} Mpx; scan it "
                                  "at a lower dpi, or with three lights or the sheet turned (photometric stereo), "
                                  "which run in bands")
-        return _reconstruct(plan, method, output, window, max_regions, progress, joint_refinement, t_start, tiles,
+        return _reconstruct(plan, output, window, max_regions, progress, joint_refinement, t_start, tiles,
                             band_map)
 
 
-def _reconstruct(plan, requested, output, window, max_regions, progress, joint_refinement, t_start, tiles,
+def _reconstruct(plan, output, window, max_regions, progress, joint_refinement, t_start, tiles,
                  band_map):
     timings = {}
     session = plan.session
@@ -97,7 +96,7 @@ def _reconstruct(plan, requested, output, window, max_regions, progress, joint_r
     timings["read"] = time.perf_counter() - clock
     with MapSetSink(output, session) as sink:
         if not tiles.banded:
-            sheet = _sheet_stage(session, readers, plan, requested, window, max_regions, progress, joint_refinement,
+            sheet = _sheet_stage(session, readers, plan, window, max_regions, progress, joint_refinement,
                                  registration, timings)
             del readers
             clock = time.perf_counter()
@@ -114,7 +113,7 @@ def _reconstruct(plan, requested, output, window, max_regions, progress, joint_r
         else:
             sub, sub_readers = strided_session(session, readers, tiles.stride)
             progress(f"sheet stage on one row and column in {tiles.stride} ({sub.width} × {sub.height} px)")
-            sheet = _sheet_stage(sub, sub_readers, plan, requested, window, max_regions, progress, joint_refinement,
+            sheet = _sheet_stage(sub, sub_readers, plan, window, max_regions, progress, joint_refinement,
                                  registration, timings).without_maps()
             clock = time.perf_counter()
             bands = band_stage(session, readers, tiles, sheet, window, progress, sink, band_map)
@@ -133,7 +132,7 @@ def _reconstruct(plan, requested, output, window, max_regions, progress, joint_r
     return report
 
 
-def _sheet_stage(session, readers, plan, requested, window, max_regions, progress, joint_refinement,
+def _sheet_stage(session, readers, plan, window, max_regions, progress, joint_refinement,
                  registration, timings):
     """Every stage of the whole chain on ``session``: the whole sheet, or the band stage's subsample
     (:mod:`.tiles`). Returns a :class:`SheetResult`."""
@@ -141,21 +140,16 @@ def _sheet_stage(session, readers, plan, requested, window, max_regions, progres
     # counted as the passes are read; only the first reflector pass is used
     clipped_counts = {p.file.name: 0 for p in (*session.diffuse_passes, *session.specular_passes[:1])}
     clock = time.perf_counter()
-    maps = estimate_normals(session, readers, clipped_counts, progress, method=method, fallback=requested == "auto")
-    method, reason = maps.fallback or (method, reason)
+    maps = estimate_normals(session, readers, clipped_counts, progress, method=method)
     timings["normals"] = time.perf_counter() - clock
     warnings = check_solved(session, method, maps, clipped_counts)   # too few solved: an error here
     for warning in warnings:
         progress(f"warning: {warning}")
     clock = time.perf_counter()
     blocker = refinement_blocker(session, joint_refinement)
-    if blocker:   # the albedo segmented as it is; the ps2 and sfs methods cleaned their passes of lobes
-        labels, centres = segment_albedo(maps.albedo, mask=~maps.unsolved, max_regions=max_regions)
-        segmentation = {"evidence": "the albedo of the normals stage"}
-        timings["regions"] = time.perf_counter() - clock
-        clock = time.perf_counter()
-        gloss = estimate_gloss(session, readers, maps.normal, maps.albedo, labels, len(centres),
-                               ~maps.unsolved, window, clipped_counts)
+    if blocker:   # no refinement: the albedo of the normals stage, its colour clusters checked for highlights
+        labels, centres, gloss, segmentation = segment_without_refinement(session, readers, maps, max_regions,
+                                                                          window, clipped_counts)
         timings["gloss"] = time.perf_counter() - clock
         refinement = {"applied": False, "reason": blocker}
     else:         # regions, gloss fits and the refinement in rounds: one stage

@@ -271,6 +271,36 @@ def refine_and_segment(session, readers, maps, max_regions, window, progress, cl
     return labels, centres, gloss, refinement, segmentation
 
 
+def segment_without_refinement(session, readers, maps, max_regions, window, clipped_counts):
+    """Regions and the gloss where no joint refinement runs (two lamps, one lamp: lights in one plane).
+
+    The ps2 and sfs methods take the lamps' lobes out of their albedo as far as their model goes,
+    but on a steep, glossy sheet the rest still shows as bright blobs that a plain segmentation
+    makes regions of (measured: a uniform gold crumple sheet came out as three). As in
+    :func:`refine_and_segment`, the sheet's gloss is fitted as one region first; its lobe-free
+    pixels (:func:`lobe_free`) then judge the colour clusters (:func:`material_regions`), and where
+    more than one material is kept the gloss is fitted again per region. Returns (labels, centres,
+    :class:`GlossMaps` or None, segmentation report)."""
+    usable = ~maps.unsolved
+    labels, centres = segment_albedo(maps.albedo, mask=usable, max_regions=max_regions)
+    report = {"evidence": "the albedo of the normals stage"}
+    if len(centres) == 1 or not session.specular_passes:
+        return labels, centres, estimate_gloss(session, readers, maps.normal, maps.albedo, labels, len(centres),
+                                               usable, window, clipped_counts), report
+    one = np.zeros(labels.shape, np.uint8)
+    sheet = estimate_gloss(session, readers, maps.normal, maps.albedo, one, 1, usable, window,
+                           {p.file.name: 0 for p in session.passes})   # clipped pixels are counted below
+    fit = sheet.fits[0]
+    free = lobe_free(session, maps, one, [(fit.sigma, 0.0 if fit.matte else fit.k)])
+    labels, centres, found = material_regions(maps.albedo, usable, free, max_regions)
+    report = {"evidence": "the albedo of the normals stage; a colour cluster counts where the lamps show no lobe",
+              "lobe_free_share": round(float(free[usable].mean()) if usable.any() else 0.0, 4),
+              "clusters_found": found, "regions_found": len(centres)}
+    gloss = estimate_gloss(session, readers, maps.normal, maps.albedo, labels, len(centres), usable, window,
+                           clipped_counts)
+    return labels, centres, gloss, report
+
+
 def refine_jointly(session, readers, maps, fits, labels, n_regions, window, progress):
     """Joint refinement (:mod:`glossscan_core.gloss.refine`) after the gloss fit.
 

@@ -5,7 +5,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..albedo import histogram_peak, histogram_peak_albedo
-from ..errors import AlbedoVariesError
 from ..normals import choose_method
 from ..normals.photometric_stereo import BAND_PIXELS as PS_BAND_PIXELS
 from ..normals.photometric_stereo import (
@@ -27,8 +26,7 @@ class NormalMaps:
 
     normal (H, W, 3) float32 unit vectors; albedo (H, W, C) float32 linear ρ; confidence (H, W)
     float32 in [0, 1]; unsolved (H, W) bool. ``sign_confidence`` (H, W) is two-lamp PS's
-    confidence in the sign of n_x; ``method_report`` the estimator's diagnostics for report.json;
-    ``fallback`` = (method, reason) when ``auto`` fell back to another method than it chose.
+    confidence in the sign of n_x; ``method_report`` the estimator's diagnostics for report.json.
     """
 
     normal: np.ndarray
@@ -37,10 +35,9 @@ class NormalMaps:
     unsolved: np.ndarray
     sign_confidence: np.ndarray | None = None
     method_report: dict | None = None
-    fallback: tuple[str, str] | None = None
 
 
-def estimate_normals(session, readers, clipped_counts, progress=None, method=None, fallback=False):
+def estimate_normals(session, readers, clipped_counts, progress=None, method=None):
     """:class:`NormalMaps` by ``method`` (default: what :func:`choose_method` picks).
 
     psn is local and runs band by band (photometric_stereo.BAND_PIXELS pixels a band): the lamp passes are taken as diffuse, as
@@ -54,28 +51,11 @@ def estimate_normals(session, readers, clipped_counts, progress=None, method=Non
     pixel, whole reconstruct peak memory 2216 against 2165 bytes per pixel; a sheet of several
     regions fits the lobes twice), sfs ≈ 0.14 ms per pixel per SFS run
     and up to five runs with a reflector pass (≈ 1.7 h for 8.7 Mpx): scan at 150–300 dpi or in tiles.
-    Clipped pixels are counted into ``clipped_counts``. With ``fallback`` (what ``--method auto``
-    asks for), ps2 on a sheet whose albedo varies within its colour regions (AlbedoVariesError:
-    ill-posed for two lamps, §4.1) falls back to sfs, and the maps carry ``fallback`` = (method,
-    reason) for the report; without it the error is raised.
+    Clipped pixels are counted into ``clipped_counts``.
     """
     method = method if method not in (None, "auto") else choose_method(session)[0]
     if method == "ps2":
-        counted = dict(clipped_counts)
-        try:
-            return _normals_two_lamp(session, readers, clipped_counts, progress)
-        except AlbedoVariesError as exc:
-            if not fallback:
-                raise
-            clipped_counts.update(counted)      # sfs reads its pass again
-            if progress:
-                progress(f"two-lamp photometric stereo is ill-posed here ({exc}); falling back to shape from shading")
-            maps = _normals_sfs(session, readers, clipped_counts, progress)
-            maps.fallback = ("sfs", "two-lamp photometric stereo refused the session: " + str(exc)
-                                + " — fell back to shape from shading (§3.2) on the first lamp pass with the "
-                                "histogram-peak albedo per region; its normals are less certain (scan the sheet "
-                                "rotated as well for photometric stereo)")
-            return maps
+        return _normals_two_lamp(session, readers, clipped_counts, progress)
     if method == "sfs":
         return _normals_sfs(session, readers, clipped_counts, progress)
     diffuse = session.diffuse_passes
@@ -189,7 +169,12 @@ def _normals_two_lamp(session, readers, clipped_counts, progress):
     # ρ·0.9925 on a bump of variance 4 mm², which flattened it (3.9° mean against 1.2°); a matte
     # region leaves ρ and |u| inseparable, and the histogram peak with the curl's factor stays
     joint = lobes is not None and all(lobes.report["albedo_fitted"])
-    res = two_lamp(images, lights, albedo_map, specular, specular_light, valid,
+    # never refused for a varying albedo: where |g_in| > ρ the normal is taken in the lamps' plane
+    # (n_x = 0) and p follows from q by integrability, which beat every alternative measured — shape
+    # from shading on one lamp pass: a ±25 % albedo texture 7.2° against 18.7°, Cycles gold crumple
+    # 5.6° against 32.3° (6.8 % inconsistent), crumpled patches 3.6° against 10.1° (15 %);
+    # check_solved warns (ALBEDO_VARIES_WARNING)
+    res = two_lamp(images, lights, albedo_map, specular, specular_light, valid, max_inconsistent=1.0,
                    lobe_free=lobe_free if lobes is not None else None, **({"albedo_factors": ()} if joint else {}))
     if lobes is not None:
         res.report["lamp_lobes"] = {"sigma": lobes.sigma.round(5).tolist(), "k": lobes.k.round(5).tolist(),

@@ -23,6 +23,9 @@ WARN_SOLVED_FRACTION = 0.5
 #: a median albedo above this is reported as a warning: no surface reflects more than it receives,
 #: so a light.intensity or white_reflectance in session.json is wrong
 MAX_PLAUSIBLE_ALBEDO = 1.5
+#: two-lamp photometric stereo warns where more than this share of the pixels it judged is brighter than
+#: the albedo of its region allows (its albedo varies within a region: there n_x is taken as 0)
+ALBEDO_VARIES_WARNING = 0.05
 #: pixels looked at per pass by :func:`check_passes` (evenly spaced rows) and per map by the albedo check
 CHECK_PIXELS = 1 << 20
 
@@ -141,4 +144,11 @@ def check_solved(session, method, maps, clipped_counts):
         warnings.append(f"the median albedo is {albedo:.3g}, above 1, which no surface reflects: light.intensity "
                         "or white_reflectance in session.json is likely wrong (the albedo and k maps are off by "
                         "the same factor)")
+    varies = (maps.method_report or {}).get("inconsistent_fraction", 0.0) if method == "ps2" else 0.0
+    if varies > ALBEDO_VARIES_WARNING:
+        warnings.append(f"{100 * varies:.1f} % of the pixels are brighter than the albedo of their region allows: the "
+                        "albedo varies within a region, which two lamps in one plane cannot tell from the normal's "
+                        "tilt across their plane; there that tilt is taken as 0 and follows from integrability, so "
+                        "those normals are less certain (scan the sheet turned by 90° as well, rotate-and-rescan, or "
+                        "with a third light off the lamps' plane, method psn)")
     return warnings

@@ -7,6 +7,7 @@ from scipy.ndimage import gaussian_filter
 
 from glossscan_core.errors import GlossScanError, TooFewPassesError
 from glossscan_core.geometry import angular_error_deg, direction_from_angles, unit
+from glossscan_core.maps import MapSet
 from glossscan_core.normals import choose_method
 from glossscan_core.reconstruct import reconstruct
 from glossscan_core.session import load_session
@@ -89,22 +90,28 @@ def test_varying_albedo_is_detected():
     assert angular_error_deg(res.normal, sheet.normal).mean() < 2.3      # measured 1.72°
 
 
-def test_pipeline_refuses_varying_albedo_and_auto_falls_back(tmp_path):
+def test_pipeline_solves_a_varying_albedo_with_both_lamps_and_warns(tmp_path):
+    """A ±25 % albedo texture within one region violates |g_in| ≤ ρ at a fifth of the pixels. reconstruct
+    does not refuse it: there the normal is taken in the lamps' plane and p follows by integrability,
+    which is closer than shape from shading on one of the passes, and the report warns."""
     size = (64, 64)
     sheet = synthetic_sheet("bump", size, 300, seed=2)
     tex = gaussian_filter(np.random.default_rng(3).standard_normal(size), 3)
     sheet.albedo = (sheet.albedo * np.clip(1 + 0.25 * tex / tex.std(), 0.4, 1.6)[..., None]).astype(np.float32)
     write_synthetic_session(sheet, tmp_path / "s", "two-lamp", 8)
-    with pytest.raises(AlbedoVariesError, match="rotate-and-rescan"):   # per-region albedo: measured 23 %
-        reconstruct(tmp_path / "s", tmp_path / "out", method="ps2")
-    assert not (tmp_path / "out").exists()
-    # --method auto says so and falls back to shape from shading instead of failing
-    report = reconstruct(tmp_path / "s", tmp_path / "auto")
-    assert report["method"] == "sfs"
-    assert "two-lamp photometric stereo refused" in report["method_reason"] and "fell back" in report["method_reason"]
-    saved = json.loads((tmp_path / "auto" / "report.json").read_text())
-    assert saved["method"] == "sfs" and saved["method_reason"] == report["method_reason"]
-    assert sum(report["clipped_pixels"].values()) == 0        # the fallback does not count passes twice
+    errors = {}
+    for method in ("auto", "ps2", "sfs"):
+        report = reconstruct(tmp_path / "s", tmp_path / method, method=method)
+        errors[method] = angular_error_deg(MapSet.read(tmp_path / method, ("normal",)).normal, sheet.normal).mean()
+        assert report["method"] == ("sfs" if method == "sfs" else "ps2")
+    warned = [w for w in report_of(tmp_path / "auto")["warnings"] if "albedo varies within a region" in w]
+    assert len(warned) == 1 and "rotate-and-rescan" in warned[0]
+    assert errors["auto"] == errors["ps2"]
+    assert errors["ps2"] < 0.6 * errors["sfs"], errors          # measured 7.18° against 18.65°
+
+
+def report_of(folder):
+    return json.loads((folder / "report.json").read_text())
 
 
 def test_lamp_lobes_come_off_before_the_solve():
