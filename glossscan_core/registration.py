@@ -27,7 +27,9 @@ between lights the outline moves. (Measured on the Cycles rotate-and-rescan rend
 placed within 0.19 px: fits on all features were 0.75–2.5 px off at the corners, at feature
 correlations 0.8–0.99.) So the features *inside* the sheet, :data:`INTERIOR_ERODE_PX` within its
 outline (print, fibres, fiducials), are tried first (``method`` "interior"); only when they do not
-register reliably are all features used ("whole"), and both correlations are reported.
+register reliably are all features used ("whole"), and both correlations are reported. Either kind
+moves toward the light a little; an unturned pass under another light (the reflector pass) measures
+by how much, and turned passes are corrected for it (:func:`light_bias`).
 
 Coordinates are array (row, col) pixels. The map from a reference pixel p to the moving image is
 ``p' = c + A·(p − c) + t`` with c the image centre and A = R(θ)·diag(s_row, s_col).
@@ -291,7 +293,7 @@ class Registration:
 
 
 def register(reference, moving, reference_valid=None, moving_valid=None, max_samples=MAX_SAMPLES,
-             reference_features=None, reference_interior=False):
+             reference_features=None, reference_interior=False, method=None):
     """Affine registration of ``moving`` onto ``reference`` (both already in the sheet's orientation).
 
     reference, moving: (H, W[, C]) calibrated images (any lights); *_valid: (H, W) bool;
@@ -299,6 +301,8 @@ def register(reference, moving, reference_valid=None, moving_valid=None, max_sam
     :func:`sheet_interior` of it (None: no sheet on a lid), when registering several passes to it.
     Where both show a sheet on the lid, the features inside it are fitted first; when that fit is
     not reliable, all features are (the returned ``method`` says which, see the module docstring).
+    ``method``: "interior" or "whole" fits those features only (None: as above; "interior" where
+    no sheet on a lid shows falls back to "whole").
     Returns a :class:`Registration` whose ``affine`` maps reference pixels into ``moving``.
     Raises RegistrationError when the images hold no features to register on.
     """
@@ -307,11 +311,11 @@ def register(reference, moving, reference_valid=None, moving_valid=None, max_sam
     ir = sheet_interior(reference, reference_valid) if reference_interior is False else reference_interior
     im = sheet_interior(moving, moving_valid) if ir is not None else None
     tried = None
-    if ir is not None and im is not None:
+    if ir is not None and im is not None and method != "whole":
         fr_in, fm_in = fr * ir, fm * im
         if fr_in.max() > 0 and fm_in.max() > 0:
             inner = replace(_register_features(fr_in, fm_in, max_samples), method="interior")
-            if inner.reliable:
+            if inner.reliable or method == "interior":
                 return inner
             tried = inner.feature_correlation
     return replace(_register_features(fr, fm, max_samples), method="whole", interior_correlation=tried)
@@ -719,6 +723,65 @@ def register_session(session, readers):
     return entries, problems
 
 
+#: a pass estimates the light's bias (:func:`light_bias`) only where its light's part in the sheet's plane
+#: differs from the reference's by at least this much (the bias per unit is divided by it)
+MIN_BIAS_BASELINE = 0.25
+
+
+def bias_helper(session, plan):
+    """The pass that measures the features' light bias for ``plan`` (:func:`light_bias`), or None: the
+    first pass other than the reference that is neither turned nor registered (so it lies where the
+    reference lies) and whose light differs from the reference's by MIN_BIAS_BASELINE in the sheet's plane."""
+    ref = plan.reference.sheet_direction[:2]
+    for p in session.passes:
+        if (p is not plan.reference and not p.rotation and p not in plan.stored
+                and np.linalg.norm(p.sheet_direction[:2] - ref) >= MIN_BIAS_BASELINE):
+            return p
+    return None
+
+
+def light_bias(session, readers, reference, helper, ref_view, step, shape, method):
+    """How far the registration features move toward the light: px per unit of the light's part in the
+    sheet's plane, measured on ``helper``, which lies where the reference lies (dict: ``px_per_unit``,
+    the helper and its fit; None where that fit is not reliable).
+
+    The features are not fixed on the sheet: a shading gradient peaks toward the lamp, a cut edge facing
+    it is lit and the one facing away casts a shadow on the lid, so under a light whose direction in the
+    sheet's plane is s the features move by b·s (b px per unit; rows run down −y, so by b·(−s_y, s_x) in
+    (row, col)). Between a turned pass and the reference that is a false shift of b·Δs (measured on the
+    Cycles rotate-and-rescan renders: whole-feature fits 0.6–2.2 px off where the sheets were placed
+    within 0.15 px; their false shifts follow b·Δs with one b per sheet, 0.75–1.44 px). The helper's
+    fit, with the same features (``method``), is that false shift alone: b = its least squares along Δs.
+    """
+    values, clipped = _fit_view(session, readers[helper.index], helper, step)
+    fit = full_resolution(register(ref_view[0], values, ~ref_view[1], ~clipped, method=method), step,
+                          ref_view[0].shape, shape)
+    if not fit.reliable or fit.method != method:
+        return None
+    b = bias_per_unit(fit.affine, helper.sheet_direction, reference.sheet_direction)
+    return {"pass": _relative(session, helper.file), "px_per_unit": b, "method": method,
+            "helper_shift_px": [round(fit.affine.shift_row, 4), round(fit.affine.shift_col, 4)]}
+
+
+def _bias_direction(direction, reference_direction):
+    """(row, col) px per unit of b between passes lit from these sheet-frame directions: (−Δs_y, Δs_x)."""
+    d = np.asarray(direction, np.float64) - np.asarray(reference_direction, np.float64)
+    return np.array([-d[1], d[0]])
+
+
+def bias_per_unit(affine, direction, reference_direction):
+    """b (px per unit, :func:`light_bias`) from the fit ``affine`` of a pass that lies where the reference
+    lies, lit from ``direction`` (sheet frame): the least squares of its shift along (−Δs_y, Δs_x)."""
+    v = _bias_direction(direction, reference_direction)
+    return float(np.dot([affine.shift_row, affine.shift_col], v) / np.dot(v, v))
+
+
+def remove_light_bias(affine, px_per_unit, direction, reference_direction):
+    """``affine`` less the false shift b·(−Δs_y, Δs_x) of features lit from ``direction`` against the reference's."""
+    bias = px_per_unit * _bias_direction(direction, reference_direction)
+    return replace(affine, shift_row=float(affine.shift_row - bias[0]), shift_col=float(affine.shift_col - bias[1]))
+
+
 def register_passes(session, readers, plan=None):
     """Turn back every rotated pass and put every registered pass onto the reference pass's grid.
 
@@ -747,6 +810,8 @@ def register_passes(session, readers, plan=None):
         out[reference.index] = turned_pass(readers[reference.index], reference, file_shape(session, reference),
                                            channels)
     report = {}
+    helper = bias_helper(session, plan)
+    bias_by_method = {}
     for p in todo:
         name = _relative(session, p.file)
         if p in plan.stored:
@@ -761,9 +826,17 @@ def register_passes(session, readers, plan=None):
             values, clipped = _fit_view(session, readers[p.index], p, step)
             reg = full_resolution(register(ref_view[0], values, ~ref_view[1], ~clipped), step, ref_view[0].shape, shape)
             del values, clipped
-            affine = reg.affine
+            if reg.method not in bias_by_method:      # measured once per kind of features
+                bias_by_method[reg.method] = None if helper is None else light_bias(
+                    session, readers, reference, helper, ref_view, step, shape, reg.method)
+            bias = bias_by_method[reg.method]
             entry = {"source": "computed", "rotation_deg": p.rotation, "reference": _relative(session, reference.file),
                      **reg.as_dict()}
+            if bias is not None:
+                reg = replace(reg, affine=remove_light_bias(reg.affine, bias["px_per_unit"], p.sheet_direction,
+                                                            reference.sheet_direction))
+                entry.update({**reg.affine.as_dict(), "light_bias": {**bias, "px_per_unit": round(bias["px_per_unit"], 4)}})
+            affine = reg.affine
             if not reg.reliable:
                 # as at acquisition, a fit that followed shading is not applied: the pass is only turned back
                 # (Cycles crumple: fits 1.5–2.5 px off, the sheet within 0.19 px; normals 1.88° applied, 1.27° not)

@@ -195,3 +195,29 @@ def test_cycles_crumple_unreliable_registration_is_not_applied(tmp_path):
     for e in entries.values():
         assert e["source"] == "computed" and not e["reliable"] and e["applied"] is False
         assert e["method"] == "whole" and "interior_feature_correlation" in e and "only turned back" in e["warning"]
+
+
+def test_the_features_light_bias_is_measured_on_an_unturned_pass_and_taken_off():
+    """Features that move toward the light by b px per unit of its direction in the sheet's plane make a
+    turned pass's fit off by b·Δs; the reflector pass, lying where the reference lies, measures b, and
+    the corrected fit is the placement. (The bias is added here by placing the images; on Cycles renders
+    it is the lit and shadowed cut edges: rotate-and-rescan fits 0.6–2.2 px off, b 0.75–1.44 px.)"""
+    sheet = on_platen(synthetic_sheet("print", (96, 96), 300, seed=1), 10)
+    lamp, reflector, turned = direction_from_angles(45, -90), direction_from_angles(85, -90), direction_from_angles(45, 180)
+    b, placement = 0.8, np.array([0.3, -0.2])
+
+    def scanned(direction, shift):
+        image = render(sheet.albedo, sheet.normal, direction, sheet.sigma, sheet.k)
+        return place(image, reg.Affine(*shift)) if np.any(shift) else image
+
+    false = {name: b * reg._bias_direction(d, lamp) for name, d in (("reflector", reflector), ("turned", turned))}
+    ref = scanned(lamp, (0.0, 0.0))
+    helper = reg.register(ref, scanned(reflector, false["reflector"]), method="whole")
+    moved = reg.register(ref, scanned(turned, placement + false["turned"]), method="whole")
+    assert helper.method == moved.method == "whole"
+    measured = reg.bias_per_unit(helper.affine, reflector, lamp)
+    assert abs(measured - b) < 0.1
+    fixed = reg.remove_light_bias(moved.affine, measured, turned, lamp)
+    before = np.hypot(moved.affine.shift_row - placement[0], moved.affine.shift_col - placement[1])
+    after = np.hypot(fixed.shift_row - placement[0], fixed.shift_col - placement[1])
+    assert before > 0.7 and after < 0.15, (before, after)

@@ -59,6 +59,15 @@ def test_warped_pass_equals_warp_and_warp_valid(monkeypatch, session, affine):
     assert np.array_equal(invalid, ~reg.warp_valid(~clipped, affine, (55, 40)))
 
 
+def _without_light_bias(session, reference, p, affine, ref_values, ref_clipped, entry):
+    """``affine`` less the features' light bias, measured as register_passes measures it."""
+    helper = next(h for h in session.passes if h.file.name == entry["light_bias"]["pass"])
+    h_values, h_clipped = _whole(session, helper)
+    fit = reg.register(ref_values, h_values, ~ref_clipped, ~h_clipped, method=entry["light_bias"]["method"])
+    b = reg.bias_per_unit(fit.affine, helper.sheet_direction, reference.sheet_direction)
+    return reg.remove_light_bias(affine, b, p.sheet_direction, reference.sheet_direction)
+
+
 def test_registered_passes_equal_the_whole_array_path(session, monkeypatch):
     """register_passes with small bands: every pass reads as the whole pass turned back and warped by
     :func:`warp` / :func:`warp_valid` with the affine a whole-image :func:`register` finds."""
@@ -75,6 +84,8 @@ def test_registered_passes_equal_the_whole_array_path(session, monkeypatch):
         entry = report.get(p.file.name)
         if entry and entry["applied"]:
             affine = reg.register(ref_values, values, ~ref_clipped, ~clipped).affine
+            if "light_bias" in entry:       # taken off as measured on the unturned helper pass
+                affine = _without_light_bias(session, reference, p, affine, ref_values, ref_clipped, entry)
             values, clipped = reg.warp(values, affine, shape), ~reg.warp_valid(~clipped, affine, shape)
             applied += 1
         got_values, got_clipped = out[p.index].read(slice(None))
@@ -173,6 +184,13 @@ for p in session.passes:
         sub_values, sub_clipped = reg.sheet_sample(readers[p.index], p, reg.file_shape(session, p), step)
         fit = reg.register(ref_values, sub_values, ~ref_clipped, ~sub_clipped)
         affine = reg.full_resolution(fit, step, ref_values.shape, shape).affine
+        if "light_bias" in entry:
+            helper = next(h for h in session.passes if h.file.name == entry["light_bias"]["pass"])
+            h_values, h_clipped = reg.sheet_sample(readers[helper.index], helper, reg.file_shape(session, helper), step)
+            h_fit = reg.register(ref_values, h_values, ~ref_clipped, ~h_clipped, method=entry["light_bias"]["method"])
+            b = reg.bias_per_unit(reg.full_resolution(h_fit, step, ref_values.shape, shape).affine,
+                                  helper.sheet_direction, reference.sheet_direction)
+            affine = reg.remove_light_bias(affine, b, p.sheet_direction, reference.sheet_direction)
         values, clipped = reg.warp(values, affine, shape), ~reg.warp_valid(~clipped, affine, shape)
     got = out[p.index].read(slice(None))
     equal[p.file.name] = bool(np.array_equal(got[0], values) and np.array_equal(got[1], clipped))

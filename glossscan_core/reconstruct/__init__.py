@@ -16,7 +16,7 @@ from ..errors import GlossScanError
 from ..normals import plan_reconstruction
 from ..normals.height import height_bands, height_from_normals
 from ..session import load_session
-from .gloss import GlossMaps, estimate_gloss, refine_and_segment, refinement_blocker, segment_without_refinement
+from .gloss import GlossMaps, refine_and_segment, refinement_blocker, segment_without_refinement
 from .normals import NormalMaps, estimate_normals
 from .passes import open_readers
 from .publish import MapSetSink, claim_map_set
