@@ -143,7 +143,8 @@ def robust(images, lights, valid=None, dark_fraction=0.2, bright_fraction=0.2, s
     """Photometric stereo that rejects shadowed and specular samples per pixel (N ≥ 4 lights).
 
     1. Start: per pixel, least squares over the valid samples left after dropping the darkest
-       ``dark_fraction`` (shadows) and brightest ``bright_fraction`` (highlights) by rank
+       ``dark_fraction`` (shadows) and brightest ``bright_fraction`` (highlights) by rank, at least
+       the brightest one where more than three samples are left
        (ranked-intensity photometric stereo; Coleman & Jain 1982, Barsky & Petrou 2003).
     2. Iteratively reweighted least squares (Tukey's biweight; cf. Wu et al. 2010, Ikehata et
        al. 2012, who treat non-Lambertian samples as sparse outliers): a sample is in attached

@@ -31,6 +31,8 @@ from .lambert_pixels import BLOCK, _finish_pixel, _load_block, weighted_solve
 MAD_TO_SIGMA = 1.4826
 
 
+#: samples that fix g = ρn exactly: the rank trim spares at least one more for the brightest to go
+SOLVE_SAMPLES = 3
 #: ranges this short are finished by insertion sort
 SMALL = 12
 
@@ -127,14 +129,18 @@ def _median_near(buf, count, guess, band):
 @kernel(inline="always")
 def _rank_trim(x, valid, n, dark_fraction, bright_fraction, buf, w):
     """w[i] = 1 for the valid samples whose rank (by value, ties by index) lies in
-    [⌊dark·count⌋, count − ⌊bright·count⌋), else 0."""
+    [⌊dark·count⌋, count − b), else 0, with b = ⌊bright·count⌋, or 1 where that is 0 and more than
+    SOLVE_SAMPLES samples are left: with four lights the fraction drops nothing, and a glossy sheet's
+    highlight in one of them pulled the fit far off (Cycles gold ridges turned four times: 38.2° mean
+    without the brightest dropped, 1.9° with it)."""
     count = 0
     for i in range(n):
         if valid[i]:
             buf[count] = x[i]
             count += 1
     lo = int(math.floor(dark_fraction * count))
-    hi = count - int(math.floor(bright_fraction * count))
+    # one spare sample (four lights) is spent on the brightest, the likeliest highlight, whatever the fraction
+    hi = count - max(int(math.floor(bright_fraction * count)), 1 if count - lo > SOLVE_SAMPLES else 0)
     for i in range(n):
         w[i] = 0.0
     if hi <= lo:

@@ -124,7 +124,9 @@ def _reference_robust(x, lights, v, dark=0.2, bright=0.2, shadow_cos=0.1, cutoff
     rank = np.empty(x.shape, np.int64)
     np.put_along_axis(rank, order, np.arange(n)[:, None], axis=0)
     count = v.sum(axis=0)
-    weights = (v & (rank >= np.floor(dark * count)) & (rank < count - np.floor(bright * count))).astype(float)
+    lo = np.floor(dark * count)
+    drop = np.maximum(np.floor(bright * count), (count - lo > 3).astype(float))   # one spare: the brightest goes
+    weights = (v & (rank >= lo) & (rank < count - drop)).astype(float)
     g, ok = solve(weights)
     active = ok.copy()
     for _ in range(iterations):
