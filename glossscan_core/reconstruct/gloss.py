@@ -272,7 +272,7 @@ def refine_and_segment(session, readers, maps, max_regions, window, progress, cl
 
 
 def segment_without_refinement(session, readers, maps, max_regions, window, clipped_counts):
-    """Regions and the gloss where no joint refinement runs (two lamps, one lamp: lights in one plane).
+    """Regions and the gloss where no joint refinement runs (lights in one plane, or it is switched off).
 
     The ps2 and sfs methods take the lamps' lobes out of their albedo as far as their model goes,
     but on a steep, glossy sheet the rest still shows as bright blobs that a plain segmentation

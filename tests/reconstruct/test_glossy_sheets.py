@@ -43,3 +43,17 @@ def test_a_uniform_glossy_steep_sheet_is_one_region_with_sub_degree_normals(gold
     assert err.mean() < 1.0 and np.percentile(err, 95) < 2.5
     assert abs(np.median(maps.sigma) / 0.11 - 1) < 0.05 and abs(np.median(maps.k) / 0.95 - 1) < 0.05
     assert np.abs(np.median(maps.albedo.reshape(-1, 3), axis=0) - (0.30, 0.20, 0.05)).max() < 0.005
+
+
+def test_a_uniform_glossy_steep_sheet_under_two_lamps_is_solved_by_both_as_one_region(tmp_path):
+    """The gold sticker under the two-lamp scanner: solved by two-lamp photometric stereo (never handed
+    to shape from shading), and its highlights do not make regions: the colour clusters are judged by
+    where the sheet's lobe, fitted as one region, shows in no lamp pass."""
+    sheet = gold_sticker(size=96)
+    write_synthetic_session(sheet, tmp_path / "session", "two-lamp", seed=0)
+    report = reconstruct(tmp_path / "session", tmp_path / "maps")
+    assert report["method"] == "ps2"
+    assert len(report["regions"]) == 1
+    maps = MapSet.read(tmp_path / "maps", ("normal",))
+    err = angular_error_deg(maps.normal, sheet.normal)
+    assert err.mean() < 6.5, err.mean()          # measured 5.72° (two lamps: the sign of n_x on 40° bumps)
