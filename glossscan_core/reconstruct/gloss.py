@@ -35,11 +35,13 @@ class GlossMaps:
 
 
 def estimate_gloss(session, readers, normal, albedo, labels, n_regions, usable, window, clipped_counts,
-                   given=None):
+                   given=None, per_pixel=True):
     """Specular separation and the σ, k fit of the reflector pass: :class:`GlossMaps`, None without one.
 
     ``given``: the GlossMaps of the whole sheet (a band of it is being processed): its region fits,
     noise and floors are used instead of being fitted again on this part of the sheet.
+    ``per_pixel`` False: the region fits and the report only (sigma, k, confidence None), for a
+    caller that needs no per-pixel maps.
     """
     if not session.specular_passes:
         return None
@@ -78,8 +80,11 @@ def estimate_gloss(session, readers, normal, albedo, labels, n_regions, usable, 
         noise = np.array(given.report["region_noise_sigma"])
         floors = np.array(given.report["region_noise_floor"])
     above = valid & (comp.specular > floors.astype(np.float32)[labels])
-    sigma_map, k_map, conf = local_maps(comp.specular, above, alpha, cos_theta, labels, fits,
-                                        noise_sigma, window, band_rows=chunk_rows(w, 256))
+    if not per_pixel:
+        sigma_map = k_map = conf = None
+    else:
+        sigma_map, k_map, conf = local_maps(comp.specular, above, alpha, cos_theta, labels, fits,
+                                            noise_sigma, window, band_rows=chunk_rows(w, 256))
     report = {"pass": p.file.name, "noise_sigma": noise_sigma, "noise_floor": noise_floor,
               "region_noise_sigma": [round(float(v), 7) for v in noise],
               "region_noise_floor": [round(float(v), 7) for v in floors],
@@ -205,13 +210,14 @@ SUPPORT_RATIO = 0.5
 MIN_FREE_SHARE = 0.05
 
 
-def material_regions(albedo, usable, free, max_regions):
+def material_regions(albedo, usable, free, max_regions, clusters=None):
     """(labels, centres, clusters found) of the refined ``albedo``: colour clusters of every solved
-    pixel (:func:`~glossscan_core.regions.segment_albedo`), each kept only where SUPPORT_RATIO of
+    pixel (:func:`~glossscan_core.regions.segment_albedo`, or ``clusters`` = its (labels, centres)
+    where the caller has them already), each kept only where SUPPORT_RATIO of
     the sheet's share of ``free`` pixels supports it (where MIN_FREE_SHARE of the sheet is free) or
     it is no lighter (L*) or smaller than the nearest supported one; the others' pixels go to the
     nearest kept one."""
-    labels, centres = segment_albedo(albedo, mask=usable, max_regions=max_regions)
+    labels, centres = clusters or segment_albedo(albedo, mask=usable, max_regions=max_regions)
     if len(centres) == 1:
         return labels, centres, 1
     sheet_share = free[usable].mean() if usable.any() else 0.0
@@ -251,7 +257,7 @@ def refine_and_segment(session, readers, maps, max_regions, window, progress, cl
     for round_ in range(1, SEGMENT_ROUNDS + 1):
         counts = clipped_counts if round_ == 1 else {p.file.name: 0 for p in session.passes}
         first = estimate_gloss(session, readers, maps.normal, maps.albedo, labels, len(centres), usable, window,
-                               counts)
+                               counts, per_pixel=False)
         gloss, refinement = refine_jointly(session, readers, maps, first.fits, labels, len(centres), window,
                                            progress)
         del first
@@ -289,10 +295,10 @@ def segment_without_refinement(session, readers, maps, max_regions, window, clip
                                                usable, window, clipped_counts), report
     one = np.zeros(labels.shape, np.uint8)
     sheet = estimate_gloss(session, readers, maps.normal, maps.albedo, one, 1, usable, window,
-                           {p.file.name: 0 for p in session.passes})   # clipped pixels are counted below
+                           {p.file.name: 0 for p in session.passes}, per_pixel=False)   # clipped: counted below
     fit = sheet.fits[0]
     free = lobe_free(session, maps, one, [(fit.sigma, 0.0 if fit.matte else fit.k)])
-    labels, centres, found = material_regions(maps.albedo, usable, free, max_regions)
+    labels, centres, found = material_regions(maps.albedo, usable, free, max_regions, clusters=(labels, centres))
     report = {"evidence": "the albedo of the normals stage; a colour cluster counts where the lamps show no lobe",
               "lobe_free_share": round(float(free[usable].mean()) if usable.any() else 0.0, 4),
               "clusters_found": found, "regions_found": len(centres)}

@@ -450,18 +450,14 @@ def dask_band_map(client, session_dir, ahead=None):
     return band_map
 
 
-def local_band_map(function, items):
-    """The bands computed one after the other in this process, as they are asked for."""
-    return (function(*item) for item in items)
-
-
 def band_stage(session, readers, tiles, sheet, window, progress, sink, band_map=None):
     """Every map but the height of the whole sheet into ``sink`` (a MapSetSink), band by band, with the
     sheet stage's parameters (:class:`SheetResult`); returns a :class:`BandResult`.
 
-    ``band_map(function, items)``: an iterator of ``function(core, read)`` for each (core, read) of
-    ``items``, in their order (default :func:`local_band_map`); :func:`glossscan_core.batch` gives
-    one that runs the bands as tasks of a Dask cluster (:func:`band_task`).
+    ``band_map(params, items)``: an iterator of the :class:`BandOutput` of each (core, read) of
+    ``items``, in their order, made with the :class:`BandParameters` ``params`` (None: each band made
+    here as it is asked for); :func:`glossscan_core.batch` gives :func:`dask_band_map`, which runs
+    the bands as tasks of a Dask cluster (:func:`band_task`).
     """
     from .gloss import add_totals, new_totals
     params = BandParameters.of(sheet, window)
@@ -471,7 +467,7 @@ def band_stage(session, readers, tiles, sheet, window, progress, sink, band_map=
     sums, totals, above, starts = None, None if params.region_gloss is None else new_totals(), 0, []
     if band_map is None:    # here: each band's height from the memory the ones before it took
         all_bands = AdaptiveBands(session.height, session.width, tiles)
-        results = local_band_map(lambda core, read: compute_band(session, readers, params, core, read), all_bands)
+        results = (compute_band(session, readers, params, core, read) for core, read in all_bands)
     else:                   # on a cluster: the plan's bands, several at a time
         all_bands = bands(session.height, tiles)
         results = band_map(params, all_bands)
