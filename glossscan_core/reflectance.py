@@ -28,9 +28,9 @@ K_MIN = 1e-6
 #: brightest k a fit returns: 10× white, far above a scan's full scale (≈ 2× white at exposure 0.5)
 K_MAX = 10.0
 #: least albedo (diffuse reflectance) any fit returns: a surface reflects no negative light. Where the
-#: albedo is eliminated in closed form (the region's joint fit and the end of the per-pixel fits,
-#: :mod:`glossscan_core.gloss.refine`) the least squares of ρ alone under this bound is the unbounded
-#: one clamped to it. Without it a broad,
+#: albedo is eliminated in closed form the least squares of ρ alone under this bound is the unbounded
+#: one clamped to it (the region's joint fit where its unbounded fit goes negative,
+#: :func:`glossscan_core.gloss.fit.fit_region_model`; the per-pixel fits clip). Without it a broad,
 #: strong lobe less a negative Lambert term can mimic a lobe that eq. (1) does not describe exactly
 #: (measured on a Cycles bump sheet, true σ 0.38, k 1.16, ρ 0.29: σ 0.45, k 5.5, ρ −4.1 at every
 #: pixel and normals 3.2° off; with the bound σ 0.37, k 1.38, ρ ≥ 0 and 0.39°)

@@ -24,7 +24,7 @@ from scipy.optimize import least_squares
 from ..geometry import angular_error_deg, gradients_from_normals, normals_from_gradients
 from ..optim import block_arrow_levenberg_marquardt, normal_blocks
 from ..parallel import map_chunks
-from ..reflectance import K_MAX, K_MIN, MATTE_SIGMA, MIN_COS_THETA, SIGMA_MAX, SIGMA_MIN, lobe
+from ..reflectance import ALBEDO_MIN, K_MAX, K_MIN, MATTE_SIGMA, MIN_COS_THETA, SIGMA_MAX, SIGMA_MIN, lobe
 from .refine import fit_pixels, model_residual, refine_pixels
 
 #: fewest above-noise samples for a region fit.
@@ -342,40 +342,62 @@ def fit_region_model(images, lights, valid, normal, sigma, k, max_iterations=40,
     again (measured on Cycles gold rotate-and-rescan, gonio σ 0.238, k 0.452: one round gave 0.213,
     0.420 at 2.6 × the trimmed cost of a fit started from the truth, which ends at 0.244, 0.495;
     two rounds end there too).
+    The albedo is eliminated unbounded first: a bound makes the cost flat wherever it binds, and
+    the search then stalls short of the optimum (measured on the §5 study's rotate-and-rescan sheet
+    of true σ 0.9 under the exact model: 0.77 bounded, 0.88 unbounded). Where the unbounded fit ends
+    with a negative albedo on most of its pixels — a lobe grown to explain the diffuse part (measured
+    on a striped Cycles print of σ 0.38, k 1.16: σ 0.445, k 5.5, ρ −4.1) — the fit is run again
+    from its start with ρ ≥ :data:`~glossscan_core.reflectance.ALBEDO_MIN`.
     Returns (σ, k, history: [start, result]; the result holds "iterations" (both rounds),
-    "inliers" and "per_iteration", the σ, k, mean normal change (°) and relative cost decrease of
-    every accepted step).
+    "inliers", "albedo_bounded" and "per_iteration", the σ, k, mean normal change (°) and relative
+    cost decrease of every accepted step).
     """
-    P = normal.shape[0]
-    ones = np.ones(P, np.float32)
-    history, trace, iterations = [], [], 0
-    for _ in range(2):
-        start = refine_pixels(images, lights, valid, normal, sigma * ones, k * ones, 20, 0.005)
-        if not history:
-            history.append({"sigma": round(float(sigma), 5), "k": round(float(k), 5),
-                            "mean_change_deg": round(float(angular_error_deg(start.normal, normal).mean()), 4)})
+    start = refine_pixels(images, lights, valid, normal, sigma * np.ones(normal.shape[0], np.float32),
+                          k * np.ones(normal.shape[0], np.float32), 20, 0.005)
+    history = [{"sigma": round(float(sigma), 5), "k": round(float(k), 5),
+                "mean_change_deg": round(float(angular_error_deg(start.normal, normal).mean()), 4)}]
+    for albedo_min in (-np.inf, ALBEDO_MIN):
+        end = _fit_region_rounds(images, lights, valid, normal, start, sigma, k, max_iterations, tolerance, albedo_min)
+        if np.median(end.pop("albedo").min(axis=1)) >= ALBEDO_MIN:
+            break
+    end["albedo_bounded"] = bool(albedo_min == ALBEDO_MIN)
+    return end.pop("sigma"), end.pop("k"), history + [end]
+
+
+def _fit_region_rounds(images, lights, valid, normal, start, sigma, k, max_iterations, tolerance, albedo_min):
+    """The two rounds of :func:`fit_region_model`, the first from ``start`` (``normal`` refined
+    under σ, k), the albedo bounded below by ``albedo_min``: its history entry with "sigma", "k"
+    and the inliers' "albedo" (P, C) at the end."""
+    trace, iterations = [], 0
+    for round_ in range(2):
+        if round_:
+            ones = np.ones(normal.shape[0], np.float32)
+            start = refine_pixels(images, lights, valid, normal, sigma * ones, k * ones, 20, 0.005)
         inlier = start.pixel_cost <= _outlier_cap(start.pixel_cost)
         sigma, k, p, q, steps = _fit_region_once(images[:, inlier], lights, valid[:, inlier], start.normal[inlier],
-                                                 sigma, k, max_iterations - iterations, tolerance)
+                                                 sigma, k, max_iterations - iterations, tolerance, albedo_min)
         iterations += len(steps)
         trace += steps
         if iterations >= max_iterations:
             break
-    moved = angular_error_deg(normals_from_gradients(p, q), start.normal[inlier])
-    history.append({"sigma": round(sigma, 5), "k": round(k, 5), "mean_change_deg": round(float(moved.mean()), 4),
-                    "iterations": iterations, "inliers": int(inlier.sum()), "per_iteration": trace})
-    return sigma, k, history
+    ones = np.ones(p.shape[0], np.float32)
+    _, albedo, end_normal = model_residual(p, q, images[:, inlier], lights, valid[:, inlier], sigma * ones, k * ones,
+                                           -np.inf)
+    moved = angular_error_deg(end_normal, start.normal[inlier])
+    return {"sigma": round(sigma, 5), "k": round(k, 5), "mean_change_deg": round(float(moved.mean()), 4),
+            "iterations": iterations, "inliers": int(inlier.sum()), "per_iteration": trace, "albedo": albedo}
 
 
-def _fit_region_once(images, lights, valid, normal, sigma, k, max_iterations, tolerance):
-    """One Levenberg–Marquardt of :func:`fit_region_model` from (σ, k) and the normals (P, 3):
-    (σ, k, p, q, accepted steps)."""
+def _fit_region_once(images, lights, valid, normal, sigma, k, max_iterations, tolerance, albedo_min):
+    """One Levenberg–Marquardt of :func:`fit_region_model` from (σ, k) and the normals (P, 3), the
+    albedo bounded below by ``albedo_min``: (σ, k, p, q, accepted steps)."""
     ones = np.ones(normal.shape[0], np.float32)
     p, q = (g.astype(np.float64) for g in gradients_from_normals(normal, min_nz=0.2))
     g = np.array([np.log(np.clip(sigma, SIGMA_MIN, SIGMA_MAX)), np.clip(k, K_MIN, K_MAX)])
 
     def res(p, q, g):
-        return model_residual(p, q, images, lights, valid, np.float32(np.exp(g[0])) * ones, np.float32(g[1]) * ones)[0]
+        return model_residual(p, q, images, lights, valid, np.float32(np.exp(g[0])) * ones, np.float32(g[1]) * ones,
+                              albedo_min)[0]
 
     def trial(pq_g, du, dg):    # a step from (p, q, g)
         p, q, g = pq_g

@@ -6,9 +6,8 @@ Each pixel's samples I_ic over lights i and channels c are fitted by (paper §3.
 
 with the normal n ∝ (−p, −q, 1) and the albedo ρ_c eliminated in closed form (variable projection):
 ρ_c = Σ_i w_i s_i y_ic / Σ_i w_i s_i², y_ic = I_ic − lobe_i, s_i = max(0, n·s_i), w_i ∈ {0, 1} the
-sample's validity, or the lower bound given where it is below it (the least squares of one unknown
-under a bound). The residual r_ic = w_i (y_ic − s_i ρ_c) and its exact Jacobian in (p, q) —
-through n, the Lambert terms, the lobes and ρ_c (∂ρ_c = 0 where the bound holds it) — are evaluated together in one pass over a pixel's
+sample's validity. The residual r_ic = w_i (y_ic − s_i ρ_c) and its exact Jacobian in (p, q) —
+through n, the Lambert terms, the lobes and ρ_c — are evaluated together in one pass over a pixel's
 samples, and only the 2 × 2 normal equations are kept. Pixels are independent: the loop over them
 runs without the GIL (``nogil``), so the row bands of :mod:`glossscan_core.parallel` use every core.
 Samples are float32; each pixel's arithmetic is float64. Compiled by :func:`glossscan_core.compiled.kernel`.
@@ -36,9 +35,9 @@ LOBE_CUT_SIGMAS = 8.0
 
 
 @kernel(fastmath=FASTMATH, inline="always")
-def _evaluate(p, q, images, valid, j, lights, halves, sigma, k, albedo_min, albedo, scratch, normal_eq):
-    """Cost Σ r² of pixel j at gradients (p, q) with ρ_c ≥ ``albedo_min``; fills ``albedo`` (C,) and,
-    if ``normal_eq`` has 5 entries, (JₚᵀJₚ, JₚᵀJ_q, J_qᵀJ_q, Jₚᵀr, J_qᵀr). ``scratch``: (N, 7) work space."""
+def _evaluate(p, q, images, valid, j, lights, halves, sigma, k, albedo, scratch, normal_eq):
+    """Cost Σ r² of pixel j at gradients (p, q); fills ``albedo`` (C,) and, if ``normal_eq`` has 5
+    entries, (JₚᵀJₚ, JₚᵀJ_q, J_qᵀJ_q, Jₚᵀr, J_qᵀr). ``scratch``: (N, 7) work space."""
     n_lights, _, channels = images.shape
     inv = 1.0 / math.sqrt(1.0 + p * p + q * q)
     nx, ny, nz = -p * inv, -q * inv, inv
@@ -95,9 +94,6 @@ def _evaluate(p, q, images, valid, j, lights, halves, sigma, k, albedo_min, albe
         rho = num / energy
         rho_p = (num_p - rho * d_energy_p) / energy
         rho_q = (num_q - rho * d_energy_q) / energy
-        if rho < albedo_min:     # the least squares under the bound: the bound, which does not move (∂ρ = 0)
-            rho = albedo_min
-            rho_p = rho_q = 0.0
         albedo[c] = rho
         for i in range(n_lights):
             if scratch[i, 0] > 0.0:
@@ -128,12 +124,11 @@ def _angle_deg(p0, q0, p1, q1):
 
 
 @kernel(fastmath=FASTMATH)
-def fit_pixels_kernel(images, valid, lights, halves, p, q, sigma, k, albedo_min, max_iterations, tolerance_deg,
+def fit_pixels_kernel(images, valid, lights, halves, p, q, sigma, k, max_iterations, tolerance_deg,
                       albedo, cost_start, cost, iterations, moved):
     """Levenberg–Marquardt of (p, q) per pixel, in place: p, q (P,) float64 start → result.
 
-    images (N, P, C) float32, valid (N, P) bool, lights and halves (N, 3) float64, sigma, k (P,);
-    albedo_min: the albedo's lower bound (−inf: none).
+    images (N, P, C) float32, valid (N, P) bool, lights and halves (N, 3) float64, sigma, k (P,).
     Marquardt's damping (1 + λ)·diag(JᵀJ) from LAMBDA_START, × 0.3 after a step that lowers the cost
     and × 10 after one that does not; a pixel stops once an accepted step moves its normal less than
     ``tolerance_deg`` or λ passes LAMBDA_MAX. Writes albedo (P, C), cost_start and cost (P,),
@@ -148,7 +143,7 @@ def fit_pixels_kernel(images, valid, lights, halves, p, q, sigma, k, albedo_min,
     no_jacobian = np.empty(0)
     for j in range(n_pixels):
         pj, qj, sj, kj = p[j], q[j], sigma[j], k[j]
-        c = _evaluate(pj, qj, images, valid, j, lights, halves, sj, kj, albedo_min, rho, scratch, eq)
+        c = _evaluate(pj, qj, images, valid, j, lights, halves, sj, kj, rho, scratch, eq)
         cost_start[j] = c
         lam = LAMBDA_START
         done_at = 0
@@ -162,7 +157,7 @@ def fit_pixels_kernel(images, valid, lights, halves, p, q, sigma, k, albedo_min,
             dq = -(d11 * eq[4] - eq[1] * eq[3]) / det
             step = _angle_deg(pj, qj, pj + dp, qj + dq)
             last = step < tolerance_deg      # accepted, this step ends the fit: no Jacobian needed there
-            c_new = _evaluate(pj + dp, qj + dq, images, valid, j, lights, halves, sj, kj, albedo_min, rho_new, scratch,
+            c_new = _evaluate(pj + dp, qj + dq, images, valid, j, lights, halves, sj, kj, rho_new, scratch,
                               no_jacobian if last else eq_new)
             done_at = it + 1
             if c_new < c:
@@ -206,14 +201,16 @@ def _shading_and_lobes(nx, ny, nz, lights, halves, sigma, k, shading, lobes):
 
 @kernel(fastmath=FASTMATH)
 def best_of_normals_kernel(images, valid, lights, halves, candidates, sigma, k, best):
-    """best (P,) int32: per pixel, the index of the candidate normal (G, 3) under which the full model
-    (albedo eliminated) has the least cost, Σ_c (Σ_i w y² − (Σ_i w s y)² / Σ_i w s²). Candidates need
-    n_z > 0. The shading and lobes of every candidate depend on the pixel only through σ, k (a
-    region's, shared by runs of pixels): they are tabulated once per run."""
+    """best (P, M) int32: per pixel, the indices of the M candidate normals (G, 3) under which the
+    full model (albedo eliminated) has the least cost, Σ_c (Σ_i w y² − (Σ_i w s y)² / Σ_i w s²),
+    lowest first. Candidates need n_z > 0. The shading and lobes of every candidate depend on the
+    pixel only through σ, k (a region's, shared by runs of pixels): they are tabulated once per run."""
     n_lights, n_pixels, channels = images.shape
     n_candidates = candidates.shape[0]
+    n_best = best.shape[1]
     shading = np.zeros((n_candidates, n_lights))
     lobes = np.zeros((n_candidates, n_lights))
+    lowest = np.empty(n_best)
     tabulated_sigma, tabulated_k = np.nan, np.nan
     for j in range(n_pixels):
         if sigma[j] != tabulated_sigma or k[j] != tabulated_k:
@@ -221,7 +218,8 @@ def best_of_normals_kernel(images, valid, lights, halves, candidates, sigma, k, 
             for g in range(n_candidates):
                 _shading_and_lobes(candidates[g, 0], candidates[g, 1], candidates[g, 2], lights, halves,
                                    sigma[j], k[j], shading[g], lobes[g])
-        lowest = np.inf
+        lowest[:] = np.inf
+        best[j, :] = 0
         for g in range(n_candidates):
             energy = 0.0
             for i in range(n_lights):
@@ -237,9 +235,14 @@ def best_of_normals_kernel(images, valid, lights, halves, candidates, sigma, k, 
                         yy += y * y
                         sy += shading[g, i] * y
                 cost += yy - sy * sy / energy
-            if cost < lowest:
-                lowest = cost
-                best[j] = g
+            if cost < lowest[n_best - 1]:      # insert into the sorted list of the M lowest
+                m = n_best - 1
+                while m > 0 and cost < lowest[m - 1]:
+                    lowest[m] = lowest[m - 1]
+                    best[j, m] = best[j, m - 1]
+                    m -= 1
+                lowest[m] = cost
+                best[j, m] = g
 
 
 def as_kernel_inputs(images, valid, lights):

@@ -11,8 +11,8 @@ glossy region is fitted directly to the full model of
 
 over all its passes i and channels c, with σ, k held. The unknowns are the normal (two degrees of
 freedom: the height gradients p, q with n ∝ (−p, −q, 1)) and the albedo ρ_c, which for a given
-normal is linear and is eliminated in closed form (variable projection); the answer is bounded
-below by 0 (:data:`glossscan_core.reflectance.ALBEDO_MIN`), the per-pixel search is not. The two remaining
+normal is linear and is eliminated in closed form (variable projection); the search runs on the
+unbounded albedo and the result is clipped at :data:`glossscan_core.reflectance.ALBEDO_MIN`. The two remaining
 parameters are found per pixel by Levenberg–Marquardt with the exact Jacobian, compiled
 (:mod:`glossscan_core.gloss.pixel_lm`). Samples that are clipped are left out. The coplanar form
 (every light in one plane, two-lamp scanner) fits the in-plane normal part instead, vectorised
@@ -41,8 +41,9 @@ class Refinement:
     pixel_cost: np.ndarray    # (P,) sum of squared residuals per pixel at the end
 
 
-def model_residual(p, q, images, lights, valid, sigma, k):
-    """(residual (P, N·C), albedo (P, C), normal (P, 3)) of the full model at gradients p, q (P,)."""
+def model_residual(p, q, images, lights, valid, sigma, k, albedo_min=ALBEDO_MIN):
+    """(residual (P, N·C), albedo (P, C), normal (P, 3)) of the full model at gradients p, q (P,), the
+    eliminated albedo bounded below by ``albedo_min`` (−inf: unbounded)."""
     normal = normals_from_gradients(p, q)
     shading = np.maximum(np.einsum("pi,ni->np", normal, lights.astype(np.float32)), 0.0)  # (N, P), no BLAS threads
     lobe = np.stack([torrance_sparrow(normal, s, sigma, k) for s in lights])   # (N, P)
@@ -50,7 +51,7 @@ def model_residual(p, q, images, lights, valid, sigma, k):
     w = valid.astype(np.float32)
     wd = w * shading
     albedo = np.einsum("np,npc->pc", wd, y) / np.maximum((wd * shading).sum(axis=0), 1e-8)[:, None]
-    albedo = np.maximum(albedo, ALBEDO_MIN)     # least squares under ρ ≥ 0: the bound where it binds
+    albedo = np.maximum(albedo, albedo_min)     # least squares under the bound: the bound where it binds
     r = w[..., None] * (y - shading[..., None] * albedo[None])
     return np.transpose(r, (1, 0, 2)).reshape(r.shape[1], -1), albedo, normal
 
@@ -67,8 +68,9 @@ def refine_pixels(images, lights, valid, normal, sigma, k, max_iterations=30, to
     ``multistart`` the pixels whose cost per sample exceeds RESTART_COST_FACTOR × the median are
     solved again from two more starts — the mirror of the start about h of the light with the
     largest predicted lobe, and the midpoint of the two — then, where still above, from the best
-    normal of a coarse grid (:func:`grid_start`); each keeps its lowest cost. Returns a :class:`Refinement`
-    (iterations and changes of the first start).
+    normal of a coarse grid (:func:`grid_start`), and where still above, from the normals near the
+    half vectors of the pixel's brightest samples (:func:`highlight_starts`); each keeps its lowest
+    cost. Returns a :class:`Refinement` (iterations and changes of the first start).
     """
     lights = np.asarray(lights, np.float64)
     images = np.asarray(images, np.float32)
@@ -98,22 +100,25 @@ def refine_pixels(images, lights, valid, normal, sigma, k, max_iterations=30, to
             keep_better(redo, fit_pixels(images[:, redo], lights, valid[:, redo], start, sigma[redo], k[redo],
                                          max_iterations, tolerance_deg))
     if multistart and cost.size:     # what the two starts left: the best normal of a coarse grid
-        per_sample = cost / samples
-        redo = np.flatnonzero(per_sample > RESTART_COST_FACTOR * np.median(per_sample))
+        limit = RESTART_COST_FACTOR * np.median(cost / samples)
+        iterations = max(max_iterations, GRID_ITERATIONS)
+        redo = np.flatnonzero(cost / samples > limit)
         if redo.size:
             start = grid_start(images[:, redo], lights, valid[:, redo], sigma[redo], k[redo])
             keep_better(redo, fit_pixels(images[:, redo], lights, valid[:, redo], start, sigma[redo], k[redo],
-                                         max(max_iterations, GRID_ITERATIONS), tolerance_deg))
-    # the search above runs on the unbounded albedo: under ρ ≥ 0 a normal a few degrees off a narrow
-    # lobe over a dark channel cannot take its misplaced lobe back, so the cost walls in the true normal
-    # and the starts and the grid preferred normals that take the highlight into the albedo (measured on
-    # a forward-model gold sticker: 613 pixels > 5° off against 479). Where the unbounded albedo of the
-    # result is negative, the fit goes on from it under the bound.
-    negative = np.flatnonzero((albedo_out < ALBEDO_MIN).any(axis=1))
-    if negative.size:
-        res = fit_pixels(images[:, negative], lights, valid[:, negative], normal_out[negative], sigma[negative],
-                         k[negative], max_iterations, tolerance_deg, albedo_min=ALBEDO_MIN)
-        normal_out[negative], albedo_out[negative], cost[negative] = res.normal, res.albedo, res.pixel_cost
+                                         iterations, tolerance_deg))
+        redo = np.flatnonzero(cost / samples > limit)
+        for start_at, starts in highlight_starts(images[:, redo], lights, valid[:, redo], sigma[redo], k[redo]):
+            at = redo[start_at]
+            keep_better(at, fit_pixels(images[:, at], lights, valid[:, at], starts, sigma[at], k[at],
+                                       iterations, tolerance_deg))
+    # the search runs on the unbounded albedo: under ρ ≥ 0 a normal a few degrees off a narrow lobe
+    # over a dark channel cannot take its misplaced lobe back, so the cost walls in the true normal
+    # (measured on a forward-model gold sticker: 613 pixels > 5° off against 479). Refitting the
+    # normals of the pixels left with a negative albedo under the bound changed no corpus sheet by
+    # more than 0.2° (tuning half) and moved the §5 study's σ 0.7 sheet from 0.675 to 0.62: the
+    # albedo is only clipped to the bound.
+    np.maximum(albedo_out, ALBEDO_MIN, out=albedo_out)
     total = max(int(valid.sum()) * images.shape[2], 1)
     return Refinement(normal_out, albedo_out, first.iterations, first.change_deg, first.cost_start,
                       float(cost.sum() / total), cost)
@@ -148,16 +153,79 @@ def grid_start(images, lights, valid, sigma, k):
     truth's; the grid's spacing (8°) lies within the reach of the local fit."""
     grid = grid_normals()
     images, valid, lights, halves = pixel_lm.as_kernel_inputs(images, valid, lights)
-    best = np.zeros(images.shape[1], np.int32)
-    pixel_lm.best_of_normals_kernel(images, valid, lights, halves, grid.astype(np.float64),
+    return grid[best_normals(images, valid, lights, halves, grid, sigma, k, 1)[:, 0]]
+
+
+def best_normals(images, valid, lights, halves, candidates, sigma, k, m):
+    """(P, m) indices of the m candidate normals (G, 3) under which the full model explains each
+    pixel best, lowest cost first (:func:`glossscan_core.gloss.pixel_lm.best_of_normals_kernel`;
+    inputs as :func:`glossscan_core.gloss.pixel_lm.as_kernel_inputs` gives them)."""
+    best = np.zeros((images.shape[1], m), np.int32)
+    pixel_lm.best_of_normals_kernel(images, valid, lights, halves, np.asarray(candidates, np.float64),
                                     np.asarray(sigma, np.float64), np.asarray(k, np.float64), best)
-    return grid[best]
+    return best
 
 
-def fit_pixels(images, lights, valid, normal, sigma, k, max_iterations=30, tolerance_deg=1e-3, albedo_min=-np.inf):
+#: :func:`highlight_starts`: the half vectors of this many of a pixel's brightest samples, …
+HIGHLIGHT_LIGHTS = 2
+#: … the normals around each within this many σ, this many σ apart (the local fit reaches the true
+#: normal from about σ/2: measured on a tuning-half Cycles sheet, σ 0.10, k 1.35) …
+HIGHLIGHT_REACH_SIGMAS = 1.5
+HIGHLIGHT_STEP_SIGMAS = 0.5
+#: … and the local fit from this many of them, the ones of least cost
+HIGHLIGHT_FITS = 3
+
+
+def highlight_ring(h, sigma):
+    """(G, 3) unit normals within HIGHLIGHT_REACH_SIGMAS·σ (rad) of the unit half vector ``h``, on
+    rings HIGHLIGHT_STEP_SIGMAS·σ apart with points as far apart along each ring; n_z > 0.2."""
+    a = np.cross(h, (0.0, 0.0, 1.0))
+    a = a / np.linalg.norm(a) if np.linalg.norm(a) > 1e-6 else np.array([1.0, 0.0, 0.0])
+    b = np.cross(h, a)
+    out = [h]
+    step = HIGHLIGHT_STEP_SIGMAS * sigma
+    for r in np.arange(1, round(HIGHLIGHT_REACH_SIGMAS / HIGHLIGHT_STEP_SIGMAS) + 1) * step:
+        points = max(6, int(np.ceil(2 * np.pi * r / step)))
+        t = np.arange(points) * (2 * np.pi / points)
+        out += list(np.cos(r) * h + np.sin(r) * (np.cos(t)[:, None] * a + np.sin(t)[:, None] * b))
+    out = np.asarray(out)
+    return out[out[:, 2] > 0.2]
+
+
+def highlight_starts(images, lights, valid, sigma, k):
+    """Starts for pixels that every other start left in a wrong minimum: [(indices into the P
+    pixels, (len, 3) start normals)], HIGHLIGHT_LIGHTS × HIGHLIGHT_FITS per pixel.
+
+    A narrow, strong lobe makes a second minimum that takes the highlight into the albedo, the
+    normal turned toward the lamp (measured on a tuning-half Cycles sheet, σ 0.10, k 1.35: 3 % of
+    its pixels ended 18–20° off at 20× the cost of their true normal). Where a sample holds a
+    highlight the normal lies within about σ of that light's half vector: the normals around the
+    half vectors of the pixel's brightest samples (:func:`highlight_ring`) are scored by their cost
+    and the local fit runs from the best. The cost alone does not find the true one among them:
+    a point σ/2 from it still costs more than the wrong minimum.
+    """
+    if not images.shape[1]:
+        return []
+    kernel_inputs = pixel_lm.as_kernel_inputs(images, valid, lights)
+    halves = unit(half_vector(lights))
+    brightness = np.where(valid, images.mean(axis=2), -np.inf)
+    order = np.argsort(-brightness, axis=0)[:HIGHLIGHT_LIGHTS]          # (rank, P)
+    out = []
+    for light_at in order:
+        for i in range(len(lights)):
+            for s in np.unique(sigma[light_at == i]):
+                at = np.flatnonzero((light_at == i) & (sigma == s))
+                ring = highlight_ring(halves[i], float(s))
+                best = best_normals(kernel_inputs[0][:, at], kernel_inputs[1][:, at], *kernel_inputs[2:], ring,
+                                    sigma[at], k[at], min(HIGHLIGHT_FITS, len(ring)))
+                out += [(at, ring[best[:, m]]) for m in range(best.shape[1])]
+    return out
+
+
+def fit_pixels(images, lights, valid, normal, sigma, k, max_iterations=30, tolerance_deg=1e-3):
     """Levenberg–Marquardt per pixel of the gradients (p, q) from the start ``normal``
     (:func:`glossscan_core.gloss.pixel_lm.fit_pixels_kernel`: compiled, exact Jacobians), the
-    eliminated albedo bounded below by ``albedo_min`` (−inf: unbounded).
+    albedo eliminated unbounded.
 
     Each pixel stops once a step moves its normal less than ``tolerance_deg`` or its damping runs
     away. ``iterations``: the most any pixel took; ``change_deg``: per step, the mean change of the
@@ -171,7 +239,7 @@ def fit_pixels(images, lights, valid, normal, sigma, k, max_iterations=30, toler
     iterations = np.zeros(n_pixels, np.int32)
     moved = np.zeros((n_pixels, max_iterations))
     pixel_lm.fit_pixels_kernel(images, valid, lights, halves, p, q, np.asarray(sigma, np.float64),
-                               np.asarray(k, np.float64), float(albedo_min), max_iterations, tolerance_deg,
+                               np.asarray(k, np.float64), max_iterations, tolerance_deg,
                                albedo, cost_start, cost, iterations, moved)
     steps = int(iterations.max()) if n_pixels else 0
     samples = max(int(valid.sum()) * channels, 1)

@@ -51,7 +51,7 @@ def test_normal_equations_are_exact(gold_bumps):
     h = 1e-6
     for j in [*np.random.default_rng(0).choice(images.shape[1], 12, replace=False), *clipped[:4]]:
         albedo, scratch, eq = np.empty(3), np.empty((4, 7)), np.empty(5)
-        cost = pixel_lm._evaluate(p[j], q[j], im, va, j, li, ha, sigma, k, -np.inf, albedo, scratch, eq)
+        cost = pixel_lm._evaluate(p[j], q[j], im, va, j, li, ha, sigma, k, albedo, scratch, eq)
         args = (images[:, j].astype(np.float64), lights, valid[:, j].astype(float), sigma, k)
         r, rho = reference_residual(p[j], q[j], *args)
         jp = (reference_residual(p[j] + h, q[j], *args)[0] - reference_residual(p[j] - h, q[j], *args)[0]) / (2 * h)
@@ -101,9 +101,9 @@ def test_grid_start_picks_the_least_cost_normal(gold_bumps):
 
 
 def test_albedo_is_bounded_below_where_the_lobe_exceeds_the_data():
-    """Samples darker than the lobe (a lobe less a Lambert term: the unbounded albedo is −0.2): under
-    the bound the kernel and the numpy residual take ρ = 0, the least squares under ρ ≥ 0, and the
-    kernel's cost and normal equations are those of the bounded reference."""
+    """Samples darker than the lobe (a lobe less a Lambert term: the unbounded albedo is −0.2): the
+    kernel's unbounded albedo is −0.2 at no cost; the region fit's residual under ρ ≥ 0 takes ρ = 0,
+    the least squares under the bound, and costs the Lambert term left."""
     lights = np.array([d for _, d, _ in geometry_lights("three-light")])
     normal = np.array([[0.1, -0.05, 1.0]]) / np.linalg.norm([0.1, -0.05, 1.0])
     shading = np.maximum(lights @ normal[0], 0.0)
@@ -113,32 +113,22 @@ def test_albedo_is_bounded_below_where_the_lobe_exceeds_the_data():
     im, va, li, ha = pixel_lm.as_kernel_inputs(images, valid, lights)
     p, q = gradients_from_normals(normal, min_nz=0.2)
     albedo, scratch, eq = np.empty(3), np.empty((4, 7)), np.empty(5)
-    cost = pixel_lm._evaluate(p[0], q[0], im, va, 0, li, ha, 0.4, 1.2, ALBEDO_MIN, albedo, scratch, eq)
-    args = (images[:, 0].astype(np.float64), lights, valid[:, 0].astype(float), 0.4, 1.2, ALBEDO_MIN)
-    r, rho = reference_residual(p[0], q[0], *args)
-    np.testing.assert_array_equal(albedo, ALBEDO_MIN)
-    np.testing.assert_array_equal(rho, ALBEDO_MIN)
-    np.testing.assert_allclose(cost, r @ r, rtol=1e-6)
-    np.testing.assert_allclose(cost, 3 * np.sum((0.2 * shading) ** 2), rtol=1e-4)
-    h = 1e-6
-    jp = (reference_residual(p[0] + h, q[0], *args)[0] - reference_residual(p[0] - h, q[0], *args)[0]) / (2 * h)
-    jq = (reference_residual(p[0], q[0] + h, *args)[0] - reference_residual(p[0], q[0] - h, *args)[0]) / (2 * h)
-    scale = max(jp @ jp, jq @ jq)
-    np.testing.assert_allclose(eq[:3], [jp @ jp, jp @ jq, jq @ jq], rtol=1e-4, atol=1e-6 * scale)
-    np.testing.assert_allclose(eq[3:], [jp @ r, jq @ r], rtol=1e-4, atol=1e-6 * np.sqrt(scale * (r @ r)))
-    r_np, albedo_np, _ = model_residual(p, q, images.astype(np.float32), lights, valid, np.float32([0.4]),
-                                        np.float32([1.2]))
-    np.testing.assert_array_equal(albedo_np, ALBEDO_MIN)
-    np.testing.assert_allclose(np.sum(r_np ** 2), cost, rtol=1e-4)
-    # unbounded, the same samples give the negative albedo and cost nothing at the pixel's own normal
-    cost_free = pixel_lm._evaluate(p[0], q[0], im, va, 0, li, ha, 0.4, 1.2, -np.inf, albedo, scratch, eq)
+    cost_free = pixel_lm._evaluate(p[0], q[0], im, va, 0, li, ha, 0.4, 1.2, albedo, scratch, eq)
     np.testing.assert_allclose(albedo, -0.2, rtol=1e-6)
     assert cost_free < 1e-12
+    r, rho = reference_residual(p[0], q[0], images[:, 0].astype(np.float64), lights, valid[:, 0].astype(float),
+                                0.4, 1.2, ALBEDO_MIN)
+    r_np, albedo_np, _ = model_residual(p, q, images.astype(np.float32), lights, valid, np.float32([0.4]),
+                                        np.float32([1.2]))
+    np.testing.assert_array_equal(rho, ALBEDO_MIN)
+    np.testing.assert_array_equal(albedo_np, ALBEDO_MIN)
+    np.testing.assert_allclose(np.sum(r_np ** 2), r @ r, rtol=1e-4)
+    np.testing.assert_allclose(r @ r, 3 * np.sum((0.2 * shading) ** 2), rtol=1e-4)
 
 
 def test_refined_albedo_is_never_negative(gold_bumps):
-    """The per-pixel search runs on the unbounded albedo; where its result is negative the fit goes on
-    under the bound, so what refine_pixels returns is never below ALBEDO_MIN."""
+    """The per-pixel search runs on the unbounded albedo; what refine_pixels returns is clipped, never
+    below ALBEDO_MIN."""
     sheet, lights, images, valid, start = gold_bumps
     pick = np.arange(0, images.shape[1], 7)
     body = sheet.albedo.reshape(-1, 3)[pick]
@@ -150,3 +140,37 @@ def test_refined_albedo_is_never_negative(gold_bumps):
                       np.full(pick.size, K))
     assert (free.albedo < 0).any(axis=1).sum() > pick.size // 2
     assert res.albedo.min() >= ALBEDO_MIN
+
+
+def test_best_normals_are_the_least_cost_ones_in_order(gold_bumps):
+    """best_normals' m indices are the m lowest costs of the float64 reference, lowest first."""
+    from glossscan_core.gloss.refine import best_normals, highlight_ring
+    sheet, lights, images, valid, _ = gold_bumps
+    pick = np.arange(0, images.shape[1], 211)
+    ring = highlight_ring(half_vector(lights)[0], SIGMA)
+    best = best_normals(*pixel_lm.as_kernel_inputs(images[:, pick], valid[:, pick], lights), ring,
+                        np.full(pick.size, SIGMA), np.full(pick.size, K), 3)
+    for i, j in enumerate(pick):
+        args = (images[:, j].astype(np.float64), lights, valid[:, j].astype(float), SIGMA, K)
+        costs = np.array([np.sum(reference_residual(-n[0] / n[2], -n[1] / n[2], *args)[0] ** 2) for n in ring])
+        np.testing.assert_allclose(costs[best[i]], np.sort(costs)[:3], rtol=1e-6)
+
+
+@pytest.mark.parametrize("highlight_lights", [0, 2])
+def test_highlight_starts_leave_few_pixels_in_the_lambert_minimum(highlight_lights, monkeypatch):
+    """A narrow, strong lobe over a dark body (σ 0.10, k 1.35, ρ ≈ 0.25: a tuning-half corpus sheet):
+    started where photometric stereo leaves them, the local fits and the grid keep highlight pixels
+    in the minimum that takes the highlight into the albedo; the starts near the brightest samples'
+    half vectors take them to their true normals."""
+    from glossscan_core.gloss import refine
+    monkeypatch.setattr(refine, "HIGHLIGHT_LIGHTS", highlight_lights)
+    sheet = synthetic_sheet("bumps", (48, 48), 300, sigma=0.10, k=1.35, seed=6)
+    sheet.albedo[:] = (0.27, 0.21, 0.26)
+    lights = np.array([d for _, d, _ in geometry_lights("three-light")])
+    images = calibrated_passes(sheet, lights, 16, read_noise=0.0, shot_noise=0.0).reshape(4, -1, 3)
+    valid = (images < 0.98).all(axis=2)
+    start = least_squares(images[:3].reshape(3, 48, 48, 3), lights[:3]).normal.reshape(-1, 3)
+    res = refine_pixels(images, lights, valid, start, np.full(start.shape[0], 0.10), np.full(start.shape[0], 1.35))
+    off = int((angular_error_deg(res.normal, sheet.normal.reshape(-1, 3)) > 5.0).sum())
+    # measured: 61 of 2304 pixels > 5° off without these starts, 4 with them
+    assert off < 10 if highlight_lights else off > 40

@@ -132,3 +132,19 @@ def test_region_gloss_on_noise_free_data_keeps_every_pixel():
     from glossscan_core.gloss import fit
     assert fit._outlier_cap(np.zeros(10)) == np.inf
     assert fit._outlier_cap(np.array([0.0, 1.0, 1.0])) == fit.SEARCH_OUTLIER_FACTOR
+
+
+@pytest.mark.parametrize("albedo, bounded", [(0.5, False), (0.0, True)])
+def test_region_gloss_bounds_the_albedo_only_where_the_unbounded_fit_goes_negative(albedo, bounded):
+    """A black glossy ink (ρ 0) reads a negative albedo on most pixels from noise alone: its fit is
+    redone with ρ ≥ 0; a coloured sheet keeps the unbounded fit. Both recover σ, k."""
+    from glossscan_core.gloss import fit
+    sheet = synthetic_sheet("bumps", (40, 40), 300, sigma=0.2, k=0.3, seed=4)
+    sheet.albedo[:] = albedo
+    lights = np.array([d for _, d, _ in geometry_lights("three-light")])
+    images = calibrated_passes(sheet, lights, 16, seed=4).reshape(len(lights), -1, 3)
+    normal = sheet.normal.reshape(-1, 3)     # photometric stereo has no diffuse light to work with on black
+    sigma, k, history = fit.fit_region_model(images, lights, np.ones(images.shape[:2], bool), normal, 0.25, 0.2)
+    # measured: ρ 0.5 σ 0.1998, k 0.3000 unbounded; ρ 0 σ 0.1985, k 0.2983 bounded
+    assert history[-1]["albedo_bounded"] is bounded
+    assert abs(sigma / 0.2 - 1) < 0.02 and abs(k / 0.3 - 1) < 0.02
