@@ -21,6 +21,7 @@ over pixels with forward differences (:mod:`glossscan_core.optim`).
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.stats import chi2
 
 from ..geometry import gradients_from_normals, half_vector, normals_from_gradients, unit
 from ..optim import block_arrow_levenberg_marquardt, damped_step_2x2, normal_blocks, update_damping
@@ -69,8 +70,11 @@ def refine_pixels(images, lights, valid, normal, sigma, k, max_iterations=30, to
     solved again from two more starts — the mirror of the start about h of the light with the
     largest predicted lobe, and the midpoint of the two — then, where still above, from the best
     normal of a coarse grid (:func:`grid_start`), and where still above, from the normals near the
-    half vectors of the pixel's brightest samples (:func:`highlight_starts`); each keeps its lowest
-    cost. Returns a :class:`Refinement` (iterations and changes of the first start).
+    half vectors of the pixel's brightest samples (:func:`highlight_starts`), kept only where they
+    explain the pixel as well as the restart cost asks (where the gloss itself is wrong they found
+    lower costs at worse normals: measured on a Cycles print of true σ 0.28, k 1.03, fitted as
+    σ 0.056, k 1.35, 2.8° → 9.1° mean); each keeps its lowest cost. Returns a :class:`Refinement`
+    (iterations and changes of the first start).
     """
     lights = np.asarray(lights, np.float64)
     images = np.asarray(images, np.float32)
@@ -79,8 +83,8 @@ def refine_pixels(images, lights, valid, normal, sigma, k, max_iterations=30, to
     first = fit_pixels(images, lights, valid, normal, sigma, k, max_iterations, tolerance_deg)
     normal_out, albedo_out, cost = first.normal, first.albedo, first.pixel_cost
 
-    def keep_better(redo, res):      # a restart's result where it explains a pixel better
-        take = res.pixel_cost < cost[redo]
+    def keep_better(redo, res, below=np.inf):   # a restart's result where it explains a pixel better
+        take = (res.pixel_cost < cost[redo]) & (res.pixel_cost / samples[redo] <= below)
         normal_out[redo[take]] = res.normal[take]
         albedo_out[redo[take]] = res.albedo[take]
         cost[redo[take]] = res.pixel_cost[take]
@@ -107,11 +111,11 @@ def refine_pixels(images, lights, valid, normal, sigma, k, max_iterations=30, to
             start = grid_start(images[:, redo], lights, valid[:, redo], sigma[redo], k[redo])
             keep_better(redo, fit_pixels(images[:, redo], lights, valid[:, redo], start, sigma[redo], k[redo],
                                          iterations, tolerance_deg))
-        redo = np.flatnonzero(cost / samples > limit)
+        redo = np.flatnonzero(unexplained(cost / samples, samples, images.shape[2]))
         for start_at, starts in highlight_starts(images[:, redo], lights, valid[:, redo], sigma[redo], k[redo]):
             at = redo[start_at]
             keep_better(at, fit_pixels(images[:, at], lights, valid[:, at], starts, sigma[at], k[at],
-                                       iterations, tolerance_deg))
+                                       max_iterations, tolerance_deg), limit)
     # the search runs on the unbounded albedo: under ρ ≥ 0 a normal a few degrees off a narrow lobe
     # over a dark channel cannot take its misplaced lobe back, so the cost walls in the true normal
     # (measured on a forward-model gold sticker: 613 pixels > 5° off against 479). Refitting the
@@ -164,6 +168,23 @@ def best_normals(images, valid, lights, halves, candidates, sigma, k, m):
     pixel_lm.best_of_normals_kernel(images, valid, lights, halves, np.asarray(candidates, np.float64),
                                     np.asarray(sigma, np.float64), np.asarray(k, np.float64), best)
     return best
+
+
+#: :func:`highlight_starts` are tried where a pixel's cost exceeds what noise alone would give it
+#: with this probability (:func:`unexplained`), not at the other restarts' 2 × the median: those
+#: starts cost a few local fits a pixel
+HIGHLIGHT_FALSE_ALARM = 1e-3
+
+
+def unexplained(per_sample, samples, channels):
+    """(P,) bool: pixels whose cost per sample exceeds the median by more than χ² noise would with
+    probability HIGHLIGHT_FALSE_ALARM: the χ² quantile over the χ² median, with the degrees of
+    freedom of the median pixel (its samples × channels less the normal's 2 and the albedo's
+    ``channels`` unknowns; 3.8× for four lights and three channels). Residuals are not χ² where the
+    model is inexact or the noise differs between materials: on a forward-model print of
+    paper and dark ink it took in 7 % of the pixels."""
+    dof = max(float(np.median(samples)) * channels - 2 - channels, 1.0)
+    return per_sample > chi2.ppf(1.0 - HIGHLIGHT_FALSE_ALARM, dof) / chi2.median(dof) * np.median(per_sample)
 
 
 #: :func:`highlight_starts`: the half vectors of this many of a pixel's brightest samples, …
