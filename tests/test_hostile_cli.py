@@ -166,12 +166,15 @@ def test_out_of_memory_is_one_clean_line(tmp_path):
 
 def test_ctrl_c_exits_130_with_one_line(tmp_path):
     env = {**hostile.child_env(), "PYTHONUNBUFFERED": "1"}
+    # Ctrl-C in a terminal: SIGINT at its default in the child. A test run started in the background
+    # (`make test &`) ignores SIGINT; the child would inherit that, and Python keeps an ignored SIGINT ignored
     proc = subprocess.Popen([sys.executable, "-m", "glossscan_core.cli", "demo", "--size", "128", "--out",
                              str(tmp_path / "demo")], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True)
+                            text=True, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     first = proc.stdout.readline()              # the scan is simulated: reconstruct runs now
     assert first.startswith("1. "), first + proc.stderr.read()
     time.sleep(0.2)
+    assert proc.poll() is None, "the demo ended before Ctrl-C was sent: nothing was interrupted"
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 130, err
