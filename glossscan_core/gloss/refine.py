@@ -21,7 +21,7 @@ over pixels with forward differences (:mod:`glossscan_core.optim`).
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.stats import chi2
+from scipy.special import chdtri
 
 from ..geometry import gradients_from_normals, half_vector, normals_from_gradients, unit
 from ..optim import block_arrow_levenberg_marquardt, damped_step_2x2, normal_blocks, update_damping
@@ -184,7 +184,7 @@ def unexplained(per_sample, samples, channels):
     model is inexact or the noise differs between materials: on a forward-model print of
     paper and dark ink it took in 7 % of the pixels."""
     dof = max(float(np.median(samples)) * channels - 2 - channels, 1.0)
-    return per_sample > chi2.ppf(1.0 - HIGHLIGHT_FALSE_ALARM, dof) / chi2.median(dof) * np.median(per_sample)
+    return per_sample > chdtri(dof, HIGHLIGHT_FALSE_ALARM) / chdtri(dof, 0.5) * np.median(per_sample)
 
 
 #: :func:`highlight_starts`: the half vectors of this many of a pixel's brightest samples, …
