@@ -22,7 +22,6 @@ from .passes import open_readers
 from .publish import MapSetSink, claim_map_set
 from .report import build_report, region_peak_albedo
 from .tiles import (
-    BANDED_METHODS,
     GLOBAL_PIXELS,
     SheetResult,
     band_stage,
@@ -40,7 +39,6 @@ MAX_WINDOW = 1001
 def check_options(window, max_regions):
     """GlossScanError unless ``window`` is an odd whole number of pixels from 3 to MAX_WINDOW and
     ``max_regions`` a whole number from 1 to regions.MAX_REGIONS (checked before any work)."""
-    from ..errors import GlossScanError
     from ..regions import MAX_REGIONS
     if isinstance(window, bool) or not isinstance(window, int) or not (3 <= window <= MAX_WINDOW and window % 2):
         raise GlossScanError(f"the gloss window is {window!r} px; give an odd number of pixels from 3 to "
@@ -61,7 +59,8 @@ def reconstruct(session_dir, out_dir, method="auto", force=False, window=31, max
     only with ``force``, and never when it is, holds or lies inside the session. A session whose passes
     cannot give a result (:mod:`.validate`) raises UnsolvableSessionError before the expensive stages.
     A sheet of more than tiles.GLOBAL_PIXELS is reconstructed in bands of rows (:mod:`.tiles`) within
-    ``max_memory`` bytes (None: what the machine has free); ``band_rows`` forces the band height and
+    ``max_memory`` bytes (None: what the machine has free), or held whole by the global methods
+    where that fits (:func:`.tiles.plan_tiles`); ``band_rows`` forces the band height and
     ``sheet_pixels`` sets the most pixels of the sheet stage's subsample (tests, benchmarks);
     ``band_map`` computes the bands elsewhere (:func:`.tiles.band_stage`: on a Dask cluster).
     """
@@ -72,12 +71,7 @@ def reconstruct(session_dir, out_dir, method="auto", force=False, window=31, max
     # passes as scanned; session: what the estimators see, lights in the sheet frame
     plan = plan_reconstruction(load_session(session_dir), method)
     with claim_map_set(plan.session, out_dir, force, progress) as output:
-        tiles = plan_tiles(plan.session, window, max_memory, sheet_pixels, band_rows)
-        if tiles.banded and plan.method not in BANDED_METHODS:
-            raise GlossScanError(f"{plan.method} is a global method and this {plan.session.width} × "
-                                 f"{plan.session.height} px sheet is larger than {sheet_pixels / 1e6:g} Mpx; scan it "
-                                 "at a lower dpi, or with three lights or the sheet turned (photometric stereo), "
-                                 "which run in bands")
+        tiles = plan_tiles(plan.session, window, max_memory, sheet_pixels, band_rows, plan.method)
         return _reconstruct(plan, output, window, max_regions, progress, joint_refinement, t_start, tiles,
                             band_map)
 

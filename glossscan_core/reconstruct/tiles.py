@@ -10,7 +10,8 @@ neighbours (the per-pixel gloss windows), with those parameters fixed: photometr
 joint refinement with the region's σ, k, the per-pixel σ, k. Only the band and the sheet stage's
 subsample are held; the maps go to their files band by band. The band height follows from the
 memory the run may use (``--max-memory``, default the memory the machine has free) and from the
-memory the bands before it were measured to take (:class:`AdaptiveBands`).
+memory the bands before it were measured to take (:class:`AdaptiveBands`). The global methods
+hold a large sheet whole where the memory allows (:func:`plan_tiles`).
 """
 import math
 import os
@@ -22,10 +23,16 @@ from ..errors import GlossScanError
 
 #: the sheet stage reads at most about this many pixels (every stride-th row and column)
 GLOBAL_PIXELS = 4_000_000
-#: working memory of the band stage per pixel of a band, bytes (the passes' band, its maps, the
-#: refinement's samples: measured 108 from the peak resident memory at 512 and 2048 rows a band on
-#: an A4 print at 600 dpi, 4 passes, with the joint refinement; with a margin)
-BAND_BYTES_PER_PIXEL = 120
+#: working memory of the band stage per pixel of a band by method, bytes: psn, the passes' band,
+#: its maps and the refinement's samples (measured 108 from the peak resident memory at 512 and
+#: 2048 rows a band on an A4 print at 600 dpi, 4 passes, with the joint refinement); ps2, the
+#: two-lamp chain on the band (measured 488 from the peak resident memory of whole reconstructs of
+#: 512² and 1024² px prints, three passes); with a margin
+BAND_BYTES_PER_PIXEL = {"psn": 120, "ps2": 600}
+#: memory of a whole reconstruct per pixel for the methods held whole above GLOBAL_PIXELS, bytes:
+#: ps2 as above, sfs its SFS runs (measured 616 from whole reconstructs of 512² and 768² px prints,
+#: two passes); with a margin
+WHOLE_BYTES_PER_PIXEL = {"ps2": 600, "sfs": 750}
 #: working memory of the sheet stage per pixel of its subsample, bytes (the whole chain on four
 #: passes: measured 137 on the A4 print's 3.9 Mpx subsample and on an A3 print's at 1200 dpi)
 SHEET_BYTES_PER_PIXEL = 150
@@ -100,17 +107,32 @@ class TilePlan:
                 "max_memory_bytes": self.budget}
 
 
-def plan_tiles(session, window, max_memory=None, global_pixels=GLOBAL_PIXELS, band_rows=None):
+def plan_tiles(session, window, max_memory=None, global_pixels=GLOBAL_PIXELS, band_rows=None, method="psn"):
     """The :class:`TilePlan` of ``session`` for a gloss ``window`` (px) within ``max_memory`` bytes
-    (None: :func:`available_memory`). ``band_rows`` forces the band height (tests, benchmarks).
+    (None: :func:`available_memory`) by ``method``. ``band_rows`` forces the band height (tests,
+    benchmarks).
 
-    Raises GlossScanError when the budget cannot hold the sheet stage and one band of MIN_BAND_ROWS.
+    A sheet of more than ``global_pixels`` is banded, except by the global methods where the budget
+    holds the sheet whole (WHOLE_BYTES_PER_PIXEL): shape from shading always (it is not banded),
+    two-lamp photometric stereo unless ``band_rows`` is given, since its signs and lobes are then
+    found over the whole sheet, not band by band. Raises GlossScanError when the budget cannot hold
+    the sheet stage and one band of MIN_BAND_ROWS, or shape from shading's whole sheet.
     """
     h, w = session.height, session.width
     if band_rows is not None and (isinstance(band_rows, bool) or not isinstance(band_rows, int) or band_rows < 1):
         raise GlossScanError(f"--band-rows {band_rows!r}: give a whole number of rows from 1")
     budget = int(max_memory) if max_memory is not None else available_memory()
     stride = max(1, math.ceil(math.sqrt(h * w / global_pixels)))
+    if stride > 1 and method in WHOLE_BYTES_PER_PIXEL:
+        whole = BASE_BYTES + WHOLE_BYTES_PER_PIXEL[method] * h * w
+        if whole <= budget and (method not in BANDED_METHODS or band_rows is None):
+            stride = 1
+        elif method not in BANDED_METHODS:
+            given = "--max-memory" if max_memory is not None else "free memory"
+            raise GlossScanError(f"shape from shading is global: this {w} × {h} px sheet needs about "
+                                 f"{whole / 2**30:.1f} GiB held whole, and the run may use {budget / 2**30:.1f} GiB "
+                                 f"({given}); give a larger --max-memory, scan at a lower dpi, or scan under more "
+                                 "lamps (photometric stereo runs in bands)")
     # the gloss windows' cells (window / 5 px) stay aligned from band to band when the overlap and
     # every band start are whole cells; a window and two cells on each side cover the box filter
     # and the bilinear interpolation of the cells
@@ -120,11 +142,13 @@ def plan_tiles(session, window, max_memory=None, global_pixels=GLOBAL_PIXELS, ba
         return TilePlan(1, h, 0, budget)
     if band_rows is None:
         # the sheet stage's maps are let go before the bands start: the larger of the two stages counts
-        sheet = BASE_BYTES + SHEET_BYTES_PER_PIXEL * math.ceil(h / stride) * math.ceil(w / stride)
-        rows = (budget - BASE_BYTES - WRITER_BYTES_PER_COLUMN * w) // (BAND_BYTES_PER_PIXEL * w) - 2 * overlap
+        sheet = (BASE_BYTES + max(SHEET_BYTES_PER_PIXEL, WHOLE_BYTES_PER_PIXEL.get(method, 0))
+                 * math.ceil(h / stride) * math.ceil(w / stride))
+        per_pixel = BAND_BYTES_PER_PIXEL[method]
+        rows = (budget - BASE_BYTES - WRITER_BYTES_PER_COLUMN * w) // (per_pixel * w) - 2 * overlap
         if rows < MIN_BAND_ROWS or sheet > budget:
             need = max(sheet, BASE_BYTES + w * (WRITER_BYTES_PER_COLUMN
-                                                + BAND_BYTES_PER_PIXEL * (MIN_BAND_ROWS + 2 * overlap)))
+                                                + per_pixel * (MIN_BAND_ROWS + 2 * overlap)))
             given = "--max-memory" if max_memory is not None else "free memory"
             raise GlossScanError(f"a {w} × {h} px sheet needs at least {need / 2**30:.1f} GiB of memory, and the "
                                  f"run may use {budget / 2**30:.1f} GiB ({given}); give a larger --max-memory, or "
@@ -244,9 +268,11 @@ def band_session(session, readers, rows):
     return replace(session, height=rows.stop - rows.start), {i: RowWindow(r, rows) for i, r in readers.items()}
 
 
-#: methods whose normals are local (per pixel): the band stage computes them band by band. Two-lamp
-#: photometric stereo (sign propagation) and shape from shading (iterations) are global.
-BANDED_METHODS = ("psn",)
+#: methods the band stage runs band by band: photometric stereo is per pixel; two-lamp photometric
+#: stereo, whose signs are propagated and whose lobes are fitted over what it is given, runs on each
+#: band (with its overlap) of a sheet too large to hold whole. Shape from shading (coarse-to-fine
+#: iterations over the whole image) is not banded.
+BANDED_METHODS = ("psn", "ps2")
 
 
 @dataclass

@@ -1,4 +1,6 @@
 """Large sheets in bands of rows: the banded maps against one band, seams, memory plans (forward model)."""
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -119,9 +121,48 @@ def test_memory_sizes_parse_and_bad_ones_say_how():
             parse_memory(bad)
 
 
-def test_a_global_method_on_a_large_sheet_says_what_to_do(tmp_path):
+@pytest.fixture(scope="module")
+def two_lamp_sheets(tmp_path_factory):
+    """A two-ink glossy print under two lamps + reflector, reconstructed in two bands and held whole."""
+    folder = tmp_path_factory.mktemp("two-lamp-tiles")
+    sheet = synthetic_sheet("print", size=(128, 128), seed=4)
+    write_synthetic_session(sheet, folder / "session", "two-lamp", seed=1)
+    reports = {"bands": reconstruct(folder / "session", folder / "bands", sheet_pixels=128 * 128 // 4, band_rows=66),
+               "whole": reconstruct(folder / "session", folder / "whole", sheet_pixels=128 * 128 // 4)}
+    return sheet, reports, {name: MapSet.read(folder / name) for name in reports}
+
+
+def test_two_lamp_sheets_too_large_to_hold_whole_run_in_bands(two_lamp_sheets):
+    """Each band runs two-lamp photometric stereo on its rows and overlap (its own lobe fit and
+    signs); the maps are as good as the sheet's held whole and the seams do not show."""
+    sheet, reports, maps = two_lamp_sheets
+    assert reports["bands"]["method"] == reports["whole"]["method"] == "ps2"
+    assert reports["bands"]["tiling"]["band_starts"] == [0, 66]
+    # above the sheet stage's pixels, but held whole where the memory allows: one stage
+    assert reports["whole"]["tiling"] == {"banded": False, "bands": 1}
+    a, b = maps["whole"], maps["bands"]
+    truth = {name: angular_error_deg(m.normal.reshape(-1, 3), sheet.normal.reshape(-1, 3)).mean()
+             for name, m in maps.items()}
+    assert truth["bands"] < truth["whole"] + 0.25, truth        # measured 1.36° against 1.41° (bands of 64 rows)
+    assert angular_error_deg(a.normal.reshape(-1, 3), b.normal.reshape(-1, 3)).mean() < 0.5   # measured 0.24°
+    x, y = (m.normal.reshape(128, 128, 3) for m in (a, b))
+    jump_banded, jump_whole = (float(np.abs(n[66] - n[65]).mean()) for n in (y, x))
+    assert jump_banded < 1.5 * jump_whole + 1e-3, (jump_banded, jump_whole)
+
+
+def test_the_global_methods_are_held_whole_where_the_memory_allows(tmp_path):
     sheet = synthetic_sheet("bumps", size=(64, 64))
-    write_synthetic_session(sheet, tmp_path / "s", "two-lamp")
-    with pytest.raises(GlossScanError, match="global method"):
-        reconstruct(tmp_path / "s", tmp_path / "m", method="ps2", sheet_pixels=1000)
+    write_synthetic_session(sheet, tmp_path / "s", "one-lamp")
+    session = load_session(tmp_path / "s")
+    assert not plan_tiles(session, 31, max_memory=2 << 30, global_pixels=1000, method="sfs").banded
+    assert not plan_tiles(session, 31, max_memory=2 << 30, global_pixels=1000, method="ps2").banded
+    # two lamps in bands when asked for, or when the sheet does not fit whole
+    assert plan_tiles(session, 31, max_memory=2 << 30, global_pixels=1000, band_rows=16, method="ps2").banded
+    a4 = replace(session, width=4960, height=7016)              # 600 dpi: about 20 GiB held whole
+    assert plan_tiles(a4, 31, max_memory=8 << 30, method="ps2").banded
+    with pytest.raises(GlossScanError, match="shape from shading is global.*GiB held whole"):
+        plan_tiles(a4, 31, max_memory=8 << 30, method="sfs")
+    # shape from shading is global: a sheet it cannot hold whole is refused before any work
+    with pytest.raises(GlossScanError, match="shape from shading is global.*GiB held whole.*--max-memory"):
+        reconstruct(tmp_path / "s", tmp_path / "m", method="sfs", sheet_pixels=1000, max_memory=100 << 20)
     assert not (tmp_path / "m").exists()
