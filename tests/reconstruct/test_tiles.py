@@ -143,8 +143,8 @@ def test_two_lamp_sheets_too_large_to_hold_whole_run_in_bands(two_lamp_sheets):
     a, b = maps["whole"], maps["bands"]
     truth = {name: angular_error_deg(m.normal.reshape(-1, 3), sheet.normal.reshape(-1, 3)).mean()
              for name, m in maps.items()}
-    assert truth["bands"] < truth["whole"] + 0.25, truth        # measured 1.36° against 1.41° (bands of 64 rows)
-    assert angular_error_deg(a.normal.reshape(-1, 3), b.normal.reshape(-1, 3)).mean() < 0.5   # measured 0.24°
+    assert truth["bands"] < truth["whole"] + 0.25, truth        # measured 1.35° against 1.41°
+    assert angular_error_deg(a.normal.reshape(-1, 3), b.normal.reshape(-1, 3)).mean() < 0.5   # measured 0.16°
     x, y = (m.normal.reshape(128, 128, 3) for m in (a, b))
     jump_banded, jump_whole = (float(np.abs(n[66] - n[65]).mean()) for n in (y, x))
     assert jump_banded < 1.5 * jump_whole + 1e-3, (jump_banded, jump_whole)
