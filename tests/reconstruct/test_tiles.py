@@ -166,3 +166,15 @@ def test_the_global_methods_are_held_whole_where_the_memory_allows(tmp_path):
     with pytest.raises(GlossScanError, match="shape from shading is global.*GiB held whole.*--max-memory"):
         reconstruct(tmp_path / "s", tmp_path / "m", method="sfs", sheet_pixels=1000, max_memory=100 << 20)
     assert not (tmp_path / "m").exists()
+
+def test_the_sheet_stage_fits_its_regions_on_as_many_pixels_as_the_whole_sheet():
+    """The region model's sample follows the region's area: a subsample of every third row and
+    column draws as many pixels as the sheet held whole (else the σ, k of the two differ by the
+    sampling noise of two sample sizes)."""
+    from glossscan_core.reconstruct.gloss import REGION_SAMPLE_MAX, REGION_SAMPLE_MIN, region_sample_size
+    pitch = 25.4 / 600
+    for pixels in (9 * 100_000, 9 * 1_000_000, 9 * 3_900_000):
+        assert region_sample_size(pixels // 9, 3 * pitch) == region_sample_size(pixels, pitch)
+    assert region_sample_size(256 * 256, 25.4 / 300) == REGION_SAMPLE_MIN     # the corpus' sheets
+    assert region_sample_size(35_000_000, pitch) == REGION_SAMPLE_MAX         # an A4 page at 600 dpi
+    assert region_sample_size(900, pitch) == 900                              # never more than it has
