@@ -185,12 +185,15 @@ def glossy_reflectance_map(p, qr, light, sigma, c, step=1e-4):
 
 
 def _sweeps(irr, light, p, qr, z, s_weight, ps, qs, mu, iterations, tolerance, z_step="poisson", use=None,
-            gloss=None):
+            gloss=None, hold=None):
     """Zheng–Chellappa sweeps at one level; returns (p, q_r, Z, sweeps run).
 
     ``use`` (H, W) in [0, 1] weighs the brightness and intensity-gradient terms per pixel (0 where
     the pass cannot be Lambertian, e.g. a highlight); integrability fills those pixels in.
+    ``hold`` (H, W) bool: pixels whose p, q_r stay as given (a boundary condition).
     """
+    if hold is not None:
+        held_p, held_q = p[hold], qr[hold]
     mu1, mu2, mu3, mu4 = mu
     if use is not None:
         mu1, mu2 = mu1 * use, mu2 * use
@@ -221,6 +224,8 @@ def _sweeps(irr, light, p, qr, z, s_weight, ps, qs, mu, iterations, tolerance, z
         dp = (c1 * a22 - c2 * a12) / det
         dq = (c2 * a11 - c1 * a12) / det
         p, qr = p + dp, qr + dq
+        if hold is not None:
+            p[hold], qr[hold] = held_p, held_q
         if z_step == "jacobi":
             z = z + 0.25 * (c3 + dp + dq)
         if float(np.mean(np.abs(dp) + np.abs(dq))) < tolerance:
@@ -228,7 +233,21 @@ def _sweeps(irr, light, p, qr, z, s_weight, ps, qs, mu, iterations, tolerance, z
     return p, qr, z, done
 
 
-def specular_peak_weight(specular, smoothing_px=1.0, contrast=0.05, top_fraction=0.3):
+def _smoothed(specular, smoothing_px):
+    return gaussian_filter(np.asarray(specular, dtype=np.float32), smoothing_px, mode="nearest")
+
+
+def _peak_levels(spec):
+    return float(np.percentile(spec, 99.9)), float(np.median(spec))
+
+
+def specular_peak_levels(specular, smoothing_px=1.0):
+    """(peak, background) of :func:`specular_peak_weight`: the 99.9th percentile and the median of
+    the smoothed ``specular``."""
+    return _peak_levels(_smoothed(specular, smoothing_px))
+
+
+def specular_peak_weight(specular, smoothing_px=1.0, contrast=0.05, top_fraction=0.3, levels=None):
     """S(x, y) ∈ [0, 1] of the paper's specular term: where the reflector pass peaks.
 
     ``specular``: (H, W) specular component of the reflector pass (pass − ρ·max(0, n·s), pixel
@@ -238,10 +257,11 @@ def specular_peak_weight(specular, smoothing_px=1.0, contrast=0.05, top_fraction
     ``top_fraction`` of the way from the background to the peak; S rises linearly from 0 there to
     1 at the peak. No pixel qualifies (S ≡ 0) unless the peak stands ``contrast`` (relative)
     above the background: on a flat sheet, or under a lobe too broad to locate n, the term is off.
+    ``levels``: the (peak, background) of the whole sheet (:func:`specular_peak_levels`), where
+    ``specular`` is a band of it.
     """
-    spec = gaussian_filter(np.asarray(specular, dtype=np.float32), smoothing_px, mode="nearest")
-    peak = float(np.percentile(spec, 99.9))
-    background = float(np.median(spec))
+    spec = _smoothed(specular, smoothing_px)
+    peak, background = _peak_levels(spec) if levels is None else levels
     if not np.isfinite(peak) or peak <= 0 or peak - background < contrast * peak:
         return np.zeros(spec.shape, np.float32)
     start = peak - top_fraction * (peak - background)
@@ -250,7 +270,8 @@ def specular_peak_weight(specular, smoothing_px=1.0, contrast=0.05, top_fraction
 
 def shape_from_shading(image, light, albedo, specular_mask=None, specular_light=None, mu=DEFAULT_MU,
                        levels=None, iterations=DEFAULT_ITERATIONS, tolerance=DEFAULT_TOLERANCE,
-                       z_step="poisson", valid=None, highlight_margin=0.03, highlight_dilation=3, gloss=None):
+                       z_step="poisson", valid=None, highlight_margin=0.03, highlight_dilation=3, gloss=None,
+                       start=None, hold=None):
     """Normals of a sheet from one lamp pass by Zheng–Chellappa SFS (paper §3.2, eqs. 1–2).
 
     image: (H, W) or (H, W, C) float32 pass in docs/conventions.md units (a Lambertian ρ·max(0, n·s)),
@@ -262,7 +283,12 @@ def shape_from_shading(image, light, albedo, specular_mask=None, specular_light=
     COARSEST_EDGE px). iterations: cap of sweeps per level; a level stops early when the mean
     update |δp| + |δq| falls below ``tolerance``. gloss: optional (σ, k) (scalars or (H, W) maps,
     σ in radians, k in pixel units) of the lamp's own specular lobe, which then enters R(p, q)
-    (:func:`glossy_reflectance_map`) instead of the highlight exclusion.
+    (:func:`glossy_reflectance_map`) instead of the highlight exclusion. start: optional (p, q)
+    (H, W) sheet-frame gradients to start from (a coarser solution upsampled: a band of a large
+    sheet, :mod:`glossscan_core.reconstruct.tiles`); the pyramid then has ``levels`` levels
+    (default 1), its coarsest starting from ``start`` reduced to it. hold: optional (H, W) bool,
+    with ``start``: pixels whose gradients stay at ``start`` at every level (a band's edges that
+    lie inside the sheet, which a free border would let drift).
 
     Memory: the whole image at once, since SFS is global; peak ≈ 390 bytes per pixel (measured
     with tracemalloc at 384² px, float64 work maps). Time ≈ 0.14 ms per pixel at the defaults.
@@ -306,23 +332,44 @@ def shape_from_shading(image, light, albedo, specular_mask=None, specular_light=
     else:
         s_weight, ps, qs = np.zeros((h, w)), 0.0, 0.0
 
-    if levels is None:
+    if start is not None:
+        start = tuple(np.asarray(v, dtype=np.float64) for v in start)
+        if any(v.shape != (h, w) or not np.isfinite(v).all() for v in start):
+            raise SFSInputError(f"the start gradients must be two finite {h}×{w} maps (p, q)")
+        if hold is not None and np.shape(hold) != (h, w):
+            raise SFSInputError(f"the held pixels must be a {h}×{w} mask, got {np.shape(hold)}")
+        levels = 1 if levels is None else levels
+    elif hold is not None:
+        raise SFSInputError("held pixels keep the start gradients: give start=(p, q) with hold")
+    elif levels is None:
         levels = 1
         while min(h, w) / 2 ** levels >= COARSEST_EDGE:
             levels += 1
-    pyramid = [(irr, s_weight, use) + ((g_sigma, g_c) if gloss is not None else ())]
+    pyramid = [(irr, s_weight, use) + ((g_sigma, g_c) if gloss is not None else ())
+               + ((start[0], -start[1], np.asarray(hold if hold is not None else np.zeros((h, w)), np.float64))
+                  if start is not None else ())]
     for _ in range(levels - 1):
         pyramid.append(tuple(_down(x) for x in pyramid[-1]))
     p = qr = z = None
     done = []
-    for lev_irr, lev_s, lev_use, *lev_gloss in reversed(pyramid):
+    for lev_irr, lev_s, lev_use, *lev_rest in reversed(pyramid):
         shape = lev_irr.shape
-        if p is None:
+        lev_gloss = lev_rest[:2] if gloss is not None else ()
+        lev_hold = None
+        if start is not None:
+            lev_hold = lev_rest[-1] > 0.5
+            lev_hold = lev_hold if lev_hold.any() else None
+        if p is None and start is not None:
+            p, qr = lev_rest[-3].copy(), lev_rest[-2].copy()
+            z = integrate_forward(p, qr)
+        elif p is None:
             p, qr, z = np.zeros(shape), np.zeros(shape), np.zeros(shape)
         else:
             p, qr, z = _up(p, shape), _up(qr, shape), 2.0 * _up(z, shape)
+        if lev_hold is not None:                 # the held pixels take the start at this level
+            p[lev_hold], qr[lev_hold] = lev_rest[-3][lev_hold], lev_rest[-2][lev_hold]
         p, qr, z, n = _sweeps(lev_irr, light, p, qr, z, lev_s, ps, qs, mu, iterations, tolerance, z_step,
-                              lev_use, tuple(lev_gloss) if lev_gloss else None)
+                              lev_use, tuple(lev_gloss) if lev_gloss else None, lev_hold)
         done.append(n)
     q = -qr
     normal = normals_from_gradients(p.astype(np.float32), q.astype(np.float32))

@@ -35,10 +35,17 @@ class NormalMaps:
     unsolved: np.ndarray
     sign_confidence: np.ndarray | None = None
     method_report: dict | None = None
+    #: what a band of a large sheet needs of this (sheet stage) result to run the method on its own
+    #: rows (:class:`SFSBandModel`), or None
+    band_model: object = None
 
 
-def estimate_normals(session, readers, clipped_counts, progress=None, method=None):
+def estimate_normals(session, readers, clipped_counts, progress=None, method=None, band=None):
     """:class:`NormalMaps` by ``method`` (default: what :func:`choose_method` picks).
+
+    ``band``: (the sheet stage's NormalMaps.band_model, the rows of the sheet that ``session`` is,
+    the sheet's height) where ``session`` is a band of a large sheet (:mod:`.tiles`) and the method
+    needs the sheet's solution (sfs).
 
     psn is local and runs band by band (photometric_stereo.BAND_PIXELS pixels a band): the lamp passes are taken as diffuse, as
     in the paper (§2); highlights in them bias the normals of glossy, steep sheets. ps2 and sfs are
@@ -56,6 +63,8 @@ def estimate_normals(session, readers, clipped_counts, progress=None, method=Non
     method = method if method not in (None, "auto") else choose_method(session)[0]
     if method == "ps2":
         return _normals_two_lamp(session, readers, clipped_counts, progress)
+    if method == "sfs" and band is not None:
+        return _normals_sfs_band(session, readers, clipped_counts, *band)
     if method == "sfs":
         return _normals_sfs(session, readers, clipped_counts, progress)
     diffuse = session.diffuse_passes
@@ -88,16 +97,16 @@ def estimate_normals(session, readers, clipped_counts, progress=None, method=Non
 
 
 def _region_albedo(pseudo_albedo, image, light, mask, max_regions=6):
-    """§3.1 histogram-peak albedo per region, as an (H, W, C) map, and the labels.
+    """§3.1 histogram-peak albedo per region: (ρ (R, C) float32, labels (H, W), L*a*b* centres (R, 3)).
 
     Regions are segmented on ``pseudo_albedo`` (a shading-free stand-in for the albedo colour);
     each region's albedo is the histogram peak of ``image`` (a lamp pass under ``light``).
     """
-    labels, _ = segment_albedo(pseudo_albedo, mask=mask, max_regions=max_regions)
+    labels, centres = segment_albedo(pseudo_albedo, mask=mask, max_regions=max_regions)
     peak = histogram_peak_albedo(image, light, mask, labels)
     fallback = histogram_peak_albedo(image, light, mask)
     peak = np.where(np.isfinite(peak) & (peak > 0), peak, fallback[None, :])
-    return peak[labels].astype(np.float32), labels
+    return peak.astype(np.float32), labels, centres
 
 
 def _normals_two_lamp(session, readers, clipped_counts, progress):
@@ -121,7 +130,8 @@ def _normals_two_lamp(session, readers, clipped_counts, progress):
     pinv = np.linalg.pinv(lights @ basis).astype(np.float32)
     pseudo = np.linalg.norm(np.einsum("kn,nhwc->hwck", pinv, images), axis=-1)
     mask = valid.all(axis=0)
-    albedo_map, labels = raw_regions = _region_albedo(pseudo, pseudo, np.array([0.0, 0.0, 1.0]), mask)
+    peak, labels, _ = _region_albedo(pseudo, pseudo, np.array([0.0, 0.0, 1.0]), mask)
+    albedo_map, labels = raw_regions = peak[labels], labels
     del pseudo
     specular = specular_light = None
     lobes = None
@@ -135,7 +145,8 @@ def _normals_two_lamp(session, readers, clipped_counts, progress):
             # lifted "region" got a lobe fit at its bounds; the regions come from the cleaned passes
             lobes = remove_lamp_lobes(images, lights, specular, specular_light, None, valid, specular_valid=specular_ok)
             clean = np.linalg.norm(np.einsum("kn,nhwc->hwck", pinv, lobes.images), axis=-1)
-            albedo_map, labels = _region_albedo(clean, clean, np.array([0.0, 0.0, 1.0]), mask)
+            peak, labels, _ = _region_albedo(clean, clean, np.array([0.0, 0.0, 1.0]), mask)
+            albedo_map = peak[labels]
             del clean
             if labels.max() > 0:
                 lobes = remove_lamp_lobes(images, lights, specular, specular_light, labels, valid,
@@ -194,6 +205,46 @@ def _normals_two_lamp(session, readers, clipped_counts, progress):
 SFS_LOBE_ROUNDS = 3
 
 
+@dataclass(frozen=True)
+class SFSBandModel:
+    """What a band of a large sheet needs of the sfs method's sheet stage (:mod:`.tiles`): its
+    solution and the model it ended with, so that each band runs one SFS from that solution at its
+    own resolution, under the sheet's regions, albedo and lobe, instead of fitting them again.
+
+    dpi: of the sheet stage's subsample; p, q: (h, w) float32 gradients of its normals (sheet
+    frame); chroma_level: the grey level the lamp pass is scaled to for the chromaticity regions;
+    centres: (R, 3) L*a*b* of those regions; albedo: (R, C) ρ per region; sigma, k: (R,) the lamp
+    lobe's σ (rad), k per region, or None (SFS without a lobe); specular_levels: (peak, background)
+    of the reflector's specular peak (sfs.specular_peak_levels) where the paper's specular term was
+    used, else None."""
+
+    dpi: float
+    p: np.ndarray
+    q: np.ndarray
+    chroma_level: float
+    centres: np.ndarray
+    albedo: np.ndarray
+    sigma: np.ndarray | None
+    k: np.ndarray | None
+    specular_levels: tuple | None
+
+    def start(self, dpi, rows, width):
+        """(p, q) of the rows ``rows`` of the sheet at ``dpi``, ``width`` px wide: the sheet stage's
+        gradients interpolated bilinearly (its pixel (i, j) is the sheet's (i·stride, j·stride))."""
+        from scipy.ndimage import map_coordinates
+        stride = dpi / self.dpi
+        y = (np.arange(rows.start, rows.stop, dtype=np.float32) / stride)[:, None]
+        x = (np.arange(width, dtype=np.float32) / stride)[None, :]
+        at = np.broadcast_arrays(y, x)
+        return tuple(map_coordinates(v, at, order=1, mode="nearest") for v in (self.p, self.q))
+
+
+def _chroma(image, g, level):
+    """The lamp pass scaled to the grey ``level`` per pixel: its chromaticity, free of the shading
+    (one image cannot tell albedo from shading)."""
+    return image * (level / np.maximum(g, 1e-6))[..., None]
+
+
 def _normals_sfs(session, readers, clipped_counts, progress):
     """sfs: Zheng–Chellappa shape from shading (§3.2) on the first lamp pass, albedo per region (§3.1).
 
@@ -203,23 +254,24 @@ def _normals_sfs(session, readers, clipped_counts, progress):
     at n = +z; σ, k damped between rounds) → SFS again with the lamp's lobe in R(p, q); then a
     last run with the paper's specular term: the reflector's specular peak pins n to its half
     vector (μ4, sfs.specular_peak_weight), kept if it fits both passes better (full model RMS).
+    The model it ends with goes into NormalMaps.band_model (:class:`SFSBandModel`).
     """
     from ..albedo import histogram_peak
     from ..geometry import half_vector
     from ..gloss.fit import fit_reflector_lobe
     from ..normals.photometric_stereo import grey
-    from ..normals.sfs import shape_from_shading, specular_peak_weight
+    from ..normals.sfs import shape_from_shading, specular_peak_levels, specular_peak_weight
     from ..reflectance import lobe, torrance_sparrow
     first = session.diffuse_passes[0]
     light = first.light.direction
     image, valid = read_whole(first, readers, clipped_counts)
     g = grey(image)
-    # one image cannot tell albedo from shading: regions by chromaticity (shading-invariant)
-    chroma = image * (np.median(g[valid]) / np.maximum(g, 1e-6))[..., None]
-    albedo_map, labels = _region_albedo(chroma, image, light, valid)
-    del chroma
+    chroma_level = float(np.median(g[valid])) if valid.any() else 1.0
+    region_rho, labels, centres = _region_albedo(_chroma(image, g, chroma_level), image, light, valid)
+    albedo_map = region_rho[labels]
     res = shape_from_shading(image, light, albedo_map, valid=valid)
     lamp_image, report = image, {}
+    res_gloss = levels = None            # the lobe and the specular term of the run kept
     if session.specular_passes:
         sp = session.specular_passes[0]
         reflector, _ = read_whole(sp, readers, clipped_counts)
@@ -256,7 +308,8 @@ def _normals_sfs(session, readers, clipped_counts, progress):
                                             rho_of, (sigma[r], k[r]))
                 sigma[r], k[r] = (np.sqrt(sigma[r] * fs), np.sqrt(k[r] * fk)) if round_ else (fs, fk)
             lobe_z = lobe(alpha_z, 1.0, sigma, k)[:, None]
-            round_albedo = np.maximum((peaks - lobe_z) / light[2], 1e-3)[labels].astype(np.float32)
+            round_rho = np.maximum((peaks - lobe_z) / light[2], 1e-3).astype(np.float32)
+            round_albedo = round_rho[labels]
             trial = shape_from_shading(image, light, round_albedo, valid=valid, gloss=(sigma[labels], k[labels]))
             model = (grey(round_albedo), sigma[labels], k[labels])
             # SFS under a lobe can run away (measured: a crumpled gold foil ended at n_z ≈ 0.09): a round
@@ -265,12 +318,13 @@ def _normals_sfs(session, readers, clipped_counts, progress):
             history.append({"sigma": sigma.round(5).tolist(), "k": k.round(5).tolist(), "kept": bool(kept)})
             if not kept:
                 break
-            res, albedo_map = trial, round_albedo
+            res, albedo_map, region_rho, res_gloss = trial, round_albedo, round_rho, (sigma.copy(), k.copy())
             lamp_image = np.maximum(image - torrance_sparrow(res.normal, light.astype(np.float32), sigma[labels],
                                                              k[labels])[..., None], 0.0)
         rho_grey, sig_map, k_map = grey(albedo_map), sigma[labels], k[labels]
 
-        weight = specular_peak_weight(x_r - rho_grey * np.maximum(res.normal @ s_r.astype(np.float32), 0.0))
+        specular = x_r - rho_grey * np.maximum(res.normal @ s_r.astype(np.float32), 0.0)
+        weight = specular_peak_weight(specular)
         del reflector
         used = False
         if weight.any():
@@ -280,20 +334,74 @@ def _normals_sfs(session, readers, clipped_counts, progress):
             before, after = misfit(res.normal, rho_grey, sig_map, k_map), misfit(pinned.normal, rho_grey, sig_map, k_map)
             used = after < before
             if used:
-                res = pinned
+                res, res_gloss, levels = pinned, (sigma, k), specular_peak_levels(specular)
                 lamp_image = np.maximum(image - torrance_sparrow(res.normal, light.astype(np.float32), sig_map,
                                                                  k_map)[..., None], 0.0)
             report["misfit_without_with_specular_term"] = [round(before, 6), round(after, 6)]
         report.update({"lamp_lobe_rounds": history, "specular_pixels": int((weight > 0).sum()),
                        "specular_term_used": used})
+    if progress:
+        progress(f"normals by shape from shading ({int(labels.max()) + 1} albedo region(s), "
+                 f"{report.get('specular_pixels', 0)} specular-peak pixels, sweeps per level {res.iterations})")
+    band_model = SFSBandModel(session.dpi, res.p, res.q, chroma_level, centres, region_rho,
+                              *(res_gloss or (None, None)), levels)
+    return _sfs_maps(res, image, lamp_image, albedo_map, valid, light, report, band_model)
+
+
+#: rows at a band's edges inside the sheet whose gradients stay the sheet stage's in sfs
+SFS_HELD_ROWS = 8
+
+
+def _normals_sfs_band(session, readers, clipped_counts, model, rows, sheet_height):
+    """sfs on the rows ``rows`` of a large sheet of ``sheet_height`` rows (``session`` is that band):
+    one SFS run at the band's resolution from the sheet stage's solution (:class:`SFSBandModel`, its
+    regions, albedo, lobe and specular term), over the pyramid levels between the two resolutions,
+    the SFS_HELD_ROWS at its edges inside the sheet held at that solution."""
+    import math
+
+    from ..normals.photometric_stereo import grey
+    from ..normals.sfs import shape_from_shading, specular_peak_weight
+    from ..geometry import normals_from_gradients
+    from ..regions import label_pixels
+    from ..reflectance import torrance_sparrow
+    first = session.diffuse_passes[0]
+    light = first.light.direction
+    image, valid = read_whole(first, readers, clipped_counts)
+    labels = (label_pixels(_chroma(image, grey(image), model.chroma_level), model.centres)
+              if len(model.centres) > 1 else np.zeros(valid.shape, np.uint8))
+    albedo_map = model.albedo[labels]
+    p, q = model.start(session.dpi, rows, session.width)
+    gloss = None if model.sigma is None else (model.sigma[labels], model.k[labels])
+    weight = s_r = None
+    if model.specular_levels is not None:
+        sp = session.specular_passes[0]
+        reflector, _ = read_whole(sp, readers, clipped_counts)
+        s_r = sp.light.direction
+        shading = np.maximum(normals_from_gradients(p, q) @ s_r.astype(np.float32), 0.0)
+        weight = specular_peak_weight(grey(reflector) - grey(albedo_map) * shading, levels=model.specular_levels)
+        del reflector, shading
+    levels = 1 + max(0, math.ceil(math.log2(session.dpi / model.dpi)))
+    hold = np.zeros(valid.shape, bool)
+    if rows.start > 0:
+        hold[:SFS_HELD_ROWS] = True
+    if rows.stop < sheet_height:
+        hold[-SFS_HELD_ROWS:] = True
+    res = shape_from_shading(image, light, albedo_map, specular_mask=weight, specular_light=s_r, valid=valid,
+                             gloss=gloss, start=(p, q), levels=levels, hold=hold)
+    lamp_image = image if gloss is None else np.maximum(
+        image - torrance_sparrow(res.normal, light.astype(np.float32), *gloss)[..., None], 0.0)
+    return _sfs_maps(res, image, lamp_image, albedo_map, valid, light, {"band_levels": levels}, None)
+
+
+def _sfs_maps(res, image, lamp_image, albedo_map, valid, light, report, band_model):
+    """NormalMaps of an SFS result: the albedo from the lamp pass less its lobe where it is lit,
+    the region's elsewhere; the confidence from the Lambertian residual."""
+    from ..normals.photometric_stereo import grey
     shading = np.maximum(res.normal @ light.astype(np.float32), 0.0)
     albedo = np.where(shading[..., None] > 0.1, lamp_image / np.maximum(shading, 1e-6)[..., None], albedo_map)
     residual = np.abs(grey(albedo_map) * shading - grey(lamp_image)) / np.maximum(grey(albedo_map), 1e-6)
     confidence = np.where(valid, np.clip(1.0 - residual / 0.1, 0.0, 1.0), 0.0)
-    if progress:
-        progress(f"normals by shape from shading ({int(labels.max()) + 1} albedo region(s), "
-                 f"{report.get('specular_pixels', 0)} specular-peak pixels, sweeps per level {res.iterations})")
     report.update({"brightness_rms": res.brightness_rms, "excluded_pixels": res.excluded_pixels,
                    "sweeps_per_level": res.iterations})
     return NormalMaps(res.normal, albedo.astype(np.float32), confidence.astype(np.float32), ~valid,
-                      method_report=report)
+                      method_report=report, band_model=band_model)

@@ -27,8 +27,9 @@ GLOBAL_PIXELS = 4_000_000
 #: its maps and the refinement's samples (measured 108 from the peak resident memory at 512 and
 #: 2048 rows a band on an A4 print at 600 dpi, 4 passes, with the joint refinement); ps2, the
 #: two-lamp chain on the band (measured 488 from the peak resident memory of whole reconstructs of
-#: 512² and 1024² px prints, three passes); with a margin
-BAND_BYTES_PER_PIXEL = {"psn": 120, "ps2": 600}
+#: 512² and 1024² px prints, three passes); sfs, one SFS run on the band (at most the whole
+#: chain's, WHOLE_BYTES_PER_PIXEL); with a margin
+BAND_BYTES_PER_PIXEL = {"psn": 120, "ps2": 600, "sfs": 750}
 #: memory of a whole reconstruct per pixel for the methods held whole above GLOBAL_PIXELS, bytes:
 #: ps2 as above, sfs its SFS runs (measured 616 from whole reconstructs of 512² and 768² px prints,
 #: two passes); with a margin
@@ -41,6 +42,9 @@ SHEET_BYTES_PER_PIXEL = 150
 WRITER_BYTES_PER_COLUMN = 2 * 256 * 12 * 4
 #: fewest rows of a band (besides its overlap)
 MIN_BAND_ROWS = 32
+#: rows read on each side of a band by shape from shading, whose solution a band's free edge moves
+#: over more rows than the gloss windows look at
+SFS_OVERLAP_ROWS = 128
 #: memory the process takes besides the stages: the interpreter, numpy, scipy, the compiled kernels,
 #: the pass readers (measured 180 MB once a session's passes are open)
 BASE_BYTES = 256 << 20
@@ -112,32 +116,25 @@ def plan_tiles(session, window, max_memory=None, global_pixels=GLOBAL_PIXELS, ba
     (None: :func:`available_memory`) by ``method``. ``band_rows`` forces the band height (tests,
     benchmarks).
 
-    A sheet of more than ``global_pixels`` is banded, except by the global methods where the budget
-    holds the sheet whole (WHOLE_BYTES_PER_PIXEL): shape from shading always (it is not banded),
-    two-lamp photometric stereo unless ``band_rows`` is given, since its signs and lobes are then
-    found over the whole sheet, not band by band. Raises GlossScanError when the budget cannot hold
-    the sheet stage and one band of MIN_BAND_ROWS, or shape from shading's whole sheet.
+    A sheet of more than ``global_pixels`` is banded, except by the global methods (two-lamp
+    photometric stereo, shape from shading) where the budget holds the sheet whole
+    (WHOLE_BYTES_PER_PIXEL) and ``band_rows`` is not given, since their signs, lobes and shape are
+    then found over the whole sheet, not band by band. Raises GlossScanError when the budget cannot
+    hold the sheet stage and one band of MIN_BAND_ROWS.
     """
     h, w = session.height, session.width
     if band_rows is not None and (isinstance(band_rows, bool) or not isinstance(band_rows, int) or band_rows < 1):
         raise GlossScanError(f"--band-rows {band_rows!r}: give a whole number of rows from 1")
     budget = int(max_memory) if max_memory is not None else available_memory()
     stride = max(1, math.ceil(math.sqrt(h * w / global_pixels)))
-    if stride > 1 and method in WHOLE_BYTES_PER_PIXEL:
-        whole = BASE_BYTES + WHOLE_BYTES_PER_PIXEL[method] * h * w
-        if whole <= budget and (method not in BANDED_METHODS or band_rows is None):
-            stride = 1
-        elif method not in BANDED_METHODS:
-            given = "--max-memory" if max_memory is not None else "free memory"
-            raise GlossScanError(f"shape from shading is global: this {w} × {h} px sheet needs about "
-                                 f"{whole / 2**30:.1f} GiB held whole, and the run may use {budget / 2**30:.1f} GiB "
-                                 f"({given}); give a larger --max-memory, scan at a lower dpi, or scan under more "
-                                 "lamps (photometric stereo runs in bands)")
+    if stride > 1 and method in WHOLE_BYTES_PER_PIXEL and band_rows is None \
+            and BASE_BYTES + WHOLE_BYTES_PER_PIXEL[method] * h * w <= budget:
+        stride = 1
     # the gloss windows' cells (window / 5 px) stay aligned from band to band when the overlap and
     # every band start are whole cells; a window and two cells on each side cover the box filter
     # and the bilinear interpolation of the cells
     cell = max(1, window // 5)
-    overlap = cell * math.ceil((window + 2 * cell) / cell)
+    overlap = cell * math.ceil(max(window + 2 * cell, SFS_OVERLAP_ROWS if method == "sfs" else 0) / cell)
     if stride == 1:
         return TilePlan(1, h, 0, budget)
     if band_rows is None:
@@ -270,9 +267,10 @@ def band_session(session, readers, rows):
 
 #: methods the band stage runs band by band: photometric stereo is per pixel; two-lamp photometric
 #: stereo, whose signs are propagated and whose lobes are fitted over what it is given, runs on each
-#: band (with its overlap) of a sheet too large to hold whole. Shape from shading (coarse-to-fine
-#: iterations over the whole image) is not banded.
-BANDED_METHODS = ("psn", "ps2")
+#: band (with its overlap) of a sheet too large to hold whole; shape from shading, global, runs on
+#: each band from the sheet stage's solution, upsampled, under its regions, albedo and lobe
+#: (reconstruct.normals.SFSBandModel), over the pyramid levels between the two resolutions.
+BANDED_METHODS = ("psn", "ps2", "sfs")
 
 
 @dataclass
@@ -296,7 +294,8 @@ class SheetResult:
         from .normals import NormalMaps
         gloss = None if self.gloss is None else replace(self.gloss, sigma=None, k=None, confidence=None,
                                                         above_per_row=None)
-        return replace(self, maps=NormalMaps(None, None, None, None, method_report=self.maps.method_report),
+        return replace(self, maps=NormalMaps(None, None, None, None, method_report=self.maps.method_report,
+                                             band_model=self.maps.band_model),
                        labels=None, gloss=gloss)
 
     @property
@@ -367,18 +366,21 @@ class BandParameters:
     """What a band needs of the sheet stage (small, so that it travels to another process): the
     method, the regions' L*a*b* ``centres``, their (σ, k) under the full model (None without the
     joint refinement), the gloss fits and noise of the reflector pass (GlossMaps without its maps,
-    or None) and the gloss ``window`` (px)."""
+    or None), the gloss ``window`` (px) and what the method needs of the sheet stage's normals
+    (NormalMaps.band_model: shape from shading's solution and model, else None)."""
 
     method: str
     centres: np.ndarray
     region_gloss: list | None
     gloss: object
     window: int
+    normals_model: object = None
 
     @classmethod
     def of(cls, sheet, window):
         """The parameters of a :class:`SheetResult`."""
-        return cls(sheet.method, sheet.centres, sheet.region_gloss, sheet.without_maps().gloss, window)
+        return cls(sheet.method, sheet.centres, sheet.region_gloss, sheet.without_maps().gloss, window,
+                   sheet.maps.band_model)
 
 
 @dataclass
@@ -406,7 +408,8 @@ def compute_band(session, readers, params, core, read):
     w, n_regions = session.width, len(params.centres)
     sub, sub_readers = band_session(session, readers, read)
     counts = {p.file.name: 0 for p in session.passes}
-    band = estimate_normals(sub, sub_readers, counts, method=params.method)
+    band = estimate_normals(sub, sub_readers, counts, method=params.method,
+                            band=None if params.normals_model is None else (params.normals_model, read, session.height))
     lab = label_pixels(band.albedo, params.centres) if n_regions > 1 else np.zeros((sub.height, w), np.uint8)
     inner = slice(core.start - read.start, core.stop - read.start)
     totals = None

@@ -56,6 +56,28 @@ def test_sfs_with_and_without_the_specular_term(kind, mean_max, max_max, with_s_
     assert err2.mean() < with_s_mean and err2.max() < with_s_max
 
 
+def test_a_start_and_held_rows_as_a_band_of_a_larger_sheet_uses_them():
+    """From a start (a band of a large sheet: the sheet stage's solution) only the levels asked for
+    run; the held rows keep the start's gradients exactly, and a start near the truth ends nearer
+    it than the pyramid from a flat start."""
+    from glossscan_core.geometry import gradients_from_normals
+    sheet, lamp, _ = one_lamp("bumps")
+    rho = sheet.albedo.mean(axis=(0, 1))
+    p, q = gradients_from_normals(sheet.normal)
+    hold = np.zeros(SIZE, bool)
+    hold[:8] = hold[-8:] = True
+    res = shape_from_shading(lamp, LIGHTS[0], rho, start=(p, q), hold=hold, levels=2)
+    assert len(res.iterations) == 2
+    assert np.array_equal(res.p[hold], p[hold].astype(np.float32))
+    assert np.array_equal(res.q[hold], q[hold].astype(np.float32))
+    free = angular_error_deg(shape_from_shading(lamp, LIGHTS[0], rho).normal, sheet.normal).mean()
+    assert angular_error_deg(res.normal, sheet.normal).mean() < free
+    with pytest.raises(SFSInputError, match="give start"):
+        shape_from_shading(lamp, LIGHTS[0], rho, hold=hold)
+    with pytest.raises(SFSInputError, match="start gradients"):
+        shape_from_shading(lamp, LIGHTS[0], rho, start=(p[:9], q))
+
+
 def test_the_lamp_lobe_in_the_reflectance_map():
     """With σ, k known, R(p, q) carries the lamp's own lobe: the highlight is explained, not excluded."""
     sheet, lamp, _ = one_lamp("bump")

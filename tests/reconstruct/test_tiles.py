@@ -8,7 +8,7 @@ from glossscan_core.errors import GlossScanError
 from glossscan_core.geometry import angular_error_deg
 from glossscan_core.maps import MapSet
 from glossscan_core.reconstruct import reconstruct
-from glossscan_core.reconstruct.tiles import bands, parse_memory, plan_tiles
+from glossscan_core.reconstruct.tiles import SFS_OVERLAP_ROWS, bands, parse_memory, plan_tiles
 from glossscan_core.session import load_session
 from glossscan_core.synthetic import synthetic_sheet, write_synthetic_session
 
@@ -159,13 +159,47 @@ def test_the_global_methods_are_held_whole_where_the_memory_allows(tmp_path):
     # two lamps in bands when asked for, or when the sheet does not fit whole
     assert plan_tiles(session, 31, max_memory=2 << 30, global_pixels=1000, band_rows=16, method="ps2").banded
     a4 = replace(session, width=4960, height=7016)              # 600 dpi: about 20 GiB held whole
-    assert plan_tiles(a4, 31, max_memory=8 << 30, method="ps2").banded
-    with pytest.raises(GlossScanError, match="shape from shading is global.*GiB held whole"):
-        plan_tiles(a4, 31, max_memory=8 << 30, method="sfs")
-    # shape from shading is global: a sheet it cannot hold whole is refused before any work
-    with pytest.raises(GlossScanError, match="shape from shading is global.*GiB held whole.*--max-memory"):
+    for method in ("ps2", "sfs"):
+        plan = plan_tiles(a4, 31, max_memory=8 << 30, method=method)
+        assert plan.banded and plan.overlap >= (48 if method == "ps2" else SFS_OVERLAP_ROWS), method
+    # a budget too small for the sheet stage and one band is refused before any work
+    with pytest.raises(GlossScanError, match="needs at least .* GiB of memory.*--max-memory"):
         reconstruct(tmp_path / "s", tmp_path / "m", method="sfs", sheet_pixels=1000, max_memory=100 << 20)
     assert not (tmp_path / "m").exists()
+
+
+#: the one-lamp test sheet: tall and narrow, so that its bands and their overlap fit several times
+ONE_LAMP_SIZE = (320, 96)
+
+
+@pytest.fixture(scope="module")
+def one_lamp_sheets(tmp_path_factory):
+    """A two-ink glossy print under one lamp + reflector, in bands of 60 rows and held whole."""
+    folder = tmp_path_factory.mktemp("one-lamp-tiles")
+    h, w = ONE_LAMP_SIZE
+    sheet = synthetic_sheet("print", size=ONE_LAMP_SIZE, seed=4)
+    write_synthetic_session(sheet, folder / "session", "one-lamp", seed=1)
+    reports = {"bands": reconstruct(folder / "session", folder / "bands", sheet_pixels=h * w // 4, band_rows=60),
+               "whole": reconstruct(folder / "session", folder / "whole", sheet_pixels=h * w // 4)}
+    return sheet, reports, {name: MapSet.read(folder / name) for name in reports}
+
+
+def test_one_lamp_sheets_too_large_to_hold_whole_run_in_bands(one_lamp_sheets):
+    """Each band runs shape from shading from the sheet stage's solution under its regions, albedo
+    and lobe; the maps are about as good as the sheet's held whole and the seams do not show."""
+    sheet, reports, maps = one_lamp_sheets
+    h, w = ONE_LAMP_SIZE
+    assert reports["bands"]["method"] == reports["whole"]["method"] == "sfs"
+    assert reports["bands"]["tiling"]["band_starts"] == [0, 60, 120, 180, 240, 300]
+    assert reports["whole"]["tiling"] == {"banded": False, "bands": 1}
+    truth = {name: angular_error_deg(m.normal.reshape(-1, 3), sheet.normal.reshape(-1, 3)).mean()
+             for name, m in maps.items()}
+    assert truth["bands"] < truth["whole"] + 0.5, truth      # measured 2.59° against 2.85°, 0.61° apart
+    n = maps["bands"].normal.reshape(h, w, 3)
+    jumps = np.abs(np.diff(n, axis=0)).mean(axis=(1, 2))      # row i to i + 1
+    typical = np.median(jumps)
+    for seam in range(60, h, 60):    # measured 0.87–1.35 × the median (held whole: 0.66–1.42 ×)
+        assert jumps[seam - 1] < 2.0 * typical, (seam, jumps[seam - 1], typical)
 
 def test_the_sheet_stage_fits_its_regions_on_as_many_pixels_as_the_whole_sheet():
     """The region model's sample follows the region's area: a subsample of every third row and
