@@ -130,8 +130,9 @@ def _normals_two_lamp(session, readers, clipped_counts, progress):
     pinv = np.linalg.pinv(lights @ basis).astype(np.float32)
     pseudo = np.linalg.norm(np.einsum("kn,nhwc->hwck", pinv, images), axis=-1)
     mask = valid.all(axis=0)
-    peak, labels, _ = _region_albedo(pseudo, pseudo, np.array([0.0, 0.0, 1.0]), mask)
-    albedo_map, labels = raw_regions = peak[labels], labels
+    rho, labels, _ = _region_albedo(pseudo, pseudo, np.array([0.0, 0.0, 1.0]), mask)
+    albedo_map = rho[labels]
+    raw_regions = albedo_map, labels
     del pseudo
     specular = specular_light = None
     lobes = None
@@ -145,8 +146,8 @@ def _normals_two_lamp(session, readers, clipped_counts, progress):
             # lifted "region" got a lobe fit at its bounds; the regions come from the cleaned passes
             lobes = remove_lamp_lobes(images, lights, specular, specular_light, None, valid, specular_valid=specular_ok)
             clean = np.linalg.norm(np.einsum("kn,nhwc->hwck", pinv, lobes.images), axis=-1)
-            peak, labels, _ = _region_albedo(clean, clean, np.array([0.0, 0.0, 1.0]), mask)
-            albedo_map = peak[labels]
+            rho, labels, _ = _region_albedo(clean, clean, np.array([0.0, 0.0, 1.0]), mask)
+            albedo_map = rho[labels]
             del clean
             if labels.max() > 0:
                 lobes = remove_lamp_lobes(images, lights, specular, specular_light, labels, valid,

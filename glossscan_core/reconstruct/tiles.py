@@ -363,7 +363,8 @@ class NormalScratch:
 
 @dataclass(frozen=True)
 class BandParameters:
-    """What a band needs of the sheet stage (small, so that it travels to another process): the
+    """What a band needs of the sheet stage (small, so that it travels to another process: at most
+    the sheet stage's two gradient maps, 8 bytes a pixel of its subsample, for shape from shading): the
     method, the regions' L*a*b* ``centres``, their (σ, k) under the full model (None without the
     joint refinement), the gloss fits and noise of the reflector pass (GlossMaps without its maps,
     or None), the gloss ``window`` (px) and what the method needs of the sheet stage's normals

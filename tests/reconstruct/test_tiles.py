@@ -201,6 +201,7 @@ def test_one_lamp_sheets_too_large_to_hold_whole_run_in_bands(one_lamp_sheets):
     for seam in range(60, h, 60):    # measured 0.87–1.35 × the median (held whole: 0.66–1.42 ×)
         assert jumps[seam - 1] < 2.0 * typical, (seam, jumps[seam - 1], typical)
 
+
 def test_the_sheet_stage_fits_its_regions_on_as_many_pixels_as_the_whole_sheet():
     """The region model's sample follows the region's area: a subsample of every third row and
     column draws as many pixels as the sheet held whole (else the σ, k of the two differ by the
