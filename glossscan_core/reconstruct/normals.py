@@ -320,8 +320,7 @@ def _normals_sfs(session, readers, clipped_counts, progress):
             if not kept:
                 break
             res, albedo_map, region_rho, res_gloss = trial, round_albedo, round_rho, (sigma.copy(), k.copy())
-            lamp_image = np.maximum(image - torrance_sparrow(res.normal, light.astype(np.float32), sigma[labels],
-                                                             k[labels])[..., None], 0.0)
+            lamp_image = _less_lamp_lobe(image, res.normal, light, sigma[labels], k[labels])
         rho_grey, sig_map, k_map = grey(albedo_map), sigma[labels], k[labels]
 
         specular = x_r - rho_grey * np.maximum(res.normal @ s_r.astype(np.float32), 0.0)
@@ -336,8 +335,7 @@ def _normals_sfs(session, readers, clipped_counts, progress):
             used = after < before
             if used:
                 res, res_gloss, levels = pinned, (sigma, k), specular_peak_levels(specular)
-                lamp_image = np.maximum(image - torrance_sparrow(res.normal, light.astype(np.float32), sig_map,
-                                                                 k_map)[..., None], 0.0)
+                lamp_image = _less_lamp_lobe(image, res.normal, light, sig_map, k_map)
             report["misfit_without_with_specular_term"] = [round(before, 6), round(after, 6)]
         report.update({"lamp_lobe_rounds": history, "specular_pixels": int((weight > 0).sum()),
                        "specular_term_used": used})
@@ -360,11 +358,10 @@ def _normals_sfs_band(session, readers, clipped_counts, model, rows, sheet_heigh
     the SFS_HELD_ROWS at its edges inside the sheet held at that solution."""
     import math
 
+    from ..geometry import normals_from_gradients
     from ..normals.photometric_stereo import grey
     from ..normals.sfs import shape_from_shading, specular_peak_weight
-    from ..geometry import normals_from_gradients
     from ..regions import label_pixels
-    from ..reflectance import torrance_sparrow
     first = session.diffuse_passes[0]
     light = first.light.direction
     image, valid = read_whole(first, readers, clipped_counts)
@@ -389,9 +386,15 @@ def _normals_sfs_band(session, readers, clipped_counts, model, rows, sheet_heigh
         hold[-SFS_HELD_ROWS:] = True
     res = shape_from_shading(image, light, albedo_map, specular_mask=weight, specular_light=s_r, valid=valid,
                              gloss=gloss, start=(p, q), levels=levels, hold=hold)
-    lamp_image = image if gloss is None else np.maximum(
-        image - torrance_sparrow(res.normal, light.astype(np.float32), *gloss)[..., None], 0.0)
+    lamp_image = image if gloss is None else _less_lamp_lobe(image, res.normal, light, *gloss)
     return _sfs_maps(res, image, lamp_image, albedo_map, valid, light, {"band_levels": levels}, None)
+
+
+def _less_lamp_lobe(image, normal, light, sigma, k):
+    """The lamp pass ``image`` (H, W, C) less its own lobe (§3.3, eq. 1) at ``normal`` under the
+    lamp ``light``, σ and k maps (H, W), clipped at 0."""
+    from ..reflectance import torrance_sparrow
+    return np.maximum(image - torrance_sparrow(normal, light.astype(np.float32), sigma, k)[..., None], 0.0)
 
 
 def _sfs_maps(res, image, lamp_image, albedo_map, valid, light, report, band_model):
