@@ -39,23 +39,33 @@ def _component_energies(labels, count, e_plus, e_minus):
             np.bincount(labels[use], e_minus[use], minlength=count + 1))
 
 
-def resolve_signs(n_in, a, m, seeds, solved, opening_px=3, weak=0.3, min_part=20, max_erosion=6, local_px=4.0):
+def resolve_signs(n_in, a, m, seeds, solved, opening_px=3, weak=0.3, min_part=20, max_erosion=6, local_px=4.0,
+                  prior=None, cut=None):
     """Sign of n·m per pixel: one per connected ambiguous component, by integrability (step 4).
 
     A component whose evidence is weak (|E₊ − E₋|/(E₊ + E₋) < ``weak``) may be two merged across a
     bridge of noise: it is eroded step by step (up to ``max_erosion`` px) until it falls apart into
     parts of at least ``min_part`` px, and each part is decided on its own; if it stays weak, its
     pixels take the sign of the curl evidence averaged over ``local_px`` around them.
+
+    ``prior`` (H, W): n·m of another solution that saw more of the sheet (a band's: the sheet
+    stage's), and ``cut`` (H, W) bool the pixels where this image was cut from that sheet (a band's
+    edge rows inside it). A component that touches ``cut`` lacks part of its integrability
+    evidence: its evidence is each sign's squared distance from the prior, (±a − prior)², so it
+    takes the prior's sign where its |n·m| is large. The others are decided by the curl, as on the
+    whole sheet.
     """
     ambiguous = solved & ~seeds                    # a = 0 (w2 < 0 by noise) is neutral, but keeps components whole
     core = binary_opening(ambiguous, structure=np.ones((opening_px, opening_px), bool))
     labels, count = label(core)
-    normal_plus = unit(n_in + a[..., None] * m)
-    normal_minus = unit(n_in - a[..., None] * m)
-    p_plus, q_plus = gradients_from_normals(normal_plus)
-    p_minus, q_minus = gradients_from_normals(normal_minus)
-    e_plus = curl(p_plus, q_plus) ** 2
-    e_minus = curl(p_minus, q_minus) ** 2
+    e_plus = curl(*gradients_from_normals(unit(n_in + a[..., None] * m))) ** 2
+    e_minus = curl(*gradients_from_normals(unit(n_in - a[..., None] * m))) ** 2
+    if prior is not None and cut is not None and count:
+        touched = np.bincount(labels[cut], minlength=count + 1) > 0
+        touched[0] = False
+        at = touched[labels]
+        e_plus = np.where(at, (a - prior) ** 2, e_plus)
+        e_minus = np.where(at, (a + prior) ** 2, e_minus)
     ep, em = _component_energies(labels, count, e_plus, e_minus)
     conf_of = np.abs(ep - em) / np.maximum(ep + em, 1e-30)
     sizes = np.bincount(labels.ravel(), minlength=count + 1)

@@ -278,7 +278,7 @@ def _refine_by_columns(normal, a, sigma_eff, sigma_px, solved, highlight):
 
 def two_lamp(images, lights, albedo, specular=None, specular_light=None, valid=None, root_sigmas=3.0,
              inconsistent_sigmas=4.0, max_inconsistent=0.05, refine=True, root_smoothing_px=2.0, opening_px=5,
-             albedo_factors=ALBEDO_FACTORS, flat_px=16.0, lobe_free=None):
+             albedo_factors=ALBEDO_FACTORS, flat_px=16.0, lobe_free=None, sign_prior=None, cut=None):
     """Normals from two (or more coplanar) lamp passes with known albedo (paper §4.1).
 
     images: (N, H, W, C) float32 lamp passes in docs/conventions.md units; lights: (N, 3) unit vectors,
@@ -287,8 +287,11 @@ def two_lamp(images, lights, albedo, specular=None, specular_light=None, valid=N
     valid: (N, H, W) bool, False for clipped samples; ``lobe_free`` (H, W) bool: where the lamps'
     lobes, removed from ``images`` beforehand, were negligible (None: everywhere) — only there can
     |g_in| > ρ say that the albedo varies, since elsewhere it may be what is left of a lobe the
-    model does not fit exactly. See the module text for the method, its sign resolution and the
-    ill-posed case (raises AlbedoVariesError). Global: the whole image
+    model does not fit exactly. ``sign_prior`` (H, W, 3): normals of the same pixels from a solution
+    that saw more of the sheet (a band of a large sheet: the sheet stage's), and ``cut`` (H, W) bool
+    where the images were cut from that sheet: sign components that touch the cut take the prior's
+    sign (:func:`glossscan_core.normals.signs.resolve_signs`). See the module text for
+    the method, its sign resolution and the ill-posed case (raises AlbedoVariesError). Global: the whole image
     is needed at once; peak memory ≈ 370 bytes per pixel besides the input (measured with
     tracemalloc at 384² px: float64 work maps for the sign resolution and the banded refinement).
     """
@@ -385,7 +388,9 @@ def two_lamp(images, lights, albedo, specular=None, specular_light=None, valid=N
             report["specular_note"] = "reflector not in the lamps' plane: its peak does not mark n·m = 0; unused"
     a = np.where(seeds | ~solved | highlight, 0.0, np.sqrt(np.clip(w2, 0.0, None)))
     n_in_used = np.where((seeds | highlight)[..., None] | (w2[..., None] < 0), unit(n_in), n_in)
-    sign, sign_conf, sign_report = resolve_signs(n_in_used, a, m, seeds, solved, opening_px)
+    prior_m = None if sign_prior is None else np.einsum("hwk,k->hw", np.asarray(sign_prior, np.float64), m)
+    sign, sign_conf, sign_report = resolve_signs(n_in_used, a, m, seeds, solved, opening_px, prior=prior_m, cut=cut)
+    del prior_m
     report.update(sign_report)
     normal = unit(n_in_used + (sign * a)[..., None] * m)
     refined = refine and abs(m[0]) > 0.98

@@ -45,7 +45,7 @@ def estimate_normals(session, readers, clipped_counts, progress=None, method=Non
 
     ``band``: (the sheet stage's NormalMaps.band_model, the rows of the sheet that ``session`` is,
     the sheet's height) where ``session`` is a band of a large sheet (:mod:`.tiles`) and the method
-    needs the sheet's solution (sfs).
+    needs the sheet's solution (ps2: its signs; sfs: its start).
 
     psn is local and runs band by band (photometric_stereo.BAND_PIXELS pixels a band): the lamp passes are taken as diffuse, as
     in the paper (§2); highlights in them bias the normals of glossy, steep sheets. ps2 and sfs are
@@ -62,7 +62,7 @@ def estimate_normals(session, readers, clipped_counts, progress=None, method=Non
     """
     method = method if method not in (None, "auto") else choose_method(session)[0]
     if method == "ps2":
-        return _normals_two_lamp(session, readers, clipped_counts, progress)
+        return _normals_two_lamp(session, readers, clipped_counts, progress, band)
     if method == "sfs" and band is not None:
         return _normals_sfs_band(session, readers, clipped_counts, *band)
     if method == "sfs":
@@ -109,9 +109,19 @@ def _region_albedo(pseudo_albedo, image, light, mask, max_regions=6):
     return peak.astype(np.float32), labels, centres
 
 
-def _normals_two_lamp(session, readers, clipped_counts, progress):
-    """ps2: two-lamp photometric stereo (§4.1) over the whole image, albedo per region (§3.1)."""
+def _normals_two_lamp(session, readers, clipped_counts, progress, band=None):
+    """ps2: two-lamp photometric stereo (§4.1) over the whole image, albedo per region (§3.1).
+
+    ``band`` as :func:`estimate_normals` takes it: a sign component cut by the band's edge inside
+    the sheet takes the sign of the sheet stage's solution (:class:`SheetGradients`), which saw all
+    of it; the others are decided by their own integrability, as on the sheet held whole. Measured
+    on a 768 × 512 px print in bands of 384 rows: with the bands' own signs, 2.22° from the truth
+    against 2.05° held whole, and the seam's row-to-row change 5.1 × the median; with these, 1.51°
+    and 1.5 × (the sheet stage, at half the resolution, signed components right that the sheet
+    held whole signed wrong: 1.13° mean between the two).
+    """
     from ..errors import TwoLampError
+    from ..geometry import gradients_from_normals, normals_from_gradients
     from ..normals.lamp_lobes import remove_lamp_lobes
     from ..normals.two_lamp import lamp_plane, two_lamp
     diffuse = list(session.diffuse_passes)
@@ -186,8 +196,16 @@ def _normals_two_lamp(session, readers, clipped_counts, progress):
     # from shading on one lamp pass: a ±25 % albedo texture 7.2° against 18.7°, Cycles gold crumple
     # 5.6° against 32.3° (6.8 % inconsistent), crumpled patches 3.6° against 10.1° (15 %);
     # check_solved warns (ALBEDO_VARIES_WARNING)
+    prior = cut = None
+    if band is not None:
+        model, rows, sheet_height = band
+        prior = normals_from_gradients(*model.start(session.dpi, rows, session.width))
+        cut = np.zeros(mask.shape, bool)
+        cut[0], cut[-1] = rows.start > 0, rows.stop < sheet_height
     res = two_lamp(images, lights, albedo_map, specular, specular_light, valid, max_inconsistent=1.0,
-                   lobe_free=lobe_free if lobes is not None else None, **({"albedo_factors": ()} if joint else {}))
+                   lobe_free=lobe_free if lobes is not None else None, sign_prior=prior, cut=cut,
+                   **({"albedo_factors": ()} if joint else {}))
+    del prior
     if lobes is not None:
         res.report["lamp_lobes"] = {"sigma": lobes.sigma.round(5).tolist(), "k": lobes.k.round(5).tolist(),
                                     "lobe_max": round(lobes.report["lobe_max"], 5),
@@ -199,7 +217,9 @@ def _normals_two_lamp(session, readers, clipped_counts, progress):
         progress(f"normals by two-lamp photometric stereo ({int(labels.max()) + 1} albedo region(s), "
                  f"{res.report['components']} sign component(s))")
     return NormalMaps(res.normal, res.albedo, res.confidence, res.unsolved,
-                      sign_confidence=res.sign_confidence, method_report=res.report)
+                      sign_confidence=res.sign_confidence, method_report=res.report,
+                      band_model=None if band is not None else
+                      SheetGradients(session.dpi, *(g.astype(np.float32) for g in gradients_from_normals(res.normal))))
 
 
 #: rounds of (SFS, σ and k from the reflector, the lamp's lobe off) in the sfs method
@@ -207,27 +227,16 @@ SFS_LOBE_ROUNDS = 3
 
 
 @dataclass(frozen=True)
-class SFSBandModel:
-    """What a band of a large sheet needs of the sfs method's sheet stage (:mod:`.tiles`): its
-    solution and the model it ended with, so that each band runs one SFS from that solution at its
-    own resolution, under the sheet's regions, albedo and lobe, instead of fitting them again.
+class SheetGradients:
+    """The sheet stage's normals as a band of a large sheet (:mod:`.tiles`) needs them: the band
+    model of ps2, whose bands take the sheet's signs of the out-of-plane component (two_lamp's
+    ``sign_prior``), and the start of sfs (:class:`SFSBandModel`).
 
-    dpi: of the sheet stage's subsample; p, q: (h, w) float32 gradients of its normals (sheet
-    frame); chroma_level: the grey level the lamp pass is scaled to for the chromaticity regions;
-    centres: (R, 3) L*a*b* of those regions; albedo: (R, C) ρ per region; sigma, k: (R,) the lamp
-    lobe's σ (rad), k per region, or None (SFS without a lobe); specular_levels: (peak, background)
-    of the reflector's specular peak (sfs.specular_peak_levels) where the paper's specular term was
-    used, else None."""
+    dpi: of the sheet stage's subsample; p, q: (h, w) float32 gradients of its normals (sheet frame)."""
 
     dpi: float
     p: np.ndarray
     q: np.ndarray
-    chroma_level: float
-    centres: np.ndarray
-    albedo: np.ndarray
-    sigma: np.ndarray | None
-    k: np.ndarray | None
-    specular_levels: tuple | None
 
     def start(self, dpi, rows, width):
         """(p, q) of the rows ``rows`` of the sheet at ``dpi``, ``width`` px wide: the sheet stage's
@@ -238,6 +247,27 @@ class SFSBandModel:
         x = (np.arange(width, dtype=np.float32) / stride)[None, :]
         at = np.broadcast_arrays(y, x)
         return tuple(map_coordinates(v, at, order=1, mode="nearest") for v in (self.p, self.q))
+
+
+@dataclass(frozen=True)
+class SFSBandModel(SheetGradients):
+    """What a band of a large sheet needs of the sfs method's sheet stage: its solution
+    (:class:`SheetGradients`) and the model it ended with, so that each band runs one SFS from that
+    solution at its own resolution, under the sheet's regions, albedo and lobe, instead of fitting
+    them again.
+
+    chroma_level: the grey level the lamp pass is scaled to for the chromaticity regions;
+    centres: (R, 3) L*a*b* of those regions; albedo: (R, C) ρ per region; sigma, k: (R,) the lamp
+    lobe's σ (rad), k per region, or None (SFS without a lobe); specular_levels: (peak, background)
+    of the reflector's specular peak (sfs.specular_peak_levels) where the paper's specular term was
+    used, else None."""
+
+    chroma_level: float
+    centres: np.ndarray
+    albedo: np.ndarray
+    sigma: np.ndarray | None
+    k: np.ndarray | None
+    specular_levels: tuple | None
 
 
 def _chroma(image, g, level):

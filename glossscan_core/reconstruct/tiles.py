@@ -267,7 +267,8 @@ def band_session(session, readers, rows):
 
 #: methods the band stage runs band by band: photometric stereo is per pixel; two-lamp photometric
 #: stereo, whose signs are propagated and whose lobes are fitted over what it is given, runs on each
-#: band (with its overlap) of a sheet too large to hold whole; shape from shading, global, runs on
+#: band (with its overlap) of a sheet too large to hold whole, the sign components cut by the band's
+#: edges signed as in the sheet stage's solution (reconstruct.normals.SheetGradients); shape from shading, global, runs on
 #: each band from the sheet stage's solution, upsampled, under its regions, albedo and lobe
 #: (reconstruct.normals.SFSBandModel), over the pyramid levels between the two resolutions.
 BANDED_METHODS = ("psn", "ps2", "sfs")
@@ -364,11 +365,12 @@ class NormalScratch:
 @dataclass(frozen=True)
 class BandParameters:
     """What a band needs of the sheet stage (small, so that it travels to another process: at most
-    the sheet stage's two gradient maps, 8 bytes a pixel of its subsample, for shape from shading): the
+    the sheet stage's two gradient maps, 8 bytes a pixel of its subsample, for two lamps and shape from shading): the
     method, the regions' L*a*b* ``centres``, their (σ, k) under the full model (None without the
     joint refinement), the gloss fits and noise of the reflector pass (GlossMaps without its maps,
     or None), the gloss ``window`` (px) and what the method needs of the sheet stage's normals
-    (NormalMaps.band_model: shape from shading's solution and model, else None)."""
+    (NormalMaps.band_model: two-lamp photometric stereo's solution, shape from shading's solution
+    and model, else None)."""
 
     method: str
     centres: np.ndarray

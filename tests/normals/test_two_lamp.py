@@ -67,6 +67,28 @@ def test_refinement_and_sign_resolution_beat_the_closed_form():
     assert refined.mean() < 0.85 * raw.mean()     # measured 2.01° → 1.51°
 
 
+def test_sign_components_cut_by_a_band_edge_take_the_sheet_stages_sign():
+    """A band of a large sheet gives the sheet stage's normals (``sign_prior``) and the pixels of
+    its cut edges: the sign components that touch them take the prior's sign, the others keep
+    their own integrability's."""
+    sheet, x, lights = scanner_passes("bump")
+    albedo = sheet.albedo.mean(axis=(0, 1))
+    steep = np.abs(sheet.normal[..., 0]) > 0.2
+
+    def right_sign(**kwargs):
+        res = two_lamp(x[:2], lights[:2], albedo, specular=x[2], specular_light=lights[2], **kwargs)
+        return res.normal, np.mean(np.sign(res.normal[..., 0][steep]) == np.sign(sheet.normal[..., 0][steep]))
+
+    own, own_right = right_sign()
+    assert own_right > 0.97
+    wrong = sheet.normal * np.array([-1.0, 1.0, 1.0])            # a prior with every sign of n_x wrong
+    edge = np.zeros(SIZE, bool)
+    edge[0] = True                                              # the bump's components lie inside
+    assert np.array_equal(right_sign(sign_prior=wrong, cut=edge)[0], own)
+    # every component cut: the prior decides each
+    assert right_sign(sign_prior=wrong, cut=np.ones(SIZE, bool))[1] < 0.03
+
+
 def test_non_symmetric_lamp_pair():
     sheet = synthetic_sheet("bump", SIZE, 300)
     lights = [direction_from_angles(45, -90), direction_from_angles(60, 90)]

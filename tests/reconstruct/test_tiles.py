@@ -121,33 +121,43 @@ def test_memory_sizes_parse_and_bad_ones_say_how():
             parse_memory(bad)
 
 
+#: the two-lamp test sheet: its sheet stage (every second row and column) must still show the
+#: print's shapes, whose signs the bands take where a band's edge cuts them
+TWO_LAMP_SIZE = (256, 128)
+
+
 @pytest.fixture(scope="module")
 def two_lamp_sheets(tmp_path_factory):
-    """A two-ink glossy print under two lamps + reflector, reconstructed in two bands and held whole."""
+    """A two-ink glossy print under two lamps + reflector, reconstructed in bands and held whole."""
     folder = tmp_path_factory.mktemp("two-lamp-tiles")
-    sheet = synthetic_sheet("print", size=(128, 128), seed=4)
+    h, w = TWO_LAMP_SIZE
+    sheet = synthetic_sheet("print", size=TWO_LAMP_SIZE, seed=4)
     write_synthetic_session(sheet, folder / "session", "two-lamp", seed=1)
-    reports = {"bands": reconstruct(folder / "session", folder / "bands", sheet_pixels=128 * 128 // 4, band_rows=66),
-               "whole": reconstruct(folder / "session", folder / "whole", sheet_pixels=128 * 128 // 4)}
+    reports = {"bands": reconstruct(folder / "session", folder / "bands", sheet_pixels=h * w // 4, band_rows=128),
+               "whole": reconstruct(folder / "session", folder / "whole", sheet_pixels=h * w // 4)}
     return sheet, reports, {name: MapSet.read(folder / name) for name in reports}
 
 
 def test_two_lamp_sheets_too_large_to_hold_whole_run_in_bands(two_lamp_sheets):
     """Each band runs two-lamp photometric stereo on its rows and overlap (its own lobe fit and
-    signs); the maps are as good as the sheet's held whole and the seams do not show."""
+    signs, the sheet stage's signs where its edge cuts a sign component); the maps are as good as
+    the sheet's held whole and the seams do not show."""
     sheet, reports, maps = two_lamp_sheets
+    h, w = TWO_LAMP_SIZE
     assert reports["bands"]["method"] == reports["whole"]["method"] == "ps2"
-    assert reports["bands"]["tiling"]["band_starts"] == [0, 66]
+    starts = reports["bands"]["tiling"]["band_starts"]
+    assert starts == [0, 126, 252]        # 128 rows asked for, cut where the gloss windows' cells end
     # above the sheet stage's pixels, but held whole where the memory allows: one stage
     assert reports["whole"]["tiling"] == {"banded": False, "bands": 1}
     a, b = maps["whole"], maps["bands"]
     truth = {name: angular_error_deg(m.normal.reshape(-1, 3), sheet.normal.reshape(-1, 3)).mean()
              for name, m in maps.items()}
-    assert truth["bands"] < truth["whole"] + 0.25, truth        # measured 1.35° against 1.41°
-    assert angular_error_deg(a.normal.reshape(-1, 3), b.normal.reshape(-1, 3)).mean() < 0.5   # measured 0.16°
-    x, y = (m.normal.reshape(128, 128, 3) for m in (a, b))
-    jump_banded, jump_whole = (float(np.abs(n[66] - n[65]).mean()) for n in (y, x))
-    assert jump_banded < 1.5 * jump_whole + 1e-3, (jump_banded, jump_whole)
+    assert truth["bands"] < truth["whole"] + 0.25, truth        # measured 0.92° against 0.95°
+    assert angular_error_deg(a.normal.reshape(-1, 3), b.normal.reshape(-1, 3)).mean() < 0.5   # measured 0.14°
+    x, y = (m.normal.reshape(h, w, 3) for m in (a, b))
+    for seam in starts[1:]:                                     # measured 1.0 × the whole sheet's change there
+        jump_banded, jump_whole = (float(np.abs(n[seam] - n[seam - 1]).mean()) for n in (y, x))
+        assert jump_banded < 1.5 * jump_whole + 1e-3, (seam, jump_banded, jump_whole)
 
 
 def test_the_global_methods_are_held_whole_where_the_memory_allows(tmp_path):
