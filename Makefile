@@ -66,6 +66,11 @@ bench-speed: setup
 bench-memory: setup
 	$(BIN)/python benchmarks/memory.py
 
+# Two-lamp photometric stereo and shape from shading in bands beside the sheet held whole (docs/benchmarks.md)
+.PHONY: bench-bands
+bench-bands: setup
+	$(BIN)/python benchmarks/bands.py
+
 # glossscan batch on a LocalCluster of this machine: sheets per hour (docs/batch.md#throughput)
 .PHONY: bench-batch
 bench-batch: setup

@@ -75,6 +75,8 @@ MEASUREMENTS = {m.name: m for m in (
                 "out/speed.json", "speed.json", "a few minutes, ≈ 4 GB of memory"),
     Measurement("memory", ["benchmarks/memory.py", "--json", "out/memory.json"],
                 "out/memory.json", "memory.json", "≈ 20–30 min on 2 cores, 6 GB of disk for the A3 passes"),
+    Measurement("bands", ["benchmarks/bands.py", "--json", "out/bands.json"],
+                "out/bands.json", "bands.json", "≈ 5 min on 2 cores"),
     Measurement("batch", ["benchmarks/batch.py", "--sessions", "2", "--joint", "with", "--json", "out/batch.json"],
                 "out/batch.json", "batch.json", "≈ 3–5 min on 2 cores"),
     Measurement("colour", ["benchmarks/colour.py", "--json", "out/colour.json"],
@@ -587,6 +589,20 @@ def render_memory(data, ctx):
     return "\n".join(lines)
 
 
+def render_bands(data, ctx):
+    lines = [f"{data['cpu_count']} cores; the sheet stage on every second row and column in both runs.", "",
+             "| lights | method | px | bands (rows) | error held whole ° | error in bands ° | apart: mean ° | "
+             "apart: p99 ° | σ apart: median | k apart: median | seams: Δ in bands / Δ held whole |",
+             "|---|---|---|---|---:|---:|---:|---:|---:|---:|---|"]
+    for r in data["rows"]:
+        a = r["agreement"]["away from seams"]
+        lines.append(f"| {r['geometry']} | {r['method']} | {r['size_px'][0]} × {r['size_px'][1]} | "
+                     f"{len(r['band_starts'])} ({r['band_rows']}) | {r['whole_error_deg']:.2f} | {r['banded_error_deg']:.2f} | "
+                     f"{a['normal_mean_deg']:.2f} | {a['normal_p99_deg']:.1f} | {100 * a['sigma_rel_median']:.2f} % | "
+                     f"{100 * a['k_rel_median']:.2f} % | {', '.join(_f(v) for v in r['seam_ratio'])} |")
+    return "\n".join(lines)
+
+
 def render_batch(data, ctx):
     w, h = data["size_px"]
     runs = data["runs"]
@@ -674,6 +690,7 @@ RENDERERS = {
     "peer": render_peer,
     "speed": render_speed,
     "memory": render_memory,
+    "bands": render_bands,
     "batch": render_batch,
     "hostile": render_hostile,
 }
