@@ -126,16 +126,22 @@ def test_memory_sizes_parse_and_bad_ones_say_how():
 TWO_LAMP_SIZE = (256, 128)
 
 
+def banded_and_whole(folder, geometry, size, band_rows):
+    """(sheet, reports, maps) of a two-ink glossy print of ``size`` under ``geometry`` reconstructed
+    in bands of ``band_rows`` ("bands") and held whole ("whole"), the sheet stage on every second
+    row and column in both."""
+    h, w = size
+    sheet = synthetic_sheet("print", size=size, seed=4)
+    write_synthetic_session(sheet, folder / "session", geometry, seed=1)
+    reports = {"bands": reconstruct(folder / "session", folder / "bands", sheet_pixels=h * w // 4, band_rows=band_rows),
+               "whole": reconstruct(folder / "session", folder / "whole", sheet_pixels=h * w // 4)}
+    return sheet, reports, {name: MapSet.read(folder / name) for name in reports}
+
+
 @pytest.fixture(scope="module")
 def two_lamp_sheets(tmp_path_factory):
     """A two-ink glossy print under two lamps + reflector, reconstructed in bands and held whole."""
-    folder = tmp_path_factory.mktemp("two-lamp-tiles")
-    h, w = TWO_LAMP_SIZE
-    sheet = synthetic_sheet("print", size=TWO_LAMP_SIZE, seed=4)
-    write_synthetic_session(sheet, folder / "session", "two-lamp", seed=1)
-    reports = {"bands": reconstruct(folder / "session", folder / "bands", sheet_pixels=h * w // 4, band_rows=128),
-               "whole": reconstruct(folder / "session", folder / "whole", sheet_pixels=h * w // 4)}
-    return sheet, reports, {name: MapSet.read(folder / name) for name in reports}
+    return banded_and_whole(tmp_path_factory.mktemp("two-lamp-tiles"), "two-lamp", TWO_LAMP_SIZE, 128)
 
 
 def test_two_lamp_sheets_too_large_to_hold_whole_run_in_bands(two_lamp_sheets):
@@ -185,13 +191,7 @@ ONE_LAMP_SIZE = (320, 96)
 @pytest.fixture(scope="module")
 def one_lamp_sheets(tmp_path_factory):
     """A two-ink glossy print under one lamp + reflector, in bands of 60 rows and held whole."""
-    folder = tmp_path_factory.mktemp("one-lamp-tiles")
-    h, w = ONE_LAMP_SIZE
-    sheet = synthetic_sheet("print", size=ONE_LAMP_SIZE, seed=4)
-    write_synthetic_session(sheet, folder / "session", "one-lamp", seed=1)
-    reports = {"bands": reconstruct(folder / "session", folder / "bands", sheet_pixels=h * w // 4, band_rows=60),
-               "whole": reconstruct(folder / "session", folder / "whole", sheet_pixels=h * w // 4)}
-    return sheet, reports, {name: MapSet.read(folder / name) for name in reports}
+    return banded_and_whole(tmp_path_factory.mktemp("one-lamp-tiles"), "one-lamp", ONE_LAMP_SIZE, 60)
 
 
 def test_one_lamp_sheets_too_large_to_hold_whole_run_in_bands(one_lamp_sheets):
