@@ -186,8 +186,12 @@ def make_sheet(kind="bumps", size=256, dpi=300.0, seed=0):
 def on_platen(spec, margin_px, thickness_mm=0.1, lid_albedo=CYCLES_LID_ALBEDO):
     """The sheet lying on the platen with ``margin_px`` of the lid's matte backing around it.
 
-    The sheet stands ``thickness_mm`` above the backing, so its cut edges show (shading and
-    cast shadows): the features a rotate-and-rescan registration can use. The backing
+    The sheet rests on the backing: its lowest point stands ``thickness_mm`` above it, so its cut
+    edges show (shading and cast shadows), the features a rotate-and-rescan registration can use.
+    (A relief laid at its own zero sinks into the backing where its heights are negative, and the
+    backing's rim then shadows the sheet's edges: measured on a Cycles gold crumple of 6.3 mm relief
+    scanned by rotate-and-rescan, 7.6° mean normal error, 35° within 3 px of the outline; resting on
+    the backing, 0.36°.) The backing
     (``scanner.CYCLES_LID_ALBEDO``) is one more material, matte (k = 0); ``sheet_mask`` marks
     the sheet's pixels. ``margin_px`` ≤ 0 returns ``spec`` itself.
     """
@@ -195,7 +199,7 @@ def on_platen(spec, margin_px, thickness_mm=0.1, lid_albedo=CYCLES_LID_ALBEDO):
     if m <= 0:
         return spec
     inside = np.pad(np.ones(spec.height.shape, bool), m, constant_values=False)
-    height = np.pad(spec.height + thickness_mm, m, constant_values=0.0)
+    height = np.pad(spec.height - spec.height.min() + thickness_mm, m, constant_values=0.0)
     albedo = np.pad(spec.albedo, ((m, m), (m, m), (0, 0)))
     albedo[~inside] = lid_albedo
     labels = np.pad(spec.labels, m, constant_values=len(spec.materials))

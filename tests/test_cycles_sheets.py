@@ -115,13 +115,15 @@ def test_print_has_two_materials_and_crumple_no_overall_tilt():
     assert abs(slope) < 1e-6
 
 
-def test_on_platen_adds_the_lid_as_a_matte_material_below_the_sheet():
+def test_on_platen_rests_the_sheet_on_the_lid_a_matte_material_below_it():
     spec = make_sheet("bumps", 32, seed=1)
     assert on_platen(spec, 0) is spec
     placed = on_platen(spec, 5, thickness_mm=0.1)
     assert placed.height.shape == (42, 42)
     assert placed.sheet_mask[5:37, 5:37].all() and placed.sheet_mask.sum() == 32 * 32
-    np.testing.assert_allclose(placed.height[5:37, 5:37], spec.height + 0.1, rtol=1e-6)
+    assert spec.height.min() < 0            # a relief below its own zero still rests on the backing
+    np.testing.assert_allclose(placed.height[5:37, 5:37], spec.height - spec.height.min() + 0.1, rtol=1e-6)
+    assert placed.height[placed.sheet_mask].min() == np.float32(0.1)
     assert (placed.height[~placed.sheet_mask] == 0).all()
     lid = placed.labels[~placed.sheet_mask]
     assert (lid == 1).all() and placed.materials[1] == GlossMaterial("lid backing", 0.5, 0.0)

@@ -173,11 +173,11 @@ def test_cycles_print_registers_on_the_print_not_on_the_outline(cycles_print_on_
         assert r.method == "interior" and r.reliable and r.as_dict()["method"] == "interior"
         interior[name] = r.affine
         w = reg.register(ref, values, ~ref_clipped, ~clipped, reference_interior=None)
-        assert w.method == "whole" and w.reliable        # its correlation is high: the guard cannot see the bias
+        assert w.method == "whole"        # off by the outline's shadows on the lid, reliable or not
         whole[name] = w.affine
     e_in, e_whole = _corner_errors(cycles_print_on_lid, interior), _corner_errors(cycles_print_on_lid, whole)
     print("corner error interior, whole (px):", e_in, e_whole)
-    # measured (128 px, 16 spp, placed up to 1.5 px off): interior 0.12–0.24 px, whole 0.72–1.10 px
+    # measured (128 px, 16 spp, placed up to 1.5 px off): interior 0.12–0.26 px, whole 1.2–24 px
     assert max(e_in.values()) < 0.35
     assert min(e_whole.values()) > max(e_in.values()) + 0.3
 
