@@ -221,3 +221,42 @@ def test_the_features_light_bias_is_measured_on_an_unturned_pass_and_taken_off()
     before = np.hypot(moved.affine.shift_row - placement[0], moved.affine.shift_col - placement[1])
     after = np.hypot(fixed.shift_row - placement[0], fixed.shift_col - placement[1])
     assert before > 0.7 and after < 0.15, (before, after)
+
+
+def _striped_sheet_on_lid(offset_px=0.0, stripe=0.05, sheet=0.45, slant=0.3, size=120, margin=14, period=12.0):
+    """A sheet (``sheet``) on a darker lid (0.05), with stripes of ``stripe`` across it (``slant`` columns
+    per row) that run to its edges; ``offset_px`` moves the stripes, not the sheet, along the rows (a
+    feature that moves with the light, as a relief's shading does)."""
+    yy, xx = np.mgrid[0:size, 0:size].astype(np.float32)
+    phase = (yy - offset_px + slant * xx) / period
+    stripes = np.where(np.sin(2 * np.pi * phase) > 0.6, stripe, sheet).astype(np.float32)
+    image = np.full((size, size, 3), 0.05, np.float32)
+    inside = slice(margin, size - margin)
+    image[inside, inside] = stripes[inside, inside, None]
+    return image
+
+
+def test_sheet_silhouette_keeps_lines_at_the_lid_level_that_reach_the_edge_and_needs_a_lid():
+    image = _striped_sheet_on_lid(slant=1.0)     # 3 px lines at the lid's level, crossing the outline at 45°
+    silhouette = reg.sheet_silhouette(image)
+    expected = sheet_mask(image.shape[:2], 14)
+    # the lines' ends at the outline, ≈ 3 px wedges, go with the lid: measured 98.6 % of the sheet (not
+    # opened, the lid runs along the lines into the sheet and no silhouette is found)
+    assert silhouette is not None and not silhouette[~expected].any()
+    assert silhouette[sheet_mask(image.shape[:2], 14 + 3)].all() and silhouette.sum() > 0.98 * expected.sum()
+    assert reg.sheet_silhouette(image[20:-20, 20:-20]) is None            # the sheet fills the scan: no lid
+    dim = np.where(expected[..., None], 0.06, 0.05).astype(np.float32)   # a sheet barely brighter than the lid
+    assert reg.sheet_silhouette(dim) is None
+
+
+def test_a_fit_that_moves_the_sheet_away_from_its_outline_is_fitted_again_or_not_trusted():
+    """Features that move with the light (stripes displaced half a period) register best half a period
+    off, with a high correlation; the sheet's outline did not move. Without the outline check that fit
+    is taken as reliable; with it, it is fitted again from the silhouettes' shift or rejected."""
+    # a dark sheet (1.8 × the lid, as the corpus's) whose bright stripes outweigh its outline
+    ref, moving = (_striped_sheet_on_lid(offset, stripe=0.4, sheet=0.09) for offset in (0.0, 5.0))
+    unchecked = reg.register(ref, moving, reference_silhouette=None)
+    assert unchecked.reliable and abs(unchecked.affine.shift_row) > 4      # locked on the stripes
+    checked = reg.register(ref, moving)
+    assert checked.outline_disagreement_px is not None
+    assert not checked.reliable or np.hypot(checked.affine.shift_row, checked.affine.shift_col) < 1.0
