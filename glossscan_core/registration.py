@@ -83,23 +83,6 @@ MIN_INTERIOR_CORRELATION = 0.95
 MIN_LID_CONTRAST = 3.0
 #: … and the lid around it covers at least this fraction of the scan
 MIN_LID_FRACTION = 0.02
-#: :func:`sheet_silhouette`: the scan's outermost rows and columns that show the lid's level, and how far
-#: above that level (robust σ of their log, or at least the log step) a pixel still counts as lid
-LID_RING_PX = 2
-LID_SIGMAS = 6.0
-LID_LOG_STEP = 0.05
-#: … and the lid-like pixels opened by this many px: a shaded line of the relief that reaches the sheet's
-#: edge at the lid's level is not lid (ridges' dark flanks cut 13 % of a Cycles sheet off its silhouette)
-LID_OPENING_PX = 2
-#: … the sheet's median at least this many times the lid's (the corpus's dark sheets: 1.7–3×)
-MIN_SILHOUETTE_CONTRAST = 1.3
-#: two silhouettes whose areas differ by more than this fraction are not the same outline (a shading
-#: class of the sheet taken for the lid): the outline check is not made
-SILHOUETTE_AREA_TOLERANCE = 0.03
-#: a fit whose shift differs from the silhouettes' by more than this (px) followed the sheet's relief,
-#: not its outline (the outline moves toward the light by about a pixel; measured on the Cycles corpus's
-#: tuning half: periodic ridges locked fits 6–9 px off at feature correlations 0.67–0.80)
-SILHOUETTE_AGREEMENT_PX = 3.0
 #: a sheet of more than this many pixels is registered on every n-th row and column, n the smallest
 #: that leaves at most this many (the fit's features, correlations and samples are whole-image arrays)
 REGISTRATION_PIXELS = 4_000_000
@@ -222,70 +205,6 @@ def sheet_interior(image, valid=None, erode_px=INTERIOR_ERODE_PX):
     return inside if inside.any() else None
 
 
-def sheet_silhouette(image, valid=None):
-    """(H, W) bool: the whole sheet lying on the darker platen lid, its holes filled, or None where
-    no lid rings the scan.
-
-    The lid is flat and matte, so under any lamp it shows one level, or darker where the sheet
-    shadows it; the sheet's relief shades it brighter and darker by turns. So the lid is what touches
-    the scan's border (its :data:`LID_RING_PX` outermost rows and columns) at no more than the ring's
-    level (:data:`LID_SIGMAS` robust σ of their log, at least :data:`LID_LOG_STEP`), and the sheet is
-    the rest (lines thinner than :data:`LID_OPENING_PX` on each side left out of the lid). Unlike
-    :func:`sheet_interior` it needs no bimodal histogram: it holds where shading
-    splits the sheet into classes as far apart as sheet and lid (measured on the Cycles corpus's
-    ridges and crumple sheets, 1.7–3× brighter than the lid). None where the sheet is not
-    :data:`MIN_SILHOUETTE_CONTRAST` times brighter than the lid, or fills less than half or more than
-    1 − :data:`MIN_LID_FRACTION` of the scan.
-    """
-    g = grey(image) if image.ndim == 3 else np.asarray(image, np.float32)
-    if min(g.shape) <= 4 * LID_RING_PX:
-        return None
-    log = np.log(np.maximum(g, 1e-6))
-    if valid is not None:
-        log = np.where(valid, log, np.inf)       # an invalid pixel is not lid
-    r = LID_RING_PX
-    ring = np.concatenate([log[:r].ravel(), log[-r:].ravel(), log[r:-r, :r].ravel(), log[r:-r, -r:].ravel()])
-    ring = ring[np.isfinite(ring)]
-    if ring.size < 16:
-        return None
-    level = float(np.median(ring))
-    spread = 1.4826 * float(np.median(np.abs(ring - level)))
-    lid_like = ndimage.binary_opening(log <= level + max(LID_SIGMAS * spread, LID_LOG_STEP), iterations=LID_OPENING_PX,
-                                      border_value=1)
-    labels, _ = ndimage.label(lid_like)
-    edge = np.unique(np.concatenate([labels[:r].ravel(), labels[-r:].ravel(), labels[:, :r].ravel(),
-                                     labels[:, -r:].ravel()]))
-    sheet = ndimage.binary_fill_holes(~np.isin(labels, edge[edge > 0]))
-    share = float(sheet.mean())
-    if not 0.5 <= share <= 1 - MIN_LID_FRACTION:
-        return None
-    if np.median(g[sheet]) < MIN_SILHOUETTE_CONTRAST * float(np.exp(level)):
-        return None
-    return sheet
-
-
-def silhouette_shift(reference, moving):
-    """Shift (row, col) of the silhouette ``moving`` onto ``reference`` (:func:`sheet_silhouette`,
-    both not None) by phase correlation of the filled masks, or None where their areas differ by
-    more than :data:`SILHOUETTE_AREA_TOLERANCE` (one of them is not the sheet's outline)."""
-    a, b = float(reference.sum()), float(moving.sum())
-    if abs(a - b) > SILHOUETTE_AREA_TOLERANCE * max(a, b, 1.0):
-        return None
-    return phase_correlation(reference.astype(np.float32), _cut_to(moving, reference.shape).astype(np.float32),
-                             whitening=0.0)
-
-
-def _cut_to(image, shape):
-    """``image`` (H', W') padded with zeros or cut to (H, W) ``shape`` at its top left (a turned pass of a
-    non-square sheet against the reference, for a phase correlation)."""
-    if image.shape == tuple(shape):
-        return image
-    out = np.zeros(shape, image.dtype)
-    hh, ww = min(shape[0], image.shape[0]), min(shape[1], image.shape[1])
-    out[:hh, :ww] = image[:hh, :ww]
-    return out
-
-
 def phase_correlation(reference, moving, whitening=0.5):
     """Shift (row, col) with moving(p + shift) ≈ reference(p), whole pixels plus a parabolic sub-pixel
     peak, from the cross-power spectrum divided by its modulus to the power ``whitening`` (1: pure
@@ -338,22 +257,13 @@ class Registration:
     interior_correlation: float | None = None
     #: fitted on every ``subsample``-th row and column (:func:`full_resolution`); the figures in px are full-resolution px
     subsample: int = 1
-    #: |shift of the fit − shift of the sheets' silhouettes| (:func:`silhouette_shift`), px; None: not checked
-    outline_disagreement_px: float | None = None
-
-    @property
-    def outline_agrees(self):
-        """Whether the fit moves the sheet's outline where its silhouette went (True where unchecked)."""
-        return self.outline_disagreement_px is None or \
-            self.outline_disagreement_px <= SILHOUETTE_AGREEMENT_PX * self.subsample
 
     @property
     def reliable(self):
         """Whether the features agree after the fit (:data:`MIN_FEATURE_CORRELATION`; for an interior
-        fit :data:`MIN_INTERIOR_CORRELATION`) and the fit agrees with the sheet's outline
-        (:data:`SILHOUETTE_AGREEMENT_PX`)."""
+        fit :data:`MIN_INTERIOR_CORRELATION`)."""
         least = MIN_INTERIOR_CORRELATION if self.method == "interior" else MIN_FEATURE_CORRELATION
-        return bool(self.feature_correlation >= least and np.isfinite(self.displacement_se_px) and self.outline_agrees)
+        return bool(self.feature_correlation >= least and np.isfinite(self.displacement_se_px))
 
     def problem(self):
         """Why the registration is not to be trusted (a sentence), or None."""
@@ -361,11 +271,6 @@ class Registration:
             return None
         if not np.isfinite(self.displacement_se_px):
             return "the fit is degenerate (too few features to pin all five parameters); add printed fiducials"
-        if not self.outline_agrees:
-            limit = SILHOUETTE_AGREEMENT_PX * self.subsample
-            return (f"the fit moves the sheet {self.outline_disagreement_px:.1f} px away from where its outline on "
-                    f"the lid went (at most {limit:g} px), so the sheet's relief, not its edges or print, "
-                    "registered; add printed fiducials or marks near the sheet's corners")
         tried = (f"; the features inside the sheet, tried first, correlate {self.interior_correlation:.2f}"
                  if self.interior_correlation is not None else "")
         return (f"its features correlate only {self.feature_correlation:.2f} with the reference's after the fit "
@@ -382,15 +287,13 @@ class Registration:
              "method": self.method}
         if self.interior_correlation is not None:
             d["interior_feature_correlation"] = round(self.interior_correlation, 4)
-        if self.outline_disagreement_px is not None:
-            d["outline_disagreement_px"] = round(self.outline_disagreement_px, 4)
         if self.subsample > 1:
             d["subsample"] = self.subsample
         return {k: v for k, v in d.items() if not isinstance(v, float) or np.isfinite(v)}
 
 
 def register(reference, moving, reference_valid=None, moving_valid=None, max_samples=MAX_SAMPLES,
-             reference_features=None, reference_interior=False, method=None, reference_silhouette=False):
+             reference_features=None, reference_interior=False, method=None):
     """Affine registration of ``moving`` onto ``reference`` (both already in the sheet's orientation).
 
     reference, moving: (H, W[, C]) calibrated images (any lights); *_valid: (H, W) bool;
@@ -400,14 +303,6 @@ def register(reference, moving, reference_valid=None, moving_valid=None, max_sam
     not reliable, all features are (the returned ``method`` says which, see the module docstring).
     ``method``: "interior" or "whole" fits those features only (None: as above; "interior" where
     no sheet on a lid shows falls back to "whole").
-    Where both show the sheet's silhouette on the lid (:func:`sheet_silhouette`; ``reference_silhouette``
-    as ``reference_interior``), a fit on all features is checked against the silhouettes' shift and,
-    where it lies more than :data:`SILHOUETTE_AGREEMENT_PX` away, fitted again from that shift: a
-    relief's shading under the turned light can correlate best a period away (periodic ridges), and
-    the bounded refinement cannot leave that start. An interior fit is not checked: it is trusted
-    only where the features inside the sheet agree as print does (:data:`MIN_INTERIOR_CORRELATION`),
-    while the silhouette of a raised sheet changes with the light (measured on a Cycles print on the
-    lid: the 180° pass's silhouette 5.4 px off, its interior fit within 0.1 px).
     Returns a :class:`Registration` whose ``affine`` maps reference pixels into ``moving``.
     Raises RegistrationError when the images hold no features to register on.
     """
@@ -415,49 +310,32 @@ def register(reference, moving, reference_valid=None, moving_valid=None, max_sam
     fm = features(moving, moving_valid)
     ir = sheet_interior(reference, reference_valid) if reference_interior is False else reference_interior
     im = sheet_interior(moving, moving_valid) if ir is not None else None
-    sr = sheet_silhouette(reference, reference_valid) if reference_silhouette is False else reference_silhouette
-    sm = sheet_silhouette(moving, moving_valid) if sr is not None else None
-    outline = silhouette_shift(sr, sm) if sm is not None else None
-
-    def fit(f_ref, f_mov, kind):
-        res = replace(_register_features(f_ref, f_mov, max_samples), method=kind)
-        if outline is None or kind == "interior":    # the print inside the sheet: the same under every light
-            return res
-        res = _with_outline(res, outline)
-        if not res.outline_agrees:
-            again = _with_outline(replace(_register_features(f_ref, f_mov, max_samples, start=outline), method=kind),
-                                  outline)
-            if again.outline_disagreement_px < res.outline_disagreement_px:
-                res = again
-        return res
-
     tried = None
     if ir is not None and im is not None and method != "whole":
         fr_in, fm_in = fr * ir, fm * im
         if fr_in.max() > 0 and fm_in.max() > 0:
-            inner = fit(fr_in, fm_in, "interior")
+            inner = replace(_register_features(fr_in, fm_in, max_samples), method="interior")
             if inner.reliable or method == "interior":
                 return inner
             tried = inner.feature_correlation
-    return replace(fit(fr, fm, "whole"), interior_correlation=tried)
+    return replace(_register_features(fr, fm, max_samples), method="whole", interior_correlation=tried)
 
 
-def _with_outline(result, outline):
-    """``result`` with its disagreement with the silhouettes' shift ``outline`` (row, col)."""
-    return replace(result, outline_disagreement_px=float(np.hypot(result.affine.shift_row - outline[0],
-                                                                  result.affine.shift_col - outline[1])))
-
-
-def _register_features(fr, fm, max_samples=MAX_SAMPLES, start=None):
+def _register_features(fr, fm, max_samples=MAX_SAMPLES):
     """:func:`register` on the feature maps ``fr`` (reference) and ``fm`` (moving): phase-correlation
-    start (or the shift ``start``, row and col), bounded robust refinement of the five parameters,
-    residuals and standard errors."""
-    fm_start = _cut_to(fm, fr.shape)      # a turned pass of a non-square sheet: the reference's shape for the start
+    start, bounded robust refinement of the five parameters, residuals and standard errors."""
+    if fr.shape != fm.shape:  # a turned pass of a non-square sheet: pad/crop to the reference for the start
+        pad = np.zeros_like(fr)
+        hh, ww = min(fr.shape[0], fm.shape[0]), min(fr.shape[1], fm.shape[1])
+        pad[:hh, :ww] = fm[:hh, :ww]
+        fm_start = pad
+    else:
+        fm_start = fm
     strength = fr.ravel()
     if not np.isfinite(strength).all() or strength.max() <= 0:
         raise RegistrationError("the reference pass has no edges or marks to register on (a blank image); "
                                 "scan the sheet with some of the platen lid around it, or add printed fiducials")
-    shift = phase_correlation(fr, fm_start) if start is None else np.asarray(start, np.float64)
+    shift = phase_correlation(fr, fm_start)
     centre = (np.array(fr.shape) - 1) / 2.0
     # strongest feature pixels of the reference (and their neighbourhood, for the slopes)
     count = min(max_samples, fr.size)
@@ -555,11 +433,9 @@ def full_resolution(result, step, sub_shape, shape):
     sub_centre = (np.array(sub_shape[:2], np.float64) - 1) / 2.0
     centre = (np.array(shape[:2], np.float64) - 1) / 2.0
     t = step * np.array([a.shift_row, a.shift_col]) + (np.eye(2) - a.matrix()) @ (step * sub_centre - centre)
-    outline = result.outline_disagreement_px
     return replace(result, affine=Affine(float(t[0]), float(t[1]), a.angle_deg, a.scale_row, a.scale_col),
                    displacement_se_px=result.displacement_se_px * step,
-                   residual_shift_px=result.residual_shift_px * step, subsample=step,
-                   outline_disagreement_px=None if outline is None else outline * step)
+                   residual_shift_px=result.residual_shift_px * step, subsample=step)
 
 
 class _ScratchRows(_FileRows):
@@ -831,14 +707,13 @@ def register_session(session, readers):
     ref_values, ref_clipped = _fit_view(session, readers[reference.index], reference, step)
     ref_features = features(ref_values, ~ref_clipped)
     ref_interior = sheet_interior(ref_values, ~ref_clipped)
-    ref_silhouette = sheet_silhouette(ref_values, ~ref_clipped)
     entries, problems = {}, {}
     for p in session.passes:
         if p is reference:
             continue
         values, clipped = _fit_view(session, readers[p.index], p, step)
         reg = register(ref_values, values, ~ref_clipped, ~clipped, reference_features=ref_features,
-                       reference_interior=ref_interior, reference_silhouette=ref_silhouette)
+                       reference_interior=ref_interior)
         del values, clipped
         reg = full_resolution(reg, step, ref_values.shape, shape)
         if reg.reliable:
