@@ -164,7 +164,7 @@ def cycles_print_on_lid(tmp_path_factory):
 
 def test_cycles_print_registers_on_the_print_not_on_the_outline(cycles_print_on_lid):
     """In Cycles the sheet's lit and shadowed cut edges move with the light: the fit on all features
-    (outline included) is about a pixel off, the fit inside the sheet (the print) is not."""
+    (outline included) is off by a pixel or more, the fit inside the sheet (the print) is not."""
     views = _turned_views(cycles_print_on_lid)
     (ref, ref_clipped), *_ = views.values()
     interior, whole = {}, {}
