@@ -1,8 +1,9 @@
-"""Homogeneous regions of a sheet, found by segmenting the albedo's colour.
+"""Homogeneous regions (materials) of a sheet: colour clusters of the albedo, split by gloss.
 
 The paper (§7) leaves sheets of non-uniform colour and material as future work: σ and k are
 fitted per homogeneous area. Regions here are clusters of the albedo in CIE L*a*b*, so that one
-distance means one perceived colour difference (ΔE*ab).
+distance means one perceived colour difference (ΔE*ab), split where the flat pixels of one colour
+hold two glosses (:func:`split_by_gloss`).
 """
 import numpy as np
 from scipy.cluster.vq import kmeans2
@@ -165,3 +166,122 @@ def _merge_small(sample, centres, min_fraction):
     # order regions by size, largest first, so label 0 is the sheet's main material
     share = np.bincount(_nearest(sample, centres), minlength=len(centres))
     return centres[np.argsort(-share, kind="stable")]
+
+
+#: a pixel is flat for :func:`split_by_gloss` when its normal is within this angle of +z (degrees):
+#: there every lamp and the reflector see one half-angle, so the specular excess is the material's
+FLAT_NORMAL_DEG = 3.0
+#: a region is split by gloss where its flat pixels' specular excess falls into two groups whose
+#: medians differ by at least this many pooled robust spreads (of a single, unimodal group the
+#: two halves' medians lie about 1.6 spreads apart)
+GLOSS_SPLIT_SEPARATION = 8.0
+#: … and by at least this much linear reflectance (the excess of one material over another's)
+GLOSS_SPLIT_MIN_GAP = 0.02
+#: … each group holding at least this share of the region's flat pixels, and MIN_GLOSS_GROUP of them
+GLOSS_SPLIT_MIN_SHARE = 0.02
+MIN_GLOSS_GROUP = 100
+
+
+def _robust_spread(v):
+    """Median absolute deviation × 1.4826 (a Gaussian's σ) of the values ``v``."""
+    return 1.4826 * float(np.median(np.abs(v - np.median(v))))
+
+
+def _two_groups(v):
+    """Otsu's threshold of the values ``v`` (1-D, 256 bins): the one that maximises the between-group
+    variance (the middle of the bins that do, where they span an empty gap)."""
+    lo, hi = np.percentile(v, (0.5, 99.5))
+    if not hi > lo:
+        return None
+    counts, edges = np.histogram(v, bins=256, range=(lo, hi))
+    mids = 0.5 * (edges[1:] + edges[:-1])
+    w0 = np.cumsum(counts)[:-1].astype(np.float64)
+    w1 = counts.sum() - w0
+    m0 = np.cumsum(counts * mids)[:-1]
+    ok = (w0 > 0) & (w1 > 0)
+    if not ok.any():
+        return None
+    mean0 = np.where(ok, m0 / np.maximum(w0, 1), 0)
+    mean1 = np.where(ok, ((counts * mids).sum() - m0) / np.maximum(w1, 1), 0)
+    between = np.where(ok, w0 * w1 * (mean0 - mean1) ** 2, -1)
+    best = np.flatnonzero(between >= between.max() * (1 - 1e-9))   # across an empty gap: its middle
+    return float(edges[1:-1][best[len(best) // 2]])
+
+
+def gloss_split(excess):
+    """The threshold of specular excess that splits the flat pixels ``excess`` (1-D) of one region
+    into two materials, or None where one gloss explains them (:data:`GLOSS_SPLIT_SEPARATION`,
+    :data:`GLOSS_SPLIT_MIN_GAP`, :data:`GLOSS_SPLIT_MIN_SHARE`)."""
+    excess = excess[np.isfinite(excess)]
+    if excess.size < 2 * MIN_GLOSS_GROUP:
+        return None
+    t = _two_groups(excess)
+    if t is None:
+        return None
+    low, high = excess[excess <= t], excess[excess > t]
+    least = max(MIN_GLOSS_GROUP, GLOSS_SPLIT_MIN_SHARE * excess.size)
+    if low.size < least or high.size < least:
+        return None
+    gap = float(np.median(high) - np.median(low))
+    spread = np.sqrt((low.size * _robust_spread(low) ** 2 + high.size * _robust_spread(high) ** 2) / excess.size)
+    return t if gap >= max(GLOSS_SPLIT_SEPARATION * spread, GLOSS_SPLIT_MIN_GAP) else None
+
+
+def split_by_gloss(labels, centres, albedo, excess, flat, usable, max_regions=6):
+    """Regions split where their flat pixels hold two glosses: (labels, centres, number of splits).
+
+    Colour cannot tell two materials of one colour apart (a dark, glossy paper and the dark, matte
+    lid it lies on), nor a lamp's lobe that lifts a glossy paper's albedo to its ink's. On a flat
+    pixel every lamp and the reflector see one half-angle, so the reflector pass's excess over the
+    Lambert prediction of the photometric-stereo albedo, ``excess`` (H, W), is a constant of the
+    material (its lobe at the reflector less the lamps' lobe the albedo took in), whatever its
+    albedo. A region whose ``flat`` pixels' excess falls into two groups (:func:`gloss_split`) is
+    split: its flat pixels by the threshold, each other pixel of it as its nearest flat pixel
+    (materials are areas, not slopes; a slope's colour may be a highlight's). Splits are repeated
+    on the parts until none is justified or ``max_regions`` are reached. ``flat`` and ``usable``
+    (H, W) bool: the flat and the solved pixels; a new region's centre is the L*a*b* of its solved
+    pixels' mean ``albedo``.
+    """
+    from scipy import ndimage
+    labels, centres, splits = labels.copy(), list(np.asarray(centres, np.float32)), 0
+    queue = list(range(len(centres)))
+    while queue and len(centres) < max_regions:
+        r = queue.pop(0)
+        mine = labels == r
+        on = mine & flat & usable
+        t = gloss_split(excess[on])
+        if t is None:
+            continue
+        glossier = on & (excess > t)
+        nearest = ndimage.distance_transform_edt(~on, return_distances=False, return_indices=True)
+        moved = mine & glossier[nearest[0], nearest[1]]
+        del nearest
+        new = len(centres)
+        labels[moved] = new
+        centres[r] = albedo_to_lab(albedo[mine & ~moved & usable].mean(axis=0))
+        centres.append(albedo_to_lab(albedo[moved & usable].mean(axis=0)))
+        splits += 1
+        queue += [r, new]
+    return labels, np.asarray(centres, np.float32), splits
+
+
+def upsample_labels(coarse, stride, rows, width, albedo, centres):
+    """Labels (len(rows), width) uint8 of full-resolution ``rows`` from the sheet stage's label map
+    ``coarse``, made on every ``stride``-th row and column: each pixel takes its nearest sample's
+    label where the 2 × 2 samples around it agree, and of their labels the one whose centre is
+    nearest its ``albedo``'s colour (L*a*b*) where they do not."""
+    ys = np.arange(rows.start, rows.stop) / stride
+    xs = np.arange(width) / stride
+    y0 = np.minimum(np.floor(ys).astype(int), coarse.shape[0] - 1)
+    x0 = np.minimum(np.floor(xs).astype(int), coarse.shape[1] - 1)
+    y1, x1 = np.minimum(y0 + 1, coarse.shape[0] - 1), np.minimum(x0 + 1, coarse.shape[1] - 1)
+    cand = np.stack([coarse[np.ix_(y, x)] for y in (y0, y1) for x in (x0, x1)])      # (4, rows, width)
+    near = coarse[np.ix_(np.where(ys - y0 > 0.5, y1, y0), np.where(xs - x0 > 0.5, x1, x0))]
+    out = near.astype(np.uint8)
+    mixed = (cand != cand[:1]).any(axis=0)
+    if mixed.any():
+        lab = albedo_to_lab(albedo[mixed])
+        options = cand[:, mixed]                                                      # (4, M)
+        d = ((lab[None] - np.asarray(centres, np.float32)[options]) ** 2).sum(axis=-1)
+        out[mixed] = options[d.argmin(axis=0), np.arange(options.shape[1])]
+    return out

@@ -12,7 +12,7 @@ from ..gloss.separation import region_noise, specular_from_residual, specular_re
 from ..normals.photometric_stereo import COPLANAR_TOLERANCE, light_conditioning
 from ..parallel import map_chunks
 from ..reflectance import NEGLIGIBLE_LOBE, lobe_angles, torrance_sparrow
-from ..regions import albedo_to_lab, compact_regions, label_pixels, segment_albedo
+from ..regions import FLAT_NORMAL_DEG, albedo_to_lab, compact_regions, label_pixels, segment_albedo, split_by_gloss
 from .passes import chunk_rows
 
 
@@ -237,6 +237,28 @@ def material_regions(albedo, usable, free, max_regions, clusters=None):
     return (*compact_regions(label_pixels(albedo, centres[keep]), centres[keep]), len(centres))
 
 
+def specular_excess(session, readers, maps):
+    """Evidence of gloss that colour lacks, for :func:`~glossscan_core.regions.split_by_gloss`:
+    (excess, flat) of the current ``maps``, the reflector pass's excess over their Lambert
+    prediction (H, W) float32 (:func:`~glossscan_core.gloss.separation.specular_residual`) and the
+    solved, unclipped pixels whose normal lies within FLAT_NORMAL_DEG of +z; None without a
+    reflector pass."""
+    if not session.specular_passes:
+        return None
+    p = session.specular_passes[0]
+    h, w = maps.normal.shape[:2]
+    excess, flat = np.empty((h, w), np.float32), np.empty((h, w), bool)
+    cos_flat = np.float32(np.cos(np.radians(FLAT_NORMAL_DEG)))
+
+    def band(rows):
+        values, clipped = readers[p.index].read(rows)
+        excess[rows] = specular_residual(values, maps.albedo[rows], maps.normal[rows], p.light.direction)
+        flat[rows] = (maps.normal[rows][..., 2] >= cos_flat) & ~clipped & ~maps.unsolved[rows]
+
+    map_chunks(band, h, chunk_rows(w))
+    return excess, flat
+
+
 def refine_and_segment(session, readers, maps, max_regions, window, progress, clipped_counts):
     """Regions of the sheet's materials from evidence a highlight cannot fake, with the joint refinement.
 
@@ -246,14 +268,27 @@ def refine_and_segment(session, readers, maps, max_regions, window, progress, cl
     round fits σ, k per region and refines normals and albedo under the full model
     (:func:`refine_jointly`), then segments the refined albedo (:func:`material_regions`): a
     colour cluster found only where the first round's lobe is predicted is a highlight, not a
-    material. Rounds stop when the labels settle (SETTLED_SHARE) or after SEGMENT_ROUNDS. A
-    uniform sheet is one region after one round. Returns (labels, centres, gloss, refinement
-    report, segmentation report); ``maps`` are updated in place.
+    material. Two materials of one colour (or that the lamps' lobes make look alike) are told apart
+    by the gloss of their flat pixels (:func:`~glossscan_core.regions.split_by_gloss`, on the
+    photometric-stereo maps' :func:`specular_excess`): the sheet starts as one region so split, and
+    every round's colour regions are split so too. (Only here: the split trusts the normals to say
+    which pixels are flat, as photometric stereo from three lights can; two lamps leave the tilt
+    across their plane uncertain, and on the corpus's tuning half split 3 of its 11 uniform sheets
+    so.) Rounds stop when the labels settle
+    (SETTLED_SHARE) or after SEGMENT_ROUNDS. A uniform sheet is one region after one round. Returns
+    (labels, centres, gloss, refinement report, segmentation report); ``maps`` are updated in place.
     """
     usable = ~maps.unsolved
-    labels = np.zeros(usable.shape, np.uint8)
+    evidence = specular_excess(session, readers, maps)     # before the refinement changes the maps
+
+    def by_gloss(labels, centres):
+        if evidence is None:
+            return labels, centres, 0
+        return split_by_gloss(labels, centres, maps.albedo, *evidence, usable, max_regions)
+
     centres = albedo_to_lab(maps.albedo[usable].mean(axis=0) if usable.any() else maps.albedo[0, 0])[None]
-    rounds, free = [], None
+    labels, centres, first_splits = by_gloss(np.zeros(usable.shape, np.uint8), centres)
+    rounds, free, gloss_split = [], None, first_splits > 0
     for round_ in range(1, SEGMENT_ROUNDS + 1):
         counts = clipped_counts if round_ == 1 else {p.file.name: 0 for p in session.passes}
         first = estimate_gloss(session, readers, maps.normal, maps.albedo, labels, len(centres), usable, window,
@@ -264,16 +299,19 @@ def refine_and_segment(session, readers, maps, max_regions, window, progress, cl
         if free is None:              # where the sheet-wide lobe of the first round shows in no lamp pass
             free = lobe_free(session, maps, labels, [(r["sigma"], r["k"]) for r in refinement["regions"]])
         new, new_centres, found = material_regions(maps.albedo, usable, free, max_regions)
+        new, new_centres, splits = by_gloss(new, new_centres)
         changed = float(relabelled_share(labels, new))
-        rounds.append({"regions": len(centres), "clusters_found": found, "regions_found": len(new_centres),
-                       "relabelled_share": round(changed, 5)})
+        rounds.append({"regions": len(centres), "clusters_found": found, "gloss_splits": splits,
+                       "regions_found": len(new_centres), "relabelled_share": round(changed, 5)})
         if changed <= SETTLED_SHARE or round_ == SEGMENT_ROUNDS:
             break                         # the labels, σ and k of the last refinement stay together
-        labels, centres = new, new_centres
+        labels, centres, gloss_split = new, new_centres, splits > 0
         progress(f"{len(centres)} material region(s) on the refined albedo: fitting and refining again")
-    segmentation = {"evidence": "the refined albedo; a colour cluster counts where the lamps show no lobe",
+    segmentation = {"evidence": "the refined albedo; a colour cluster counts where the lamps show no lobe; "
+                                "a region is split where its flat pixels hold two glosses",
                     "lobe_free_share": round(float(free[usable].mean()) if usable.any() else 0.0, 4),
-                    "rounds": rounds, "settled": bool(changed <= SETTLED_SHARE)}
+                    "gloss_splits_first": first_splits, "rounds": rounds, "settled": bool(changed <= SETTLED_SHARE),
+                    "gloss_split": bool(gloss_split)}
     return labels, centres, gloss, refinement, segmentation
 
 

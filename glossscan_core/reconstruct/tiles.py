@@ -291,13 +291,14 @@ class SheetResult:
     report: dict
 
     def without_maps(self):
-        """This result without its maps (the band stage needs only the parameters and reports)."""
+        """This result without its maps (the band stage needs only the parameters, the region labels
+        and reports)."""
         from .normals import NormalMaps
         gloss = None if self.gloss is None else replace(self.gloss, sigma=None, k=None, confidence=None,
                                                         above_per_row=None)
         return replace(self, maps=NormalMaps(None, None, None, None, method_report=self.maps.method_report,
                                              band_model=self.maps.band_model),
-                       labels=None, gloss=gloss)
+                       gloss=gloss)
 
     @property
     def region_gloss(self):
@@ -368,9 +369,13 @@ class BandParameters:
     the sheet stage's two gradient maps, 8 bytes a pixel of its subsample, for two lamps and shape from shading): the
     method, the regions' L*a*b* ``centres``, their (σ, k) under the full model (None without the
     joint refinement), the gloss fits and noise of the reflector pass (GlossMaps without its maps,
-    or None), the gloss ``window`` (px) and what the method needs of the sheet stage's normals
+    or None), the gloss ``window`` (px), what the method needs of the sheet stage's normals
     (NormalMaps.band_model: two-lamp photometric stereo's solution, shape from shading's solution
-    and model, else None)."""
+    and model, else None) and, where there is more than one region, the sheet stage's ``labels``
+    (1 byte a pixel of its subsample, every ``stride``-th row and column of the sheet): a band's
+    regions are those labels upsampled (:func:`~glossscan_core.regions.upsample_labels`), since
+    colour alone does not tell every region apart (:func:`~glossscan_core.regions.split_by_gloss`)
+    and a lamp's lobe lifts the photometric-stereo albedo of a glossy material toward another's."""
 
     method: str
     centres: np.ndarray
@@ -378,12 +383,21 @@ class BandParameters:
     gloss: object
     window: int
     normals_model: object = None
+    labels: np.ndarray | None = None
+    stride: int = 1
 
     @classmethod
-    def of(cls, sheet, window):
-        """The parameters of a :class:`SheetResult`."""
+    def of(cls, sheet, window, stride):
+        """The parameters of a :class:`SheetResult` made on every ``stride``-th row and column."""
         return cls(sheet.method, sheet.centres, sheet.region_gloss, sheet.without_maps().gloss, window,
-                   sheet.maps.band_model)
+                   sheet.maps.band_model, sheet.labels if len(sheet.centres) > 1 else None, stride)
+
+    def band_labels(self, read, width, albedo):
+        """Region labels (rows of ``read``, ``width``) uint8 of a band whose ``albedo`` is given."""
+        from ..regions import upsample_labels
+        if self.labels is None:
+            return np.zeros(albedo.shape[:2], np.uint8)
+        return upsample_labels(self.labels, self.stride, read, width, albedo, self.centres)
 
 
 @dataclass
@@ -404,7 +418,6 @@ class BandOutput:
 def compute_band(session, readers, params, core, read):
     """The maps of the rows ``core`` of the sheet, read with the rows ``read`` around them, with the
     sheet stage's :class:`BandParameters`: a :class:`BandOutput`."""
-    from ..regions import label_pixels
     from .gloss import estimate_gloss, refine_normals
     from .normals import NormalMaps, estimate_normals
     from .report import MapSums
@@ -413,7 +426,7 @@ def compute_band(session, readers, params, core, read):
     counts = {p.file.name: 0 for p in session.passes}
     band = estimate_normals(sub, sub_readers, counts, method=params.method,
                             band=None if params.normals_model is None else (params.normals_model, read, session.height))
-    lab = label_pixels(band.albedo, params.centres) if n_regions > 1 else np.zeros((sub.height, w), np.uint8)
+    lab = params.band_labels(read, w, band.albedo)
     inner = slice(core.start - read.start, core.stop - read.start)
     totals = None
     if params.region_gloss is not None:
@@ -422,8 +435,8 @@ def compute_band(session, readers, params, core, read):
         # the overlap is refined too (the gloss windows of the core see it), counted in its own band
         totals = refine_normals(sub, sub_readers, band, lab, params.region_gloss, only=in_core)
         refine_normals(sub, sub_readers, band, lab, params.region_gloss, only=~in_core)
-        if n_regions > 1:   # a pixel whose refined albedo is another material's: refined with that one's σ, k
-            new = label_pixels(band.albedo, params.centres)
+        if n_regions > 1:   # where regions meet, a pixel whose refined albedo is the other's: refined with its σ, k
+            new = params.band_labels(read, w, band.albedo)
             moved = new != lab
             if moved.any():
                 lab = new
@@ -492,7 +505,7 @@ def band_stage(session, readers, tiles, sheet, window, progress, sink, band_map=
     the bands as tasks of a Dask cluster (:func:`band_task`).
     """
     from .gloss import add_totals, new_totals
-    params = BandParameters.of(sheet, window)
+    params = BandParameters.of(sheet, window, tiles.stride)
     counted = (*session.diffuse_passes, *session.specular_passes[:1])
     clipped_counts = {p.file.name: 0 for p in counted}
     normals = NormalScratch(sink.folder / ".normals.scratch", session.width)

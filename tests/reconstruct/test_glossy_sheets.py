@@ -7,6 +7,8 @@ from glossscan_core.maps import MapSet
 from glossscan_core.reconstruct import reconstruct
 from glossscan_core.synthetic import SheetMaps, gaussian_bumps, normals_from_height, write_synthetic_session
 
+from support import two_glosses_of_one_colour
+
 
 def gold_sticker(size=128, dpi=300.0, seed=3):
     """A uniform gold-like sticker (the paper's Table 2 material, σ 0.11, k 0.95) on dense bumps
@@ -57,3 +59,19 @@ def test_a_uniform_glossy_steep_sheet_under_two_lamps_is_solved_by_both_as_one_r
     maps = MapSet.read(tmp_path / "maps", ("normal",))
     err = angular_error_deg(maps.normal, sheet.normal)
     assert err.mean() < 6.5, err.mean()          # measured 5.72° (two lamps: the sign of n_x on 40° bumps)
+
+
+def test_two_materials_of_one_colour_are_told_apart_by_their_gloss(tmp_path):
+    """The reflector's excess over the Lambert prediction on flat pixels splits the sheet into its two
+    materials, so the glossy one gets its own lobe (measured: σ 0.148, k 0.600, normals 1.87° mean;
+    as one colour region they shared σ 0.49, k 0.018 and came out at 4.44°)."""
+    sheet, matte = two_glosses_of_one_colour()
+    write_synthetic_session(sheet, tmp_path / "session", "three-light", seed=0)
+    report = reconstruct(tmp_path / "session", tmp_path / "maps")
+    assert len(report["regions"]) == 2 and report["segmentation"]["gloss_split"]
+    glossy = max(report["regions"], key=lambda r: r["k"])
+    assert abs(glossy["sigma"] / 0.15 - 1) < 0.1 and abs(glossy["k"] / 0.6 - 1) < 0.1
+    maps = MapSet.read(tmp_path / "maps", ("normal", "labels"))
+    labels = maps.labels if maps.labels.ndim == 2 else maps.labels[..., 0]
+    assert ((labels == glossy["label"]) == ~matte).mean() > 0.8          # measured 0.85: bumps across edges
+    assert angular_error_deg(maps.normal, sheet.normal).mean() < 2.5

@@ -12,6 +12,8 @@ from glossscan_core.reconstruct.tiles import SFS_OVERLAP_ROWS, bands, parse_memo
 from glossscan_core.session import load_session
 from glossscan_core.synthetic import synthetic_sheet, write_synthetic_session
 
+from support import two_glosses_of_one_colour
+
 SIZE = 192
 #: the sheet stage reads every second row and column of these test sheets
 SHEET_PIXELS = SIZE * SIZE // 4
@@ -223,3 +225,22 @@ def test_the_sheet_stage_fits_its_regions_on_as_many_pixels_as_the_whole_sheet()
     assert region_sample_size(256 * 256, 25.4 / 300) == REGION_SAMPLE_MIN     # the corpus' sheets
     assert region_sample_size(35_000_000, pitch) == REGION_SAMPLE_MAX         # an A4 page at 600 dpi
     assert region_sample_size(900, pitch) == 900                              # never more than it has
+
+
+def test_regions_of_one_colour_stay_apart_in_bands(tmp_path):
+    """Two materials that only their gloss tells apart (tests.support.two_glosses_of_one_colour): the
+    bands take their regions from the sheet stage's labels, not from colour, so they match the sheet
+    held whole."""
+    sheet, matte = two_glosses_of_one_colour(size=SIZE)
+    write_synthetic_session(sheet, tmp_path / "session", "three-light", seed=0)
+    banded = reconstruct(tmp_path / "session", tmp_path / "bands", sheet_pixels=SHEET_PIXELS, band_rows=BAND_ROWS)
+    whole = reconstruct(tmp_path / "session", tmp_path / "whole")
+    assert banded["tiling"]["sheet_stage_stride"] == 2 and len(banded["regions"]) == len(whole["regions"]) == 2
+    a, b = (MapSet.read(tmp_path / name, ("labels", "normal")) for name in ("whole", "bands"))
+    glossy = [max(r["regions"], key=lambda g: g["k"])["label"] for r in (whole, banded)]
+    # measured 0.955 (bumps across a boundary go with their nearest flat pixel, found at two resolutions);
+    # labelled by the colour of their photometric-stereo albedo, as the bands were, 0.823 and 2.96° mean
+    assert ((a.labels == glossy[0]) == (b.labels == glossy[1])).mean() > 0.93
+    for maps, label in zip((a, b), glossy):
+        assert ((maps.labels == label) == ~matte).mean() > 0.8
+    assert angular_error_deg(b.normal.reshape(-1, 3), sheet.normal.reshape(-1, 3)).mean() < 2.5   # measured 1.97°
