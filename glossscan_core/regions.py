@@ -172,8 +172,8 @@ def _merge_small(sample, centres, min_fraction):
 #: there every lamp and the reflector see one half-angle, so the specular excess is the material's
 FLAT_NORMAL_DEG = 3.0
 #: a region is split by gloss where its flat pixels' specular excess falls into two groups whose
-#: medians differ by at least this many pooled robust spreads (of a single, unimodal group the
-#: two halves' medians lie about 1.6 spreads apart)
+#: medians differ by at least this many pooled robust spreads (Otsu's halves of one unimodal group
+#: lie 2.3 (Gaussian) to 2.7 (gamma, uniform) spreads apart)
 GLOSS_SPLIT_SEPARATION = 8.0
 #: … and by at least this much linear reflectance (the excess of one material over another's)
 GLOSS_SPLIT_MIN_GAP = 0.02
