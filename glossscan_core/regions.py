@@ -7,6 +7,7 @@ hold two glosses (:func:`split_by_gloss`).
 """
 import numpy as np
 from scipy.cluster.vq import kmeans2
+from scipy.stats import median_abs_deviation
 
 from .errors import GlossScanError
 from .parallel import map_chunks
@@ -182,18 +183,12 @@ GLOSS_SPLIT_MIN_SHARE = 0.02
 MIN_GLOSS_GROUP = 100
 
 
-def _robust_spread(v):
-    """Median absolute deviation × 1.4826 (a Gaussian's σ) of the values ``v``."""
-    return 1.4826 * float(np.median(np.abs(v - np.median(v))))
-
-
-def _two_groups(v):
-    """Otsu's threshold of the values ``v`` (1-D, 256 bins): the one that maximises the between-group
-    variance (the middle of the bins that do, where they span an empty gap)."""
-    lo, hi = np.percentile(v, (0.5, 99.5))
-    if not hi > lo:
-        return None
-    counts, edges = np.histogram(v, bins=256, range=(lo, hi))
+def otsu_threshold(values, bins=256, value_range=None):
+    """Otsu's threshold of ``values`` (1-D) in a histogram of ``bins`` over ``value_range`` (default
+    their range): the bin edge that maximises the between-class variance, the middle one of the
+    edges that do where they span empty bins between the classes; None where no edge has a value
+    on both sides."""
+    counts, edges = np.histogram(values, bins=bins, range=value_range)
     mids = 0.5 * (edges[1:] + edges[:-1])
     w0 = np.cumsum(counts)[:-1].astype(np.float64)
     w1 = counts.sum() - w0
@@ -204,7 +199,7 @@ def _two_groups(v):
     mean0 = np.where(ok, m0 / np.maximum(w0, 1), 0)
     mean1 = np.where(ok, ((counts * mids).sum() - m0) / np.maximum(w1, 1), 0)
     between = np.where(ok, w0 * w1 * (mean0 - mean1) ** 2, -1)
-    best = np.flatnonzero(between >= between.max() * (1 - 1e-9))   # across an empty gap: its middle
+    best = np.flatnonzero(between >= between.max() * (1 - 1e-9))
     return float(edges[1:-1][best[len(best) // 2]])
 
 
@@ -215,7 +210,8 @@ def gloss_split(excess):
     excess = excess[np.isfinite(excess)]
     if excess.size < 2 * MIN_GLOSS_GROUP:
         return None
-    t = _two_groups(excess)
+    lo, hi = np.percentile(excess, (0.5, 99.5))
+    t = otsu_threshold(excess, value_range=(lo, hi)) if hi > lo else None
     if t is None:
         return None
     low, high = excess[excess <= t], excess[excess > t]
@@ -223,7 +219,8 @@ def gloss_split(excess):
     if low.size < least or high.size < least:
         return None
     gap = float(np.median(high) - np.median(low))
-    spread = np.sqrt((low.size * _robust_spread(low) ** 2 + high.size * _robust_spread(high) ** 2) / excess.size)
+    spread = np.sqrt((low.size * median_abs_deviation(low, scale="normal") ** 2
+                      + high.size * median_abs_deviation(high, scale="normal") ** 2) / excess.size)
     return t if gap >= max(GLOSS_SPLIT_SEPARATION * spread, GLOSS_SPLIT_MIN_GAP) else None
 
 

@@ -51,6 +51,7 @@ from scipy import fft, ndimage, optimize
 from .errors import RegistrationError
 from .image_rows import _FileRows
 from .normals.photometric_stereo import grey
+from .regions import otsu_threshold
 from .session import Light
 
 #: Gaussian blur (px) of the log image before its gradient: sets the capture range of the refinement.
@@ -172,17 +173,6 @@ def features(image, valid=None, blur_px=FEATURE_BLUR_PX):
     return mag
 
 
-def _otsu_threshold(values, bins=256):
-    """The threshold between the two classes of ``values`` (1-D) that maximises their between-class variance."""
-    hist, edges = np.histogram(values, bins)
-    centres = (edges[:-1] + edges[1:]) / 2
-    w0 = np.cumsum(hist, dtype=np.float64)
-    m0 = np.cumsum(hist * centres, dtype=np.float64)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        between = (m0[-1] * w0 / w0[-1] - m0) ** 2 / (w0 * (w0[-1] - w0))
-    return float(edges[int(np.argmax(np.where(np.isfinite(between), between, 0.0))) + 1])
-
-
 def sheet_interior(image, valid=None, erode_px=INTERIOR_ERODE_PX):
     """(H, W) bool: the sheet's pixels at least ``erode_px`` inside its outline on the darker platen lid,
     or None where no such sheet shows (it fills the scan, or the lid is not :data:`MIN_LID_CONTRAST`
@@ -193,7 +183,7 @@ def sheet_interior(image, valid=None, erode_px=INTERIOR_ERODE_PX):
     sample = g[::step, ::step][valid[::step, ::step]] if valid is not None else g[::step, ::step].ravel()
     if sample.size < 16 or not np.isfinite(sample).all() or sample.max() <= sample.min():
         return None
-    bright = g > _otsu_threshold(sample)
+    bright = g > otsu_threshold(sample)
     labels, n = ndimage.label(bright)
     if n == 0:
         return None
