@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.special import chdtri
 
-from ..geometry import gradients_from_normals, half_vector, normals_from_gradients, unit
+from ..geometry import angular_error_deg, gradients_from_normals, half_vector, normals_from_gradients, unit
 from ..optim import block_arrow_levenberg_marquardt, damped_step_2x2, normal_blocks, update_damping
 from ..reflectance import ALBEDO_MIN, K_MAX, K_MIN, SIGMA_MAX, SIGMA_MIN, lobe_from_cos, torrance_sparrow
 from . import pixel_lm
@@ -40,6 +40,8 @@ class Refinement:
     cost_start: float         # mean squared residual per sample before, pixel units²
     cost_end: float
     pixel_cost: np.ndarray    # (P,) sum of squared residuals per pixel at the end
+    #: (P,) bool: pixels an extra start moved by more than the tolerance from the first start's fit
+    rescued: np.ndarray | None = None
 
 
 def model_residual(p, q, images, lights, valid, sigma, k, albedo_min=ALBEDO_MIN):
@@ -57,7 +59,8 @@ def model_residual(p, q, images, lights, valid, sigma, k, albedo_min=ALBEDO_MIN)
     return np.transpose(r, (1, 0, 2)).reshape(r.shape[1], -1), albedo, normal
 
 
-def refine_pixels(images, lights, valid, normal, sigma, k, max_iterations=30, tolerance_deg=1e-3, multistart=True):
+def refine_pixels(images, lights, valid, normal, sigma, k, max_iterations=30, tolerance_deg=1e-3, multistart=True,
+                  may_restart=None, neighbour_start=None):
     """The normal and albedo of P pixels under the full reflection model.
 
     images: (N, P, C) float32 samples (pixel units) of P pixels under N lights (N, 3, sheet frame);
@@ -73,15 +76,21 @@ def refine_pixels(images, lights, valid, normal, sigma, k, max_iterations=30, to
     half vectors of the pixel's brightest samples (:func:`highlight_starts`), kept only where they
     explain the pixel as well as the restart cost asks (where the gloss itself is wrong they found
     lower costs at worse normals: measured on a Cycles print of true σ 0.28, k 1.03, fitted as
-    σ 0.056, k 1.35, 2.8° → 9.1° mean); each keeps its lowest cost. Returns a :class:`Refinement`
-    (iterations and changes of the first start).
+    σ 0.056, k 1.35, 2.8° → 9.1° mean); each keeps its lowest cost. ``neighbour_start`` (P, 3):
+    the first start instead of ``normal``, from the solution of the pixel's neighbours (a band of
+    a large sheet: the sheet stage's normals, interpolated); ``normal`` is then the second where
+    the cost is above the limit. ``may_restart`` (P,) bool: the only pixels that may go on to the
+    extra starts above (None: every pixel). Returns a :class:`Refinement` (iterations and changes
+    of the first start, and the pixels the extra starts moved).
     """
     lights = np.asarray(lights, np.float64)
     images = np.asarray(images, np.float32)
     sigma = np.asarray(sigma, np.float32)
     k = np.asarray(k, np.float32)
-    first = fit_pixels(images, lights, valid, normal, sigma, k, max_iterations, tolerance_deg)
-    normal_out, albedo_out, cost = first.normal, first.albedo, first.pixel_cost
+    first = fit_pixels(images, lights, valid, normal if neighbour_start is None else neighbour_start, sigma, k,
+                       max_iterations, tolerance_deg)
+    normal_out, albedo_out, cost = first.normal.copy(), first.albedo, first.pixel_cost
+    allowed = np.ones(cost.shape, bool) if may_restart is None else np.asarray(may_restart, bool)
 
     def keep_better(redo, res, below=np.inf):   # a restart's result where it explains a pixel better
         take = (res.pixel_cost < cost[redo]) & (res.pixel_cost / samples[redo] <= below)
@@ -93,6 +102,11 @@ def refine_pixels(images, lights, valid, normal, sigma, k, max_iterations=30, to
     per_sample = cost / samples
     redo = np.flatnonzero(per_sample > RESTART_COST_FACTOR * np.median(per_sample)) if multistart and cost.size \
         else np.zeros(0, int)
+    if redo.size and neighbour_start is not None:
+        keep_better(redo, fit_pixels(images[:, redo], lights, valid[:, redo], normal[redo], sigma[redo],
+                                     k[redo], max_iterations, tolerance_deg))
+        redo = redo[cost[redo] / samples[redo] > RESTART_COST_FACTOR * np.median(per_sample)]
+    redo = redo[allowed[redo]]
     if redo.size:
         n0 = normal[redo]
         lobes = np.stack([torrance_sparrow(n0, s, sigma[redo], k[redo]) for s in lights])
@@ -106,12 +120,12 @@ def refine_pixels(images, lights, valid, normal, sigma, k, max_iterations=30, to
     if multistart and cost.size:     # what the two starts left: the best normal of a coarse grid
         limit = RESTART_COST_FACTOR * np.median(cost / samples)
         iterations = max(max_iterations, GRID_ITERATIONS)
-        redo = np.flatnonzero(cost / samples > limit)
+        redo = np.flatnonzero((cost / samples > limit) & allowed)
         if redo.size:
             start = grid_start(images[:, redo], lights, valid[:, redo], sigma[redo], k[redo])
             keep_better(redo, fit_pixels(images[:, redo], lights, valid[:, redo], start, sigma[redo], k[redo],
                                          iterations, tolerance_deg))
-        redo = np.flatnonzero(unexplained(cost / samples, samples, images.shape[2]))
+        redo = np.flatnonzero(unexplained(cost / samples, samples, images.shape[2]) & allowed)
         for start_at, starts in highlight_starts(images[:, redo], lights, valid[:, redo], sigma[redo], k[redo]):
             at = redo[start_at]
             keep_better(at, fit_pixels(images[:, at], lights, valid[:, at], starts, sigma[at], k[at],
@@ -125,7 +139,7 @@ def refine_pixels(images, lights, valid, normal, sigma, k, max_iterations=30, to
     np.maximum(albedo_out, ALBEDO_MIN, out=albedo_out)
     total = max(int(valid.sum()) * images.shape[2], 1)
     return Refinement(normal_out, albedo_out, first.iterations, first.change_deg, first.cost_start,
-                      float(cost.sum() / total), cost)
+                      float(cost.sum() / total), cost, angular_error_deg(normal_out, first.normal) > tolerance_deg)
 
 
 #: a pixel is solved again from other starts when its cost per sample exceeds this × the median:

@@ -281,6 +281,12 @@ def refine_and_segment(session, readers, maps, max_regions, window, progress, cl
     usable = ~maps.unsolved
     evidence = specular_excess(session, readers, maps)     # before the refinement changes the maps
 
+    def restart_after(old):      # a later round starts where the last ended: extra starts where they found
+        from scipy import ndimage   # another minimum there, or where a pixel changed region
+        counts = np.zeros((int(old.max()) + 1, int(labels.max()) + 1), np.int64)
+        np.add.at(counts, (old.ravel(), labels.ravel()), 1)
+        return ndimage.binary_dilation(maps.rescued, np.ones((3, 3), bool)) | (labels != counts.argmax(axis=1)[old])
+
     def by_gloss(labels, centres):
         if evidence is None:
             return labels, centres, 0
@@ -294,8 +300,9 @@ def refine_and_segment(session, readers, maps, max_regions, window, progress, cl
         first = estimate_gloss(session, readers, maps.normal, maps.albedo, labels, len(centres), usable, window,
                                counts, per_pixel=False)
         gloss, refinement = refine_jointly(session, readers, maps, first.fits, labels, len(centres), window,
-                                           progress)
+                                           progress, may_restart=None if round_ == 1 else restart_after(previous))
         del first
+        previous = labels
         if free is None:              # where the sheet-wide lobe of the first round shows in no lamp pass
             free = lobe_free(session, maps, labels, [(r["sigma"], r["k"]) for r in refinement["regions"]])
         new, new_centres, found = material_regions(maps.albedo, usable, free, max_regions)
@@ -345,7 +352,7 @@ def segment_without_refinement(session, readers, maps, max_regions, window, clip
     return labels, centres, gloss, report
 
 
-def refine_jointly(session, readers, maps, fits, labels, n_regions, window, progress):
+def refine_jointly(session, readers, maps, fits, labels, n_regions, window, progress, may_restart=None):
     """Joint refinement (:mod:`glossscan_core.gloss.refine`) after the gloss fit.
 
     Block-coordinate descent of one cost — the full model (Lambert + simplified Torrance–Sparrow
@@ -368,7 +375,9 @@ def refine_jointly(session, readers, maps, fits, labels, n_regions, window, prog
     dict). :func:`refinement_blocker` says first whether it can run.
     """
     region_gloss, search, history = region_models(session, readers, maps, fits, labels, n_regions)
-    totals = refine_normals(session, readers, maps, labels, region_gloss)
+    if maps.rescued is None:       # over every round: a later round starts where the last one ended
+        maps.rescued = np.zeros(labels.shape, bool)
+    totals = refine_normals(session, readers, maps, labels, region_gloss, may_restart=may_restart)
     scratch = {p.file.name: 0 for p in session.passes}  # clipped pixels are already counted
     gloss = estimate_gloss(session, readers, maps.normal, maps.albedo, labels, n_regions,
                            ~maps.unsolved, window, scratch)
@@ -413,10 +422,14 @@ def pixel_figures(totals):
             "rms_residual_after": round(float(np.sqrt(totals["cost_end"] / max(totals["samples"], 1))), 6)}
 
 
-def refine_normals(session, readers, maps, labels, region_gloss, only=None):
+def refine_normals(session, readers, maps, labels, region_gloss, only=None, may_restart=None, neighbour_start=None):
     """Step 3 of :func:`refine_jointly`: every solved pixel of a glossy region (and of ``only``,
     (H, W) bool, where given) refined under the full model with its region's (σ, k)
-    (``region_gloss``, by label), in bands of rows; ``maps`` updated in place. Returns the sums of the report's pixel figures (:func:`pixel_figures`)."""
+    (``region_gloss``, by label), in bands of rows; ``maps`` updated in place, its ``rescued``
+    (where not None) marked where extra starts moved a pixel. ``neighbour_start(rows)`` →
+    (rows, W, 3) and ``may_restart`` (H, W) bool: as :func:`~glossscan_core.gloss.refine.refine_pixels`
+    takes them (None: none, and all). Returns the sums of the report's pixel figures
+    (:func:`pixel_figures`)."""
     used = (*session.diffuse_passes, session.specular_passes[0])
     lights = np.array([p.light.direction for p in used])
     region_sigma = np.array([g[0] for g in region_gloss], np.float32)   # looked up per band: no full-size maps
@@ -439,10 +452,14 @@ def refine_normals(session, readers, maps, labels, region_gloss, only=None):
             return None
         res = refine_pixels(images[:, select], lights, valid[:, select], normal[select],
                             sigma[select], k[select], max_iterations=REFINE_PIXEL_ITERATIONS,
-                            tolerance_deg=REFINE_PIXEL_TOLERANCE_DEG)
+                            tolerance_deg=REFINE_PIXEL_TOLERANCE_DEG,
+                            may_restart=None if may_restart is None else may_restart[rows][select],
+                            neighbour_start=None if neighbour_start is None else neighbour_start(rows)[select])
         moved = angular_error_deg(res.normal, normal[select])
         maps.normal[rows][select] = res.normal
         maps.albedo[rows][select] = res.albedo
+        if maps.rescued is not None:
+            maps.rescued[rows][select] |= res.rescued
         samples = int(valid[:, select].sum()) * images.shape[-1]
         # only sums go back: the bands' results held together would cost 40 bytes a pixel of the sheet
         return {"pixels": moved.size, "lm_iterations": res.iterations, "change_sum": float(moved.sum()),

@@ -38,6 +38,9 @@ class NormalMaps:
     #: what a band of a large sheet needs of this (sheet stage) result to run the method on its own
     #: rows (:class:`SFSBandModel`), or None
     band_model: object = None
+    #: (H, W) bool: pixels the joint refinement's extra starts moved to another minimum
+    #: (:func:`glossscan_core.gloss.refine.refine_pixels`); None where it did not run
+    rescued: np.ndarray | None = None
 
 
 def estimate_normals(session, readers, clipped_counts, progress=None, method=None, band=None):

@@ -292,12 +292,14 @@ class SheetResult:
 
     def without_maps(self):
         """This result without its maps (the band stage needs only the parameters, the region labels
-        and reports)."""
+        and reports, and where the joint refinement ran, its normals and the pixels it rescued)."""
         from .normals import NormalMaps
         gloss = None if self.gloss is None else replace(self.gloss, sigma=None, k=None, confidence=None,
                                                         above_per_row=None)
-        return replace(self, maps=NormalMaps(None, None, None, None, method_report=self.maps.method_report,
-                                             band_model=self.maps.band_model),
+        refined = self.maps.rescued is not None
+        return replace(self, maps=NormalMaps(self.maps.normal if refined else None, None, None, None,
+                                             method_report=self.maps.method_report,
+                                             band_model=self.maps.band_model, rescued=self.maps.rescued),
                        gloss=gloss)
 
     @property
@@ -375,7 +377,10 @@ class BandParameters:
     (1 byte a pixel of its subsample, every ``stride``-th row and column of the sheet): a band's
     regions are those labels upsampled (:func:`~glossscan_core.regions.upsample_labels`), since
     colour alone does not tell every region apart (:func:`~glossscan_core.regions.split_by_gloss`)
-    and a lamp's lobe lifts the photometric-stereo albedo of a glossy material toward another's."""
+    and a lamp's lobe lifts the photometric-stereo albedo of a glossy material toward another's.
+    ``near_rescued`` and ``refined_normal``: the sheet stage's pixels within one sample of one that
+    the refinement's extra starts moved to another minimum, and its normals
+    (:meth:`band_may_restart`, :meth:`band_neighbour_start`), or None."""
 
     method: str
     centres: np.ndarray
@@ -385,12 +390,52 @@ class BandParameters:
     normals_model: object = None
     labels: np.ndarray | None = None
     stride: int = 1
+    near_rescued: np.ndarray | None = None
+    refined_normal: np.ndarray | None = None
 
     @classmethod
     def of(cls, sheet, window, stride):
         """The parameters of a :class:`SheetResult` made on every ``stride``-th row and column."""
+        from scipy import ndimage
+        rescued = sheet.maps.rescued
         return cls(sheet.method, sheet.centres, sheet.region_gloss, sheet.without_maps().gloss, window,
-                   sheet.maps.band_model, sheet.labels if len(sheet.centres) > 1 else None, stride)
+                   sheet.maps.band_model, sheet.labels if len(sheet.centres) > 1 else None, stride,
+                   None if rescued is None else ndimage.binary_dilation(rescued, np.ones((3, 3), bool)),
+                   None if rescued is None else sheet.maps.normal)
+
+    def band_may_restart(self, read, width):
+        """(rows of ``read``, ``width``) bool: the band's pixels that the refinement may solve from
+        extra starts, those whose sheet-stage sample is :attr:`near_rescued` (None: every pixel).
+        Where the sheet stage's extra starts found no other minimum, the band's find none either:
+        on an A4 print at 600 dpi, three quarters of the refinement's time went to extra starts
+        that moved 1 % of the pixels."""
+        if self.near_rescued is None:
+            return None
+        near = self.near_rescued
+        ys = np.minimum(np.arange(read.start, read.stop) // self.stride, near.shape[0] - 1)
+        xs = np.minimum(np.arange(width) // self.stride, near.shape[1] - 1)
+        return near[np.ix_(ys, xs)]
+
+    def band_neighbour_start(self, read, width):
+        """``rows`` → (rows, ``width``, 3) float32: the sheet stage's normals bilinearly interpolated
+        at the rows ``rows`` of the band read as ``read``, a start that lies in the minimum the sheet
+        stage found around each pixel (None without a refinement)."""
+        if self.refined_normal is None:
+            return None
+        c = self.refined_normal
+        xs = np.arange(width) / self.stride
+        x0 = np.minimum(np.floor(xs).astype(int), c.shape[1] - 1)
+        x1, fx = np.minimum(x0 + 1, c.shape[1] - 1), (xs - x0)[:, None].astype(np.float32)
+
+        def start(rows):
+            ys = np.arange(read.start + rows.start, read.start + rows.stop) / self.stride
+            y0 = np.minimum(np.floor(ys).astype(int), c.shape[0] - 1)
+            y1, fy = np.minimum(y0 + 1, c.shape[0] - 1), (ys - y0)[:, None, None].astype(np.float32)
+            top = c[y0][:, x0] * (1 - fx) + c[y0][:, x1] * fx
+            bottom = c[y1][:, x0] * (1 - fx) + c[y1][:, x1] * fx
+            n = top * (1 - fy) + bottom * fy
+            return n / np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-6)
+        return start
 
     def band_labels(self, read, width, albedo):
         """Region labels (rows of ``read``, ``width``) uint8 of a band whose ``albedo`` is given."""
@@ -432,15 +477,16 @@ def compute_band(session, readers, params, core, read):
     if params.region_gloss is not None:
         in_core = np.zeros(lab.shape, bool)
         in_core[inner] = True
+        starts = {"may_restart": params.band_may_restart(read, w), "neighbour_start": params.band_neighbour_start(read, w)}
         # the overlap is refined too (the gloss windows of the core see it), counted in its own band
-        totals = refine_normals(sub, sub_readers, band, lab, params.region_gloss, only=in_core)
-        refine_normals(sub, sub_readers, band, lab, params.region_gloss, only=~in_core)
+        totals = refine_normals(sub, sub_readers, band, lab, params.region_gloss, only=in_core, **starts)
+        refine_normals(sub, sub_readers, band, lab, params.region_gloss, only=~in_core, **starts)
         if n_regions > 1:   # where regions meet, a pixel whose refined albedo is the other's: refined with its σ, k
             new = params.band_labels(read, w, band.albedo)
             moved = new != lab
             if moved.any():
                 lab = new
-                refine_normals(sub, sub_readers, band, lab, params.region_gloss, only=moved)
+                refine_normals(sub, sub_readers, band, lab, params.region_gloss, only=moved, **starts)
     maps = {"albedo": band.albedo[inner], "normal": band.normal[inner],
             "normal_confidence": band.confidence[inner], "labels": lab[inner].astype(np.float32)}
     above = 0

@@ -156,21 +156,49 @@ def test_best_normals_are_the_least_cost_ones_in_order(gold_bumps):
         np.testing.assert_allclose(costs[best[i]], np.sort(costs)[:3], rtol=1e-6)
 
 
-@pytest.mark.parametrize("highlight_lights", [0, 2])
-def test_highlight_starts_leave_few_pixels_in_the_lambert_minimum(highlight_lights, monkeypatch):
-    """A narrow, strong lobe over a dark body (σ 0.10, k 1.35, ρ ≈ 0.25: a tuning-half corpus sheet):
-    started where photometric stereo leaves them, the local fits and the grid keep highlight pixels
-    in the minimum that takes the highlight into the albedo; the starts near the brightest samples'
-    half vectors take them to their true normals."""
-    from glossscan_core.gloss import refine
-    monkeypatch.setattr(refine, "HIGHLIGHT_LIGHTS", highlight_lights)
+def dark_glossy_bumps():
+    """A narrow, strong lobe over a dark body (σ 0.10, k 1.35, ρ ≈ 0.25: a tuning-half corpus
+    sheet), 48 × 48 px under three lights and the reflector: (sheet, images (4, P, 3), lights, valid,
+    photometric stereo's normals (P, 3), σ (P,), k (P,)), refine_pixels' inputs after the sheet."""
     sheet = synthetic_sheet("bumps", (48, 48), 300, sigma=0.10, k=1.35, seed=6)
     sheet.albedo[:] = (0.27, 0.21, 0.26)
     lights = np.array([d for _, d, _ in geometry_lights("three-light")])
     images = calibrated_passes(sheet, lights, 16, read_noise=0.0, shot_noise=0.0).reshape(4, -1, 3)
     valid = (images < 0.98).all(axis=2)
     start = least_squares(images[:3].reshape(3, 48, 48, 3), lights[:3]).normal.reshape(-1, 3)
-    res = refine_pixels(images, lights, valid, start, np.full(start.shape[0], 0.10), np.full(start.shape[0], 1.35))
-    off = int((angular_error_deg(res.normal, sheet.normal.reshape(-1, 3)) > 5.0).sum())
+    p = start.shape[0]
+    return sheet, images, lights, valid, start, np.full(p, 0.10), np.full(p, 1.35)
+
+
+@pytest.mark.parametrize("highlight_lights", [0, 2])
+def test_highlight_starts_leave_few_pixels_in_the_lambert_minimum(highlight_lights, monkeypatch):
+    """Started where photometric stereo leaves them, the local fits and the grid keep highlight
+    pixels of :func:`dark_glossy_bumps` in the minimum that takes the highlight into the albedo;
+    the starts near the brightest samples' half vectors take them to their true normals."""
+    from glossscan_core.gloss import refine
+    monkeypatch.setattr(refine, "HIGHLIGHT_LIGHTS", highlight_lights)
+    sheet, *inputs = dark_glossy_bumps()
+    res = refine_pixels(*inputs)
+    off = angular_error_deg(res.normal, sheet.normal.reshape(-1, 3)) > 5.0
     # measured: 61 of 2304 pixels > 5° off without these starts, 4 with them
-    assert off < 10 if highlight_lights else off > 40
+    assert off.sum() < 10 if highlight_lights else off.sum() > 40
+    if highlight_lights:     # the pixels the extra starts moved are marked (measured: 285 fixed, 313 marked)
+        fixed = ~off & (angular_error_deg(refine_pixels(*inputs, multistart=False).normal, sheet.normal.reshape(-1, 3)) > 5)
+        assert fixed.sum() > 150 and res.rescued[fixed].all()
+
+
+def test_a_neighbours_start_stands_in_for_the_extra_starts():
+    """Where the extra starts may not run (``may_restart`` False), the highlight pixels stay in the
+    Lambert minimum, unless the fit starts from the neighbours' solution: here the true normals of
+    every second row and column, interpolated as a band's start from its sheet stage."""
+    from glossscan_core.reconstruct.tiles import BandParameters
+    sheet, images, lights, valid, start, sigma, k = dark_glossy_bumps()
+    truth = sheet.normal.reshape(-1, 3)
+    never = np.zeros(start.shape[0], bool)
+    gated = refine_pixels(images, lights, valid, start, sigma, k, may_restart=never)
+    assert (angular_error_deg(gated.normal, truth) > 5).sum() > 150 and not gated.rescued.any()   # measured 290
+    coarse = BandParameters("psn", None, None, None, 31, stride=2, refined_normal=sheet.normal[::2, ::2])
+    neighbours = coarse.band_neighbour_start(slice(0, 48), 48)(slice(0, 48)).reshape(-1, 3)
+    assert 0.05 < angular_error_deg(neighbours, truth).mean() < 2    # near, not at, the truth: measured 0.34°
+    res = refine_pixels(images, lights, valid, start, sigma, k, may_restart=never, neighbour_start=neighbours)
+    assert (angular_error_deg(res.normal, truth) > 5).sum() < 10                                 # measured 0

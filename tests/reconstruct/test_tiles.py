@@ -244,3 +244,36 @@ def test_regions_of_one_colour_stay_apart_in_bands(tmp_path):
     for maps, label in zip((a, b), glossy):
         assert ((maps.labels == label) == ~matte).mean() > 0.8
     assert angular_error_deg(b.normal.reshape(-1, 3), sheet.normal.reshape(-1, 3)).mean() < 2.5   # measured 1.97°
+
+
+def test_a_steep_glossy_sheet_in_bands_is_solved_as_well_as_held_whole(tmp_path):
+    """The bands' refinement starts from the sheet stage's normals and tries its extra starts only
+    near the pixels where the sheet stage's found another minimum: on steep bumps under a narrow,
+    strong lobe over a dark body (σ 0.10, k 1.35), whose highlight pixels photometric stereo
+    starts in the wrong minimum, no highlight pixel is lost for it."""
+    sheet = synthetic_sheet("bumps", (SIZE, SIZE), 300, sigma=0.10, k=1.35, seed=6)
+    sheet.albedo[:] = (0.27, 0.21, 0.26)
+    write_synthetic_session(sheet, tmp_path / "session", "three-light", seed=0)
+    banded = reconstruct(tmp_path / "session", tmp_path / "bands", sheet_pixels=SHEET_PIXELS, band_rows=BAND_ROWS)
+    reconstruct(tmp_path / "session", tmp_path / "whole")
+    assert banded["tiling"]["sheet_stage_stride"] == 2
+    error = {name: angular_error_deg(MapSet.read(tmp_path / name, ("normal",)).normal.reshape(-1, 3),
+                                     sheet.normal.reshape(-1, 3)) for name in ("bands", "whole")}
+    # measured: 0.385° mean and 185 pixels > 5° off in bands, 0.479° and 375 held whole
+    assert error["bands"].mean() < error["whole"].mean() + 0.02
+    assert (error["bands"] > 5).sum() <= (error["whole"] > 5).sum()
+
+
+def test_extra_starts_in_a_band_run_within_one_sample_of_a_rescued_one():
+    from glossscan_core.reconstruct.normals import NormalMaps
+    from glossscan_core.reconstruct.tiles import BandParameters, SheetResult
+    rescued = np.zeros((10, 10), bool)
+    rescued[5, 5] = True
+    maps = NormalMaps(np.zeros((10, 10, 3), np.float32), None, None, None, rescued=rescued)
+    sheet = SheetResult("psn", maps, None, np.zeros((1, 3)), None, {"applied": False}, None, {}, {})
+    params = BandParameters.of(sheet, 31, 3)
+    may = params.band_may_restart(slice(6, 30), 30)          # rows 6–29 of a 30 × 30 px sheet
+    expected = np.zeros((30, 30), bool)
+    expected[12:21, 12:21] = True                            # samples 4–6, every third pixel
+    assert np.array_equal(may, expected[6:30])
+    assert BandParameters("psn", None, None, None, 31).band_may_restart(slice(0, 4), 4) is None
