@@ -91,9 +91,11 @@ def refine_pixels(images, lights, valid, normal, sigma, k, max_iterations=30, to
                        max_iterations, tolerance_deg)
     normal_out, albedo_out, cost = first.normal.copy(), first.albedo, first.pixel_cost
     allowed = np.ones(cost.shape, bool) if may_restart is None else np.asarray(may_restart, bool)
+    taken = np.zeros(cost.shape, bool)
 
     def keep_better(redo, res, below=np.inf):   # a restart's result where it explains a pixel better
         take = (res.pixel_cost < cost[redo]) & (res.pixel_cost / samples[redo] <= below)
+        taken[redo[take]] = True
         normal_out[redo[take]] = res.normal[take]
         albedo_out[redo[take]] = res.albedo[take]
         cost[redo[take]] = res.pixel_cost[take]
@@ -138,8 +140,10 @@ def refine_pixels(images, lights, valid, normal, sigma, k, max_iterations=30, to
     # albedo is only clipped to the bound.
     np.maximum(albedo_out, ALBEDO_MIN, out=albedo_out)
     total = max(int(valid.sum()) * images.shape[2], 1)
+    at = np.flatnonzero(taken)
+    taken[at] = angular_error_deg(normal_out[at], first.normal[at]) > tolerance_deg
     return Refinement(normal_out, albedo_out, first.iterations, first.change_deg, first.cost_start,
-                      float(cost.sum() / total), cost, angular_error_deg(normal_out, first.normal) > tolerance_deg)
+                      float(cost.sum() / total), cost, taken)
 
 
 #: a pixel is solved again from other starts when its cost per sample exceeds this × the median:

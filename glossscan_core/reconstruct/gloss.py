@@ -285,7 +285,8 @@ def refine_and_segment(session, readers, maps, max_regions, window, progress, cl
         from scipy import ndimage   # another minimum there, or where a pixel changed region
         counts = np.zeros((int(old.max()) + 1, int(labels.max()) + 1), np.int64)
         np.add.at(counts, (old.ravel(), labels.ravel()), 1)
-        return ndimage.binary_dilation(maps.rescued, np.ones((3, 3), bool)) | (labels != counts.argmax(axis=1)[old])
+        main = counts.argmax(axis=1).astype(labels.dtype)          # each old region's main successor
+        return ndimage.binary_dilation(maps.rescued, np.ones((3, 3), bool)) | (labels != main[old])
 
     def by_gloss(labels, centres):
         if evidence is None:

@@ -425,16 +425,20 @@ class BandParameters:
         c = self.refined_normal
         xs = np.arange(width) / self.stride
         x0 = np.minimum(np.floor(xs).astype(int), c.shape[1] - 1)
-        x1, fx = np.minimum(x0 + 1, c.shape[1] - 1), (xs - x0)[:, None].astype(np.float32)
+        x1, fx = np.minimum(x0 + 1, c.shape[1] - 1), (xs - x0).astype(np.float32)
 
-        def start(rows):
+        def start(rows):      # the four samples' weighted sum, in place: two arrays of the rows at a time
             ys = np.arange(read.start + rows.start, read.start + rows.stop) / self.stride
             y0 = np.minimum(np.floor(ys).astype(int), c.shape[0] - 1)
-            y1, fy = np.minimum(y0 + 1, c.shape[0] - 1), (ys - y0)[:, None, None].astype(np.float32)
-            top = c[y0][:, x0] * (1 - fx) + c[y0][:, x1] * fx
-            bottom = c[y1][:, x0] * (1 - fx) + c[y1][:, x1] * fx
-            n = top * (1 - fy) + bottom * fy
-            return n / np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-6)
+            y1, fy = np.minimum(y0 + 1, c.shape[0] - 1), (ys - y0).astype(np.float32)
+            n = np.zeros((len(ys), width, 3), np.float32)
+            for y, wy in ((y0, 1 - fy), (y1, fy)):
+                for x, wx in ((x0, 1 - fx), (x1, fx)):
+                    term = c[np.ix_(y, x)]
+                    term *= (wy[:, None] * wx[None, :])[..., None]
+                    n += term
+            n /= np.maximum(np.sqrt(np.einsum("rwi,rwi->rw", n, n)), 1e-6)[..., None]
+            return n
         return start
 
     def band_labels(self, read, width, albedo):
