@@ -161,6 +161,13 @@ def region_models(session, readers, maps, fits, labels, n_regions):
     return region_gloss, search, history
 
 
+def near_rescued(rescued):
+    """(H, W) bool: the pixels within one pixel (8-neighbourhood) of one in ``rescued`` (H, W) bool,
+    where the refinement's extra starts moved a pixel to another minimum: where they are tried again."""
+    from scipy import ndimage
+    return ndimage.binary_dilation(rescued, np.ones((3, 3), bool))
+
+
 #: a lamp with n·s below this leaves the photometric-stereo albedo of a pixel uncertain (attached shadow)
 SHADOW_COS = 0.05
 #: most rounds of refinement → segmentation in :func:`refine_and_segment`
@@ -193,10 +200,16 @@ def lobe_free(session, maps, labels, region_gloss):
     return free
 
 
-def relabelled_share(old, new):
-    """Share of pixels whose region changed between two label maps, regions matched by overlap."""
+def region_overlap(old, new):
+    """(R_old, R_new) int64: the pixels of each region of the label map ``old`` in each of ``new``."""
     counts = np.zeros((int(old.max()) + 1, int(new.max()) + 1), np.int64)
     np.add.at(counts, (old.ravel(), new.ravel()), 1)
+    return counts
+
+
+def relabelled_share(old, new):
+    """Share of pixels whose region changed between two label maps, regions matched by overlap."""
+    counts = region_overlap(old, new)
     if counts.shape[0] != counts.shape[1]:
         return 1.0
     return 1.0 - counts.max(axis=1).sum() / old.size if len(set(counts.argmax(axis=1))) == len(counts) else 1.0
@@ -282,11 +295,9 @@ def refine_and_segment(session, readers, maps, max_regions, window, progress, cl
     evidence = specular_excess(session, readers, maps)     # before the refinement changes the maps
 
     def restart_after(old):      # a later round starts where the last ended: extra starts where they found
-        from scipy import ndimage   # another minimum there, or where a pixel changed region
-        counts = np.zeros((int(old.max()) + 1, int(labels.max()) + 1), np.int64)
-        np.add.at(counts, (old.ravel(), labels.ravel()), 1)
-        main = counts.argmax(axis=1).astype(labels.dtype)          # each old region's main successor
-        return ndimage.binary_dilation(maps.rescued, np.ones((3, 3), bool)) | (labels != main[old])
+        # another minimum there, or where a pixel changed region (from its old region's main successor)
+        main = region_overlap(old, labels).argmax(axis=1).astype(labels.dtype)
+        return near_rescued(maps.rescued) | (labels != main[old])
 
     def by_gloss(labels, centres):
         if evidence is None:

@@ -396,19 +396,19 @@ class BandParameters:
     @classmethod
     def of(cls, sheet, window, stride):
         """The parameters of a :class:`SheetResult` made on every ``stride``-th row and column."""
-        from scipy import ndimage
+        from .gloss import near_rescued
         rescued = sheet.maps.rescued
         return cls(sheet.method, sheet.centres, sheet.region_gloss, sheet.without_maps().gloss, window,
                    sheet.maps.band_model, sheet.labels if len(sheet.centres) > 1 else None, stride,
-                   None if rescued is None else ndimage.binary_dilation(rescued, np.ones((3, 3), bool)),
+                   None if rescued is None else near_rescued(rescued),
                    None if rescued is None else sheet.maps.normal)
 
     def band_may_restart(self, read, width):
         """(rows of ``read``, ``width``) bool: the band's pixels that the refinement may solve from
         extra starts, those whose sheet-stage sample is :attr:`near_rescued` (None: every pixel).
         Where the sheet stage's extra starts found no other minimum, the band's find none either:
-        on an A4 print at 600 dpi, three quarters of the refinement's time went to extra starts
-        that moved 1 % of the pixels."""
+        on an 8.7 Mpx print at 600 dpi they took 17 of the local fits' 31 thread-seconds and
+        moved 0–1.2 % of the pixels of each part of it."""
         if self.near_rescued is None:
             return None
         near = self.near_rescued
